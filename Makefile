@@ -1,0 +1,27 @@
+# Two entry points: `make run` (set up, reproduce the paper in quick mode) and `make test`.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+
+.PHONY: setup run test bench clean
+
+$(BIN)/.pdgp-installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e ".[test]"
+	touch $@
+
+setup: $(BIN)/.pdgp-installed
+
+run: setup
+	$(BIN)/pdgp reproduce --quick --out results/
+
+test: setup
+	$(BIN)/python -m pytest -q
+
+bench: setup
+	$(BIN)/python benchmarks/gp.py --json benchmarks/results/gp.json
+	$(BIN)/python benchmarks/constrained.py --json benchmarks/results/constrained.json
+
+clean:
+	rm -rf $(VENV) results build src/*.egg-info

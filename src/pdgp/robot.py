@@ -1,0 +1,236 @@
+"""The robot: model file, limits and rigid-body dynamics (M, c, g, inverse dynamics).
+
+PyBullet is the engine, and this module is the one place its quirks live:
+
+* `calculateMassMatrix` / `calculateInverseDynamics` get plain Python lists (numpy arrays have
+  crashed the process) that cover *every* movable joint of the body, so any movable joint that is
+  not an arm joint is padded with its held position and zero velocity/acceleration;
+* the URDF is loaded with `URDF_USE_INERTIA_FROM_FILE`, otherwise PyBullet recomputes inertias
+  from collision shapes;
+* each Robot owns a private DIRECT client, so model queries never disturb a simulation.
+
+Batched calls take arrays (N, n) and return (N, n) or (N, n, n); a single state (n,) gives (n,) or
+(n, n).
+"""
+
+from __future__ import annotations
+
+import json
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from pdgp.errors import PdgpError
+
+
+def _import_pybullet_quietly():
+    """Import pybullet with its C-level banner ("pybullet build time: ...") sent to /dev/null.
+
+    The banner is written straight to file descriptor 2, which would break the CLI's promise of
+    exactly one line on stderr per error.
+    """
+    import os
+    import sys
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 2)
+            import pybullet as module
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+    return module
+
+
+pybullet = _import_pybullet_quietly()
+
+ROBOTS = ("panda",)
+
+
+def _robot_dir(name: str) -> Path:
+    return Path(str(resources.files("pdgp") / "robots" / name))
+
+
+def connect_pybullet(urdf_path: str | Path, gravity: float):
+    """A new DIRECT client with the URDF loaded as a fixed-base body; returns (client, body)."""
+    client = pybullet.connect(pybullet.DIRECT)
+    pybullet.setGravity(0.0, 0.0, -gravity, physicsClientId=client)
+    body = pybullet.loadURDF(
+        str(urdf_path),
+        useFixedBase=True,
+        flags=pybullet.URDF_USE_INERTIA_FROM_FILE,
+        physicsClientId=client,
+    )
+    return client, body
+
+
+class Robot:
+    """A fixed-base serial arm with revolute joints, its limits and its dynamics.
+
+    Attributes mirror what a roboticist expects: `n_joints`, `joint_names`, `lower`, `upper`
+    (position limits, rad), `velocity_limit` (rad/s), `acceleration_limit` (rad/s²),
+    `effort_limit` (N·m), `gravity` (m/s²), `urdf_path`.
+    """
+
+    def __init__(self, name: str, urdf_path: Path, joint_names, acceleration_limit, gravity: float = 9.81):
+        self.name = name
+        self.urdf_path = Path(urdf_path)
+        self.gravity_constant = float(gravity)
+        self._client, self._body = connect_pybullet(self.urdf_path, self.gravity_constant)
+        movable, info = [], {}
+        for j in range(pybullet.getNumJoints(self._body, physicsClientId=self._client)):
+            ji = pybullet.getJointInfo(self._body, j, physicsClientId=self._client)
+            if ji[2] != pybullet.JOINT_FIXED:
+                movable.append(j)
+                info[ji[1].decode()] = ji
+        missing = [jn for jn in joint_names if jn not in info]
+        if missing:
+            raise PdgpError(f"URDF {self.urdf_path} has no movable joints named {missing}")
+        self.joint_names = tuple(joint_names)
+        self.joint_indices = tuple(info[jn][0] for jn in joint_names)
+        self._movable = tuple(movable)
+        # Position in the full movable-joint vector of each arm joint; the others are held.
+        self._arm_slots = np.array([movable.index(j) for j in self.joint_indices])
+        self._held = np.zeros(len(movable))
+        for jn, ji in info.items():
+            if jn not in self.joint_names:
+                self._held[movable.index(ji[0])] = 0.5 * (ji[8] + ji[9]) if ji[9] > ji[8] else 0.0
+        for ji in (info[jn] for jn in self.joint_names):
+            if ji[2] != pybullet.JOINT_REVOLUTE:
+                raise PdgpError(f"joint {ji[1].decode()} is not revolute; pdgp's kernels assume revolute arm joints")
+        self.lower = np.array([info[jn][8] for jn in joint_names], dtype=float)
+        self.upper = np.array([info[jn][9] for jn in joint_names], dtype=float)
+        self.effort_limit = np.array([info[jn][10] for jn in joint_names], dtype=float)
+        self.velocity_limit = np.array([info[jn][11] for jn in joint_names], dtype=float)
+        self.acceleration_limit = np.asarray(acceleration_limit, dtype=float)
+        if self.acceleration_limit.shape != (self.n_joints,):
+            raise PdgpError(f"acceleration_limit must have {self.n_joints} entries")
+
+    # -- facts -------------------------------------------------------------------------------
+    @property
+    def n_joints(self) -> int:
+        return len(self.joint_names)
+
+    def facts(self) -> dict:
+        """Everything `pdgp robot --json` prints."""
+        return {
+            "name": self.name,
+            "n_joints": self.n_joints,
+            "joint_names": list(self.joint_names),
+            "lower": self.lower.tolist(),
+            "upper": self.upper.tolist(),
+            "velocity_limit": self.velocity_limit.tolist(),
+            "acceleration_limit": self.acceleration_limit.tolist(),
+            "effort_limit": self.effort_limit.tolist(),
+            "gravity": self.gravity_constant,
+            "urdf_path": str(self.urdf_path),
+            "n_movable_joints_in_urdf": len(self._movable),
+        }
+
+    # -- dynamics ----------------------------------------------------------------------------
+    def _full(self, v: np.ndarray, held: bool) -> list:
+        full = self._held.copy() if held else np.zeros(len(self._movable))
+        full[self._arm_slots] = v
+        return [float(x) for x in full]
+
+    def _states(self, name: str, *arrays):
+        """Validate (N, n) or (n,) arrays; returns (2-D float arrays, whether input was single)."""
+        out, single = [], None
+        for label, a in zip(name.split(","), arrays):
+            a = np.asarray(a, dtype=float)
+            s = a.ndim == 1
+            if s:
+                a = a[None, :]
+            if a.ndim != 2 or a.shape[1] != self.n_joints:
+                raise PdgpError(f"{label} must have shape (N, {self.n_joints}) or ({self.n_joints},), got {np.shape(a)}")
+            if not np.all(np.isfinite(a)):
+                raise PdgpError(f"{label} contains NaN or inf")
+            single = s if single is None else single
+            out.append(a)
+        if len({a.shape[0] for a in out}) != 1:
+            raise PdgpError(f"{name} must have the same number of rows")
+        return out, single
+
+    def mass_matrix(self, q) -> np.ndarray:
+        """Joint-space inertia M(q), shape (N, n, n) or (n, n)."""
+        (q,), single = self._states("q", q)
+        slots = self._arm_slots
+        out = np.empty((q.shape[0], self.n_joints, self.n_joints))
+        for k, qk in enumerate(q):
+            full = np.array(pybullet.calculateMassMatrix(self._body, self._full(qk, True), physicsClientId=self._client))
+            out[k] = full[np.ix_(slots, slots)]
+        return out[0] if single else out
+
+    def inverse_dynamics(self, q, qd, qdd) -> np.ndarray:
+        """τ = M(q) q̈ + c(q, q̇) + g(q) (recursive Newton–Euler), shape (N, n) or (n,)."""
+        (q, qd, qdd), single = self._states("q,qd,qdd", q, qd, qdd)
+        out = np.empty_like(q)
+        for k in range(q.shape[0]):
+            tau = pybullet.calculateInverseDynamics(
+                self._body,
+                self._full(q[k], True),
+                self._full(qd[k], False),
+                self._full(qdd[k], False),
+                physicsClientId=self._client,
+            )
+            out[k] = np.asarray(tau)[self._arm_slots]
+        return out[0] if single else out
+
+    def gravity(self, q) -> np.ndarray:
+        """g(q) = τ(q, 0, 0)."""
+        q = np.asarray(q, dtype=float)
+        return self.inverse_dynamics(q, np.zeros_like(q), np.zeros_like(q))
+
+    def coriolis(self, q, qd) -> np.ndarray:
+        """c(q, q̇) = τ(q, q̇, 0) − g(q): Coriolis and centrifugal torques."""
+        q = np.asarray(q, dtype=float)
+        zero = np.zeros_like(q)
+        return self.inverse_dynamics(q, qd, zero) - self.inverse_dynamics(q, zero, zero)
+
+    def dynamics(self, q, qd):
+        """(M, c, g) at once, the triple a feedback-linearising controller needs."""
+        return self.mass_matrix(q), self.coriolis(q, qd), self.gravity(q)
+
+    def forward_dynamics(self, q, qd, tau) -> np.ndarray:
+        """q̈ = M(q)⁻¹ (τ − c(q, q̇) − g(q))."""
+        (q, qd, tau), single = self._states("q,qd,tau", q, qd, tau)
+        m = self.mass_matrix(q)
+        bias = self.inverse_dynamics(q, qd, np.zeros_like(q))
+        out = np.linalg.solve(m, (tau - bias)[..., None])[..., 0]
+        return out[0] if single else out
+
+    def random_configurations(self, n: int, rng: np.random.Generator, margin: float = 0.0) -> np.ndarray:
+        """n configurations uniform within the position limits, shrunk by `margin` (rad) each side."""
+        return rng.uniform(self.lower + margin, self.upper - margin, size=(n, self.n_joints))
+
+    def close(self) -> None:
+        if getattr(self, "_client", None) is not None:
+            try:
+                pybullet.disconnect(physicsClientId=self._client)
+            except pybullet.error:
+                pass
+            self._client = None
+
+    def __del__(self):
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"Robot({self.name!r}, n_joints={self.n_joints}, urdf={str(self.urdf_path)!r})"
+
+
+def load_robot(name: str = "panda") -> Robot:
+    """Load a robot shipped with pdgp by name (`"panda"`)."""
+    if name not in ROBOTS:
+        raise PdgpError(f"unknown robot {name!r}; expected one of {list(ROBOTS)}")
+    folder = _robot_dir(name)
+    spec = json.loads((folder / f"{name}.json").read_text())
+    return Robot(
+        name=spec["name"],
+        urdf_path=folder / spec["urdf"],
+        joint_names=spec["joint_names"],
+        acceleration_limit=spec["acceleration_limit"],
+        gravity=spec["gravity"],
+    )
