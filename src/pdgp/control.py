@@ -1,0 +1,197 @@
+"""Feedback linearisation (computed torque) in closed loop with the PyBullet simulator.
+
+    τ = M̂(q) (q̈_d + K_P e + K_D ė) + ĉ(q, q̇) + ĝ(q),    e = q_d − q
+
+The controller runs at `control_rate` Hz with a zero-order hold: the torque computed at a tick is
+re-sent at every physics step until the next tick. All reference trajectories run in lock-step,
+one simulator each, so the model is called once per tick on a batch of states.
+
+A run fails — and is recorded as such, with the time and the reason, while the others go on — when
+the state reaches a joint limit, a value becomes non-finite, or any joint's |e| exceeds
+`error_bound`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Callable
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from pdgp.errors import PdgpError
+from pdgp.robot import Robot
+from pdgp.sim import TorqueSimulator
+
+DynamicsFn = Callable[[np.ndarray, np.ndarray], tuple]
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """Gains and failure rules, identical for every model compared.
+
+    K_P = ω² and K_D = 2ω per joint (critically damped error dynamics) with ω = 10 rad/s: well
+    below the 100 Hz loop's Nyquist rate, stiff enough to reject model error.
+    """
+
+    kp: tuple = (100.0,) * 7
+    kd: tuple = (20.0,) * 7
+    control_rate: float = 100.0
+    physics_dt: float = 1e-3
+    error_bound: float = 0.5  # rad, on any joint
+    limit_tolerance: float = 1e-4  # rad: closer than this to a position limit counts as leaving it
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+
+@dataclass(frozen=True)
+class ControlRun:
+    """The outcome of tracking one reference trajectory."""
+
+    trajectory: int
+    succeeded: bool
+    failure_time: float | None
+    failure_reason: str | None
+    abs_error_median: float
+    abs_error_p95: float
+    abs_error_max: float
+    saturation_count: int
+    ticks: int
+    errors: np.ndarray = field(repr=False, compare=False)  # (ticks, n) e = q_d − q up to the end or failure
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d.pop("errors")
+        return d
+
+
+def true_dynamics(robot: Robot) -> DynamicsFn:
+    """The simulator's own M, c, g: the reference controller."""
+    return robot.dynamics
+
+
+def _reference_arrays(references):
+    """references: an iterable of Dataset-like objects with t, q, qd, qdd of equal length."""
+    refs = list(references)
+    if not refs:
+        raise PdgpError("control needs at least one reference trajectory")
+    lengths = {len(r.q) for r in refs}
+    if len(lengths) != 1:
+        raise PdgpError(f"reference trajectories must have equal lengths, got {sorted(lengths)}")
+    q = np.stack([r.q for r in refs], axis=0)
+    qd = np.stack([r.qd for r in refs], axis=0)
+    qdd = np.stack([r.qdd for r in refs], axis=0)
+    t = refs[0].t - refs[0].t[0]
+    return t, q, qd, qdd
+
+
+def run_feedback_linearisation(
+    dynamics: DynamicsFn,
+    robot: Robot,
+    references,
+    config: ControlConfig = ControlConfig(),
+    trajectory_ids=None,
+    progress: bool = True,
+    label: str = "control",
+) -> list[ControlRun]:
+    """Track every reference with τ = M̂ a + ĉ + ĝ; one ControlRun per reference, failures included.
+
+    `dynamics(q (B, n), qd (B, n)) -> (M (B, n, n), c (B, n), g (B, n))`, e.g. a fitted model's
+    `dynamics` or `true_dynamics(robot)`. The references' sampling must match `control_rate`.
+    """
+    t, q_ref, qd_ref, qdd_ref = _reference_arrays(references)
+    n_traj, n_ticks, n = q_ref.shape
+    if n != robot.n_joints:
+        raise PdgpError(f"references have {n} joints, the robot has {robot.n_joints}")
+    dt = 1.0 / config.control_rate
+    if n_ticks > 1 and not np.allclose(np.diff(t), dt, rtol=1e-6, atol=1e-9):
+        raise PdgpError(f"reference sampling must be {config.control_rate} Hz to match the control loop")
+    ids = list(range(n_traj)) if trajectory_ids is None else list(trajectory_ids)
+    kp, kd = np.asarray(config.kp, float)[:n], np.asarray(config.kd, float)[:n]
+
+    sims = [TorqueSimulator(robot, physics_dt=config.physics_dt) for _ in range(n_traj)]
+    for s, k in zip(sims, range(n_traj)):
+        s.reset(q_ref[k, 0], qd_ref[k, 0])
+    alive = np.ones(n_traj, dtype=bool)
+    errors = np.zeros((n_traj, n_ticks, n))
+    ticks_done = np.zeros(n_traj, dtype=int)
+    saturation = np.zeros(n_traj, dtype=int)
+    failure_time = [None] * n_traj
+    failure_reason = [None] * n_traj
+    lo, hi = robot.lower + config.limit_tolerance, robot.upper - config.limit_tolerance
+
+    def fail(k, tick, reason):
+        alive[k] = False
+        failure_time[k] = float(t[tick])
+        failure_reason[k] = reason
+
+    for tick in tqdm(range(n_ticks), desc=label, disable=not progress, leave=False):
+        active = np.flatnonzero(alive)
+        if active.size == 0:
+            break
+        states = [sims[k].state() for k in active]
+        q = np.stack([s[0] for s in states])
+        qd = np.stack([s[1] for s in states])
+        e = q_ref[active, tick] - q
+        ed = qd_ref[active, tick] - qd
+        for row, k in enumerate(active):
+            errors[k, tick] = e[row]
+            ticks_done[k] = tick + 1
+            if not (np.all(np.isfinite(q[row])) and np.all(np.isfinite(qd[row]))):
+                fail(k, tick, "non-finite state")
+            elif np.any(q[row] < lo) or np.any(q[row] > hi):
+                fail(k, tick, "joint limit reached")
+            elif np.abs(e[row]).max() > config.error_bound:
+                fail(k, tick, f"tracking error above {config.error_bound} rad")
+        keep = alive[active]
+        active, q, qd, e, ed = active[keep], q[keep], qd[keep], e[keep], ed[keep]
+        if active.size == 0 or tick == n_ticks - 1:
+            continue
+        a = qdd_ref[active, tick] + kp * e + kd * ed
+        with np.errstate(all="ignore"):
+            try:
+                m, c, g = (np.asarray(x, dtype=float) for x in dynamics(q, qd))
+                tau = np.einsum("bij,bj->bi", m, a) + c + g
+            except (FloatingPointError, np.linalg.LinAlgError):
+                tau = np.full_like(q, np.nan)
+        for row, k in enumerate(active):
+            if not np.all(np.isfinite(tau[row])):
+                fail(k, tick, "non-finite torque")
+                continue
+            report = sims[k].apply(tau[row], dt)
+            saturation[k] += int(report.saturated.any())
+    for s in sims:
+        s.close()
+
+    runs = []
+    for k in range(n_traj):
+        err = np.abs(errors[k, : ticks_done[k]])
+        runs.append(
+            ControlRun(
+                trajectory=int(ids[k]),
+                succeeded=failure_time[k] is None,
+                failure_time=failure_time[k],
+                failure_reason=failure_reason[k],
+                abs_error_median=float(np.median(err)) if err.size else float("nan"),
+                abs_error_p95=float(np.percentile(err, 95)) if err.size else float("nan"),
+                abs_error_max=float(err.max()) if err.size else float("nan"),
+                saturation_count=int(saturation[k]),
+                ticks=int(ticks_done[k]),
+                errors=errors[k, : ticks_done[k]].copy(),
+            )
+        )
+    return runs
+
+
+def summarise(runs: list[ControlRun]) -> dict:
+    """The per-model block of results.json's `control` section."""
+    all_err = np.concatenate([np.abs(r.errors).ravel() for r in runs]) if runs else np.zeros(0)
+    return {
+        "succeeded": int(sum(r.succeeded for r in runs)),
+        "total": len(runs),
+        "failure_times": [r.failure_time for r in runs if not r.succeeded],
+        "abs_error_median": float(np.median(all_err)) if all_err.size else None,
+        "abs_error_p95": float(np.percentile(all_err, 95)) if all_err.size else None,
+        "per_trajectory": [r.to_dict() for r in runs],
+    }

@@ -1,0 +1,82 @@
+"""Feedback linearisation: the true model tracks; a wrong (negative definite) inertia fails, and the
+failure is recorded, not raised."""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+import pdgp
+from pdgp.control import ControlConfig, run_feedback_linearisation, summarise, true_dynamics
+from pdgp.errors import PdgpError
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return pdgp.load_robot("panda")
+
+
+def _reference(robot, seconds=5.0, rate=100.0, phase=0.0):
+    t = np.arange(0.0, seconds, 1.0 / rate)
+    mid, amp = 0.5 * (robot.lower + robot.upper), 0.3 * 0.5 * (robot.upper - robot.lower)
+    w = 2 * np.pi * 0.2 * np.arange(1, 8) / 4
+    s = w * t[:, None] + phase
+    return SimpleNamespace(t=t, q=mid + amp * np.sin(s), qd=amp * w * np.cos(s), qdd=-amp * w**2 * np.sin(s))
+
+
+# Documented bound: with the true model, a 100 Hz zero-order-hold loop tracks within 0.02 rad.
+TRUE_MODEL_ERROR_BOUND = 0.02
+
+
+def test_true_model_tracks(robot):
+    runs = run_feedback_linearisation(true_dynamics(robot), robot, [_reference(robot), _reference(robot, phase=1.0)], progress=False)
+    assert all(r.succeeded for r in runs)
+    assert max(r.abs_error_max for r in runs) < TRUE_MODEL_ERROR_BOUND
+    summary = summarise(runs)
+    assert summary["succeeded"] == summary["total"] == 2
+    assert summary["abs_error_p95"] < TRUE_MODEL_ERROR_BOUND
+
+
+def test_negative_definite_inertia_fails_and_is_recorded(robot):
+    def wrong(q, qd):
+        m, c, g = robot.dynamics(q, qd)
+        return -m, c, g
+
+    runs = run_feedback_linearisation(wrong, robot, [_reference(robot), _reference(robot, phase=1.0)], progress=False)
+    assert not any(r.succeeded for r in runs)
+    for r in runs:
+        assert r.failure_time is not None and 0.0 <= r.failure_time < 5.0
+        assert r.failure_reason
+    summary = summarise(runs)
+    assert summary["succeeded"] == 0 and len(summary["failure_times"]) == 2
+
+
+def test_non_finite_model_output_is_a_failure(robot):
+    def broken(q, qd):
+        m, c, g = robot.dynamics(q, qd)
+        return m, c * np.nan, g
+
+    (run,) = run_feedback_linearisation(broken, robot, [_reference(robot, seconds=1.0)], progress=False)
+    assert not run.succeeded and run.failure_reason == "non-finite torque"
+
+
+def test_one_failure_does_not_stop_the_others(robot):
+    calls = []
+
+    def half_wrong(q, qd):
+        m, c, g = robot.dynamics(q, qd)
+        calls.append(len(q))
+        if len(q) == 2:
+            m = m.copy()
+            m[0] = -m[0]
+        return m, c, g
+
+    runs = run_feedback_linearisation(half_wrong, robot, [_reference(robot), _reference(robot, phase=1.0)], progress=False)
+    assert [r.succeeded for r in runs] == [False, True]
+    assert runs[1].ticks == 500
+
+
+def test_reference_rate_must_match(robot):
+    ref = _reference(robot, rate=50.0)
+    with pytest.raises(PdgpError, match="100"):
+        run_feedback_linearisation(true_dynamics(robot), robot, [ref], ControlConfig(), progress=False)
