@@ -43,6 +43,10 @@ def _nonnegative_float(text: str) -> float:
     return value
 
 
+def _subset(text: str):
+    return "all" if text == "all" else _positive_int(text)
+
+
 def _print_json(obj) -> None:
     print(json.dumps(obj, indent=2, sort_keys=False))
 
@@ -90,6 +94,107 @@ def cmd_import(args) -> int:
     return 0
 
 
+def _write_json_atomic(path, obj) -> None:
+    import os
+    from pathlib import Path
+
+    path = Path(path)
+    if path.is_dir():
+        from pdgp.errors import PdgpError
+
+        raise PdgpError(f"--json {path} is a directory")
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
+
+
+def cmd_fit(args) -> int:
+    from pdgp.constraints import constrain
+    from pdgp.data import load_dataset
+    from pdgp.model import GPInverseDynamics
+
+    data = load_dataset(args.data)
+    opts = {} if args.steps is None else {"n_steps": args.steps}
+    model = GPInverseDynamics(kernel=args.model, seed=args.seed, **opts).fit(data, subset=args.subset)
+    status = 0
+    if args.constraints != "none":
+        if args.model != "lip":
+            from pdgp.errors import PdgpError
+
+            raise PdgpError("--constraints needs --model lip (the RBF inertia is not symmetric)")
+        copts = {} if args.margin is None else {"margin": args.margin}
+        model, result = constrain(model, points=args.constraints, solver=args.solver, seed=args.seed, **copts)
+        info = result.to_dict()
+        print(f"constraints {args.constraints} ({args.solver}): {info['status']}, objective {info['objective_before']:.6g} -> "
+              f"{info['objective_after']:.6g}, max violation {info['max_violation']:.3g}, {info['wall_time_s']:.2f} s")
+        if not result.succeeded:
+            print(f"pdgp: constrained solve did not converge (status {info['status']}); no model written", file=sys.stderr)
+            return 1
+    model.save(args.out)
+    print(f"wrote {args.out}")
+    return status
+
+
+def cmd_evaluate(args) -> int:
+    from pdgp.data import load_dataset
+    from pdgp.evaluation import evaluate
+    from pdgp.model import load_model
+
+    model = load_model(args.model)
+    result = evaluate(model, load_dataset(args.data, n_joints=model.n_joints))
+    if args.json:
+        _write_json_atomic(args.json, result)
+    print("nMSE % (median over trajectories): " + " ".join(f"{v:.3g}" for v in result["nmse_percent"]))
+    me = result["min_eig"]
+    print(f"min eig of M: min {me['min']:.4g}, median {me['median']:.4g}, non-PD fraction {me['fraction_nonpositive']:.3g};"
+          f" max asymmetry {result['asymmetry_max']:.3g}; {result['n_samples']} samples")
+    return 0
+
+
+def cmd_verify(args) -> int:
+    from pdgp.constraints import verify_model
+    from pdgp.model import load_model
+
+    report = verify_model(load_model(args.model), probe=args.probe, seed=args.seed)
+    _print_json(report) if args.json else print("\n".join(f"{k}: {v}" for k, v in report.items()))
+    return 0
+
+
+def cmd_control(args) -> int:
+    from pdgp.control import ControlConfig, run_feedback_linearisation, summarise, true_dynamics
+    from pdgp.data import load_dataset
+    from pdgp.robot import load_robot
+
+    robot = load_robot("panda")
+    data = load_dataset(args.data, n_joints=robot.n_joints)
+    if args.model == "true":
+        dynamics = true_dynamics(robot)
+    else:
+        from pdgp.model import load_model
+
+        dynamics = load_model(args.model).dynamics
+    refs = [d for _, d in data.trajectories()]
+    if args.seconds is not None:
+        refs = [d.subset(d.t - d.t[0] < args.seconds - 1e-9) for d in refs]
+    summary = summarise(run_feedback_linearisation(dynamics, robot, refs, ControlConfig()))
+    if args.json:
+        _write_json_atomic(args.json, summary)
+    print(f"{args.model}: tracked {summary['succeeded']}/{summary['total']} references; median |e| "
+          f"{summary['abs_error_median']:.3g} rad, p95 {summary['abs_error_p95']:.3g} rad")
+    return 0
+
+
+def cmd_reproduce(args) -> int:
+    from pdgp.experiments import ReproduceConfig, reproduce
+
+    make = ReproduceConfig.quick_mode if args.quick else ReproduceConfig.full
+    config = make(seed=args.seed, jobs=args.jobs)
+    results = reproduce(config, args.out)
+    print(f"wrote {args.out}/results.json, report.md, nmse.png, min_eig.png, tracking.png "
+          f"in {results['timings']['total']:.0f} s")
+    return 0
+
+
 # -- parser ----------------------------------------------------------------------------------------
 
 
@@ -123,6 +228,45 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-joints", type=_positive_int, default=None)
     p.set_defaults(func=cmd_import)
 
+    p = sub.add_parser("fit", help="fit a GP inverse-dynamics model, optionally constrained")
+    p.add_argument("--data", required=True, help="training dataset (.npz)")
+    p.add_argument("--model", choices=["lip", "rbf"], default="lip")
+    p.add_argument("--subset", type=_subset, default=250, help="number of informative samples, or 'all'")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=_positive_int, default=None, help="hyper-parameter optimisation steps")
+    p.add_argument("--constraints", default="none", help="none | train | random:N | adaptive")
+    p.add_argument("--solver", choices=["sdp", "ipopt-minors", "ipopt-eig"], default="sdp")
+    p.add_argument("--margin", type=_nonnegative_float, default=None, help="require M ⪰ margin·I")
+    p.add_argument("--out", required=True, help="model file to write")
+    p.set_defaults(func=cmd_fit)
+
+    p = sub.add_parser("evaluate", help="accuracy and inertia consistency of a model on a dataset")
+    p.add_argument("--model", required=True)
+    p.add_argument("--data", required=True)
+    p.add_argument("--json", default=None, help="write the full result here")
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("verify", help="min eigenvalue of M over a random probe and the constraint points")
+    p.add_argument("--model", required=True)
+    p.add_argument("--probe", type=_positive_int, default=100_000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_verify)
+
+    p = sub.add_parser("control", help="feedback-linearisation tracking of reference trajectories")
+    p.add_argument("--model", required=True, help="model file, or 'true' for the simulator's own dynamics")
+    p.add_argument("--data", required=True, help="reference trajectories (.npz at 100 Hz)")
+    p.add_argument("--seconds", type=_nonnegative_float, default=None, help="track only the first S seconds")
+    p.add_argument("--json", default=None)
+    p.set_defaults(func=cmd_control)
+
+    p = sub.add_parser("reproduce", help="the paper's experiments end to end, with a report")
+    p.add_argument("--out", required=True)
+    p.add_argument("--quick", action="store_true", help="the same protocol, shrunk to a few minutes")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--jobs", type=_positive_int, default=1)
+    p.set_defaults(func=cmd_reproduce)
+
     return parser
 
 
@@ -146,6 +290,12 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("pdgp: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # a bug, not a user error: say so in one line, keep the details for --debug
+        if debug:
+            traceback.print_exc()
+        message = " ".join(f"{type(exc).__name__}: {exc}".split())
+        print(f"pdgp: internal error (rerun with --debug for the traceback): {message}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -1,0 +1,201 @@
+"""The paper's experiments end to end (§IV): data → subset → fits → constrained fits →
+generalisation Monte Carlo → feedback-linearisation control → results.
+
+`reproduce(config, out_dir)` is what `pdgp reproduce` and `make run` call. Every random draw
+derives from `config.seed`; the same configuration gives the same numbers.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from pdgp.errors import PdgpError
+
+UNCONSTRAINED = ("rbf", "lip")
+
+
+@dataclass(frozen=True)
+class ReproduceConfig:
+    """The protocol. `full()` is the paper's; `quick()` keeps its shape and shrinks its sizes."""
+
+    seed: int = 0
+    noise: float = 0.01
+    n_test: int = 50
+    n_control: int = 10
+    control_seconds: float = 50.0
+    subset: int = 250
+    train_steps: int | None = None  # None: the estimator's documented default
+    constraint_sets: tuple = ("train", "random:200", "random:400", "adaptive")
+    solver: str = "sdp"
+    margin: float | None = None  # None: the solver's documented default
+    adaptive_probe: int = 100_000
+    control_models: tuple = ("true", "lip", "lip-c-train", "lip-c-200", "lip-c-400", "lip-c-adaptive")
+    jobs: int = 1
+    quick: bool = False
+
+    @staticmethod
+    def full(**overrides) -> "ReproduceConfig":
+        return replace(ReproduceConfig(), **overrides)
+
+    @staticmethod
+    def quick_mode(**overrides) -> "ReproduceConfig":
+        base = ReproduceConfig(
+            n_test=10, n_control=3, control_seconds=10.0, subset=150, train_steps=150,
+            adaptive_probe=100_000, quick=True,
+        )
+        return replace(base, **overrides)
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+
+def constrained_name(points: str) -> str:
+    """'random:200' → 'lip-c-200', 'train' → 'lip-c-train', 'adaptive' → 'lip-c-adaptive'."""
+    return "lip-c-" + (points.split(":", 1)[1] if points.startswith("random:") else points)
+
+
+def _versions() -> dict:
+    import importlib.metadata as md
+
+    import pdgp
+
+    out = {"pdgp": pdgp.__version__, "python": platform.python_version()}
+    for name in ("jax", "jaxlib", "numpy", "scipy", "optax", "pybullet", "clarabel", "scs", "cyipopt-wheels", "matplotlib"):
+        try:
+            out[name] = md.version(name)
+        except md.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+@dataclass
+class _Clock:
+    timings: dict = field(default_factory=dict)
+
+    def stage(self, name):
+        clock = self
+
+        class _Stage:
+            def __enter__(self):
+                self.t0 = time.perf_counter()
+
+            def __exit__(self, *exc):
+                clock.timings[name] = clock.timings.get(name, 0.0) + time.perf_counter() - self.t0
+
+        return _Stage()
+
+
+def _trim_control(dataset, seconds: float, rate: float = 100.0):
+    """Keep the first `seconds` of every control reference."""
+    keep = dataset.t - np.array([dataset.t[dataset.traj == k][0] for k in dataset.traj]) < seconds - 0.5 / rate
+    return dataset.subset(np.flatnonzero(keep))
+
+
+def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print) -> dict:
+    """Run the whole protocol; write results.json, report.md and the figures into out_dir."""
+    from pdgp.constraints import constrain
+    from pdgp.control import ControlConfig, run_feedback_linearisation, summarise, true_dynamics
+    from pdgp.data import load_dataset
+    from pdgp.evaluation import evaluate
+    from pdgp.model import GPInverseDynamics
+    from pdgp.report import write_report
+    from pdgp.robot import load_robot
+    from pdgp.subset import select_informative
+    from pdgp.trajectories import simulate_datasets
+
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise PdgpError(f"--out {out} exists and is not a directory")
+    out.mkdir(parents=True, exist_ok=True)
+    if not os.access(out, os.W_OK):
+        raise PdgpError(f"--out {out} is not writable")
+    clock = _Clock()
+    robot = load_robot("panda")
+
+    with clock.stage("simulate"):
+        log("simulating the training, test and control trajectories")
+        data_dir = out / "data"
+        simulate_datasets(robot, data_dir, seed=config.seed, noise=config.noise,
+                          n_test=config.n_test, n_control=config.n_control, quick=False)
+        train = load_dataset(data_dir / "train.npz")
+        test = load_dataset(data_dir / "test.npz")
+        control_refs = _trim_control(load_dataset(data_dir / "control.npz"), config.control_seconds)
+
+    models, constraint_results = {}, {}
+    with clock.stage("subset"):
+        log(f"choosing the {config.subset} most informative of {len(train)} samples")
+        subset_index = select_informative(train, config.subset)
+
+    fit_opts = {} if config.train_steps is None else {"n_steps": config.train_steps}
+    for kind in UNCONSTRAINED:
+        with clock.stage(f"fit_{kind}"):
+            log(f"fitting {kind}: hyper-parameters by marginal likelihood")
+            models[kind] = GPInverseDynamics(kernel=kind, seed=config.seed, progress=progress, **fit_opts).fit(
+                train, subset=subset_index
+            )
+
+    for points in config.constraint_sets:
+        name = constrained_name(points)
+        with clock.stage(f"constrain_{name}"):
+            log(f"constrained fit {name} ({config.solver})")
+            opts = {"probe": config.adaptive_probe} if points == "adaptive" else {}
+            if config.margin is not None:
+                opts["margin"] = config.margin
+            model_c, result = constrain(models["lip"], points=points, solver=config.solver, seed=config.seed, **opts)
+            constraint_results[name] = result.to_dict()
+            models[name] = model_c
+            if not result.succeeded:
+                log(f"  {name}: solver status {result.status} — the model is kept and reported as such")
+
+    generalisation = {}
+    with clock.stage("generalisation"):
+        for name, model in models.items():
+            log(f"evaluating {name} on {test.n_trajectories} test trajectories")
+            generalisation[name] = evaluate(model, test)
+
+    control = {}
+    ccfg = ControlConfig()
+    refs = [d for _, d in control_refs.trajectories()]
+    with clock.stage("control"):
+        for name in config.control_models:
+            if name != "true" and name not in models:
+                continue
+            dyn = true_dynamics(robot) if name == "true" else models[name].dynamics
+            runs = run_feedback_linearisation(dyn, robot, refs, ccfg, progress=progress, label=f"control {name}")
+            control[name] = summarise(runs)
+            control[name]["_errors"] = [r.errors for r in runs]
+            log(f"  {name}: {control[name]['succeeded']}/{control[name]['total']} references tracked")
+
+    errors_for_plot = {k: v.pop("_errors") for k, v in control.items()}
+    min_eigs = {k: g.pop("min_eig_values") for k, g in generalisation.items()}
+    results = {
+        "config": config.to_dict(),
+        "control_config": ccfg.to_dict(),
+        "versions": _versions(),
+        "timings": {},
+        "models": generalisation,
+        "control": control,
+        "constraints": constraint_results,
+        "data": {"train_samples": len(train), "subset": int(len(subset_index)), "test_samples": len(test),
+                 "control_references": len(refs), "control_seconds": config.control_seconds},
+    }
+    with clock.stage("report"):
+        write_report(results, errors_for_plot, out, min_eigs=min_eigs)
+    results["timings"] = {k: round(v, 3) for k, v in clock.timings.items()}
+    results["timings"]["total"] = round(sum(clock.timings.values()), 3)
+    _write_json_atomic(out / "results.json", results)
+    write_report(results, errors_for_plot, out, figures=False)
+    return results
+
+
+def _write_json_atomic(path: Path, obj) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)

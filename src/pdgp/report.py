@@ -1,0 +1,138 @@
+"""Figures (box plots as in the paper's figures 1–3) and report.md from a results dictionary."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> None:
+    tmp = path.with_name(f".{path.stem}.tmp.png")
+    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    os.replace(tmp, path)
+
+
+def plot_nmse(models: dict, path: Path) -> None:
+    """Fig. 1: nMSE (%) per joint, one box per model, log scale."""
+    plt = _plt()
+    names = list(models)
+    n = len(models[names[0]]["nmse_percent"])
+    fig, axes = plt.subplots(1, n, figsize=(2.2 * n, 3.4), sharey=True)
+    axes = np.atleast_1d(axes)
+    for j, ax in enumerate(axes):
+        data = [np.clip(np.array(models[m]["nmse_percent_per_trajectory"])[:, j], 1e-6, None) for m in names]
+        ax.boxplot(data, showfliers=True)
+        ax.set_xticks(range(1, len(names) + 1), names, rotation=90, fontsize=7)
+        ax.set_yscale("log")
+        ax.set_title(f"joint {j + 1}", fontsize=9)
+        ax.grid(True, axis="y", alpha=0.3)
+    axes[0].set_ylabel("nMSE [%]")
+    fig.suptitle("Torque prediction error on the test trajectories")
+    _save(fig, path)
+    plt.close(fig)
+
+
+def plot_min_eig(min_eigs: dict, path: Path) -> None:
+    """Fig. 2: λ_min(M̂) on every test sample, one box per model (symmetric log scale: it crosses 0)."""
+    plt = _plt()
+    names = list(min_eigs)
+    fig, ax = plt.subplots(figsize=(1.3 * len(names) + 2, 3.6))
+    ax.boxplot([np.asarray(min_eigs[m]) for m in names], showfliers=True)
+    ax.set_xticks(range(1, len(names) + 1), names, rotation=30, fontsize=8)
+    ax.set_yscale("symlog", linthresh=1e-3)
+    ax.axhline(0.0, color="red", lw=0.8)
+    ax.set_ylabel("λ_min(M̂) [kg·m²]")
+    ax.set_title("Minimum eigenvalue of the estimated inertia on the test samples")
+    ax.grid(True, axis="y", alpha=0.3)
+    _save(fig, path)
+    plt.close(fig)
+
+
+def plot_tracking(errors: dict, control: dict, path: Path) -> None:
+    """Fig. 3: |e| over all joints and ticks of the tracked references, one box per model, log scale."""
+    plt = _plt()
+    names = list(errors)
+    fig, ax = plt.subplots(figsize=(1.3 * len(names) + 2, 3.6))
+    data = []
+    for m in names:
+        e = np.concatenate([np.abs(np.asarray(x)).ravel() for x in errors[m]]) if errors[m] else np.zeros(1)
+        data.append(np.clip(e, 1e-8, None))
+    ax.boxplot(data, showfliers=False)
+    labels = [f"{m}\n{control[m]['succeeded']}/{control[m]['total']} ok" for m in names]
+    ax.set_xticks(range(1, len(names) + 1), labels, fontsize=8)
+    ax.set_yscale("log")
+    ax.set_ylabel("|q_d − q| [rad]")
+    ax.set_title("Feedback-linearisation tracking error (up to failure)")
+    ax.grid(True, axis="y", alpha=0.3)
+    _save(fig, path)
+    plt.close(fig)
+
+
+def _fmt(x, digits=3) -> str:
+    if x is None:
+        return "—"
+    if isinstance(x, float) and (abs(x) >= 1e4 or (abs(x) < 1e-3 and x != 0)):
+        return f"{x:.{digits - 1}e}"
+    return f"{x:.{digits}g}" if isinstance(x, float) else str(x)
+
+
+def markdown_report(results: dict) -> str:
+    """report.md: the tables of the numbers, the configuration, the versions and the timings."""
+    lines = ["# pdgp reproduction report", ""]
+    models = results["models"]
+    n = len(next(iter(models.values()))["nmse_percent"]) if models else 0
+    lines += ["## Generalisation (test trajectories, noise-free targets)", "",
+              "Median over trajectories of the per-joint nMSE [%]:", "",
+              "| model | " + " | ".join(f"j{j + 1}" for j in range(n)) + " | λ_min min | λ_min median | non-PD fraction | max asymmetry |",
+              "|---" * (n + 5) + "|"]
+    for name, m in models.items():
+        lines.append(
+            f"| {name} | " + " | ".join(_fmt(v) for v in m["nmse_percent"])
+            + f" | {_fmt(m['min_eig']['min'])} | {_fmt(m['min_eig']['median'])} | {_fmt(m['min_eig']['fraction_nonpositive'])} | {_fmt(m['asymmetry_max'])} |"
+        )
+    lines += ["", "## Constrained fits", "",
+              "| model | solver | status | time [s] | objective before | objective after | max violation | active | iterations |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for name, c in results.get("constraints", {}).items():
+        lines.append(
+            f"| {name} | {c.get('solver')} | {c.get('status')} | {_fmt(c.get('wall_time_s'))} | {_fmt(c.get('objective_before'))}"
+            f" | {_fmt(c.get('objective_after'))} | {_fmt(c.get('max_violation'))} | {c.get('n_active')} | {c.get('iterations')} |"
+        )
+    lines += ["", "## Control (feedback linearisation, 100 Hz)", "",
+              "| model | tracked | failure times [s] | median abs error [rad] | p95 abs error [rad] | saturated ticks |",
+              "|---|---|---|---|---|---|"]
+    for name, c in results.get("control", {}).items():
+        sat = sum(r["saturation_count"] for r in c["per_trajectory"])
+        ft = ", ".join(f"{t:.2f}" for t in c["failure_times"]) or "—"
+        lines.append(f"| {name} | {c['succeeded']}/{c['total']} | {ft} | {_fmt(c['abs_error_median'])} | {_fmt(c['abs_error_p95'])} | {sat} |")
+    lines += ["", "## Configuration", "", "```", *(f"{k}: {v}" for k, v in results["config"].items()),
+              *(f"control.{k}: {v}" for k, v in results.get("control_config", {}).items()), "```",
+              "", "## Software versions", "", "| package | version |", "|---|---|",
+              *(f"| {k} | {v} |" for k, v in results["versions"].items()),
+              "", "## Timings [s]", "", "| stage | seconds |", "|---|---|",
+              *(f"| {k} | {v:.2f} |" for k, v in results.get("timings", {}).items()), ""]
+    return "\n".join(lines)
+
+
+def write_report(results: dict, errors: dict, out: Path, figures: bool = True, min_eigs: dict | None = None) -> None:
+    out = Path(out)
+    if figures:
+        plot_nmse(results["models"], out / "nmse.png")
+        if min_eigs:
+            plot_min_eig({k: v for k, v in min_eigs.items() if k != "rbf"}, out / "min_eig.png")
+        if errors:
+            plot_tracking(errors, results["control"], out / "tracking.png")
+    tmp = out / ".report.md.tmp"
+    tmp.write_text(markdown_report(results))
+    os.replace(tmp, out / "report.md")
