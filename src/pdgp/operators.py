@@ -1,0 +1,288 @@
+"""The Lagrange operator and everything that follows from it: torque kernels, M̂, T̂, V̂, ĝ, ĉ.
+
+For a scalar function F(q, q̇) the Lagrange operator is (paper eq. 13)
+
+    (G F)_j(q, q̇, q̈) = d/dt ∂F/∂q̇_j − ∂F/∂q_j = Σ_m ∂²F/∂q̇_j∂q̇_m q̈_m + ∂²F/∂q̇_j∂q_m q̇_m − ∂F/∂q_j,
+
+written here as a *function transform*: a jvp of ∇_{q̇}F along (q̇, q̈) minus ∇_q F
+(:func:`lagrange`). Applied to both arguments of an energy kernel k_L = k_T + k_V it gives the
+torque kernel blocks K_jl(x, x') = G_j G'_l k_L(x, x') (paper eq. 16). Further linear operators on
+the first argument give cross-covariances with the torques (paper eqs. 17–19):
+
+    Cov(T(x), τ_l(x'))     = G'_l k_T(x, x')
+    Cov(V(q), τ_l(x'))     = −G'_l k_V(q, q') = +∂k_V/∂q'_l
+    Cov(M_ij(q), τ_l(x'))  = ∂²/∂q̇_i∂q̇_j G'_l k_T(x, x')
+
+Every function here works for ANY energy kernel exposing ``lagrangian`` (and ``kinetic`` /
+``potential`` for the energy split) through JAX autodiff — that is what a new kernel gets for
+free. Kernels that know their own structure may also provide closed forms (``torque_block``,
+``kinetic_cov``, ``potential_cov``, ``inertia_cov`` on features, as :class:`~pdgp.kernels.LIPKernel`
+does); the ``*_autodiff`` functions below are the reference they are tested against, and the
+dispatchers (:func:`torque_gram`, :func:`torque_maps`, ...) use the closed forms when present.
+
+Multi-output layout, everywhere: **joint-major**. For inputs X (m, 3n) the stacked torque vector
+is y[j*m + a] = τ_j(X[a]), and coefficient vectors α (length P = n·m) use the same layout.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from pdgp.kernels.lip import features
+
+
+def split(x, n: int):
+    """(q, q̇, q̈) from a point x = [q, q̇, q̈] of length 3n."""
+    return x[..., :n], x[..., n : 2 * n], x[..., 2 * n : 3 * n]
+
+
+# --------------------------------------------------------------------------- the operator
+def lagrange(F):
+    """The Lagrange operator as a function transform.
+
+    ``F(q, qd)`` returns an array of any shape S (a scalar for an energy); the result is
+    ``GF(q, qd, qdd)`` of shape S + (n,), with GF[..., j] = d/dt ∂F/∂q̇_j − ∂F/∂q_j along the path
+    with velocity q̇ and acceleration q̈. Implemented as the jvp of ∂F/∂q̇ along (q̇, q̈) — the
+    total time derivative — minus ∂F/∂q. Reverse mode for scalars (one pass), forward otherwise.
+    """
+
+    def GF(q, qd, qdd):
+        out = jax.eval_shape(F, q, qd)
+        jac = jax.grad if out.shape == () else jax.jacfwd
+        dF_dqd = jac(F, argnums=1)
+        _, ddt = jax.jvp(dF_dqd, (q, qd), (qd, qdd))
+        return ddt - jac(F, argnums=0)(q, qd)
+
+    return GF
+
+
+# --------------------------------------------------------------------------- generic pair blocks
+def torque_block_autodiff(energy, x1, x2, n: int):
+    """K_jl(x1, x2) = G_j G'_l energy for one pair, (n, n), by nested autodiff.
+
+    ``energy(q1, qd1, q2, qd2)`` is the Lagrangian kernel with its hyper-parameters bound."""
+    q1, qd1, qdd1 = split(x1, n)
+    q2, qd2, qdd2 = split(x2, n)
+
+    def second(qa, qda):  # (G'_l k)(x_a, x2) as a function of the first point, (n_l,)
+        return lagrange(lambda qb, qdb: energy(qa, qda, qb, qdb))(q2, qd2, qdd2)
+
+    return lagrange(second)(q1, qd1, qdd1).T  # lagrange gives [l, j]; the block is [j, l]
+
+
+def kinetic_cov_autodiff(kinetic, q1, qd1, x2, n: int):
+    """Cov(T(q1, q̇1), τ(x2)) = G' k_T, (n,)."""
+    q2, qd2, qdd2 = split(x2, n)
+    return lagrange(lambda qb, qdb: kinetic(q1, qd1, qb, qdb))(q2, qd2, qdd2)
+
+
+def potential_cov_autodiff(potential, q1, x2, n: int):
+    """Cov(V(q1), τ(x2)) = −G' k_V, (n,)."""
+    q2, qd2, qdd2 = split(x2, n)
+    return -lagrange(lambda qb, qdb: potential(q1, qb))(q2, qd2, qdd2)
+
+
+def inertia_cov_autodiff(kinetic, q1, x2, n: int):
+    """Cov(M_jk(q1), τ_l(x2)) = ∂²/∂q̇_j∂q̇_k G'_l k_T, (n, n, n) indexed [j, k, l].
+
+    The kinetic kernel is quadratic in q̇, so the Hessian is taken at q̇ = 0."""
+    hess = jax.jacfwd(jax.jacfwd(lambda qd: kinetic_cov_autodiff(kinetic, q1, qd, x2, n)))
+    return jnp.transpose(hess(jnp.zeros(n)), (1, 2, 0))
+
+
+# --------------------------------------------------------------------------- dispatch
+def _has_fast(kernel) -> bool:
+    return hasattr(kernel, "torque_block")
+
+
+def pair_block_fn(kernel, theta):
+    """A function (x1, x2) -> (n, n) torque block for one pair, closed form when available."""
+    n = kernel.n_joints
+    if _has_fast(kernel):
+        return lambda x1, x2: kernel.torque_block(theta, features(x1), features(x2))
+    energy = lambda q1, qd1, q2, qd2: kernel.lagrangian(theta, q1, qd1, q2, qd2)  # noqa: E731
+    return lambda x1, x2: torque_block_autodiff(energy, x1, x2, n)
+
+
+def _blocks_to_matrix(B):
+    """(N1, N2, n, n) pair blocks → (n·N1, n·N2) joint-major matrix."""
+    N1, N2, n, _ = B.shape
+    return jnp.transpose(B, (2, 0, 3, 1)).reshape(n * N1, n * N2)
+
+
+def torque_gram(kernel, theta, X1, X2, *, chunk_pairs: int = 8192):
+    """Torque covariance K(X1, X2), (n·N1, n·N2), joint-major, without noise.
+
+    Rows of X1 are processed in chunks (``lax.map`` over a checkpointed chunk function), so peak
+    memory stays bounded — also under reverse-mode differentiation for the NLL gradient, where
+    each chunk's intermediates are recomputed instead of stored."""
+    X1 = jnp.asarray(X1)
+    X2 = jnp.asarray(X2)
+    N1, N2 = X1.shape[0], X2.shape[0]
+    block = pair_block_fn(kernel, theta)
+    row = jax.vmap(block, in_axes=(None, 0))  # one x1 against all X2: (N2, n, n)
+    rows = max(1, min(N1, chunk_pairs // max(N2, 1)))
+    if rows >= N1:
+        B = jax.vmap(row, in_axes=(0, None))(X1, X2)
+        return _blocks_to_matrix(B)
+    n_chunks = -(-N1 // rows)
+    pad = n_chunks * rows - N1
+    Xp = jnp.concatenate([X1, jnp.broadcast_to(X1[:1], (pad, X1.shape[1]))]) if pad else X1
+
+    @jax.checkpoint
+    def chunk(Xc):
+        return jax.vmap(row, in_axes=(0, None))(Xc, X2)
+
+    B = jax.lax.map(chunk, Xp.reshape(n_chunks, rows, X1.shape[1]))
+    B = B.reshape(n_chunks * rows, N2, *B.shape[2:])[:N1]
+    return _blocks_to_matrix(B)
+
+
+def torque_maps(kernel, theta, Xs, X):
+    """Linear maps of the torque: τ̂(Xs[r]) = A[r] @ α, A (Q, n, P) joint-major in P."""
+    K = torque_gram(kernel, theta, Xs, X)  # (n·Q, n·m)
+    Q = Xs.shape[0]
+    n = kernel.n_joints
+    return jnp.transpose(K.reshape(n, Q, -1), (1, 0, 2))
+
+
+def kinetic_cov_fn(kernel, theta):
+    """(q1, qd1, x2) -> Cov(T(q1, q̇1), τ(x2)) (n,)."""
+    n = kernel.n_joints
+    if hasattr(kernel, "kinetic_cov"):
+        return lambda q1, qd1, x2: kernel.kinetic_cov(theta, q1, qd1, features(x2))
+    kin = lambda a, b, c, d: kernel.kinetic(theta, a, b, c, d)  # noqa: E731
+    return lambda q1, qd1, x2: kinetic_cov_autodiff(kin, q1, qd1, x2, n)
+
+
+def potential_cov_fn(kernel, theta):
+    """(q1, x2) -> Cov(V(q1), τ(x2)) (n,)."""
+    n = kernel.n_joints
+    if hasattr(kernel, "potential_cov"):
+        return lambda q1, x2: kernel.potential_cov(theta, q1, features(x2))
+    pot = lambda a, b: kernel.potential(theta, a, b)  # noqa: E731
+    return lambda q1, x2: potential_cov_autodiff(pot, q1, x2, n)
+
+
+def inertia_cov_fn(kernel, theta):
+    """(q1, x2) -> Cov(M(q1), τ(x2)) (n, n, n) [j, k, l]."""
+    n = kernel.n_joints
+    if hasattr(kernel, "inertia_cov"):
+        return lambda q1, x2: kernel.inertia_cov(theta, q1, features(x2))
+    kin = lambda a, b, c, d: kernel.kinetic(theta, a, b, c, d)  # noqa: E731
+    return lambda q1, x2: inertia_cov_autodiff(kin, q1, x2, n)
+
+
+def _pairs_to_maps(C):
+    """(Q, m, ..., n_l) per-pair covariances → (Q, ..., P) with P joint-major (l outer)."""
+    C = jnp.moveaxis(C, 1, -1)  # (Q, ..., n_l, m)
+    return C.reshape(*C.shape[:-2], -1)
+
+
+def kinetic_maps(kernel, theta, q, qd, X):
+    """T̂(q_r, q̇_r) = A[r] @ α; A (Q, P)."""
+    f = kinetic_cov_fn(kernel, theta)
+    C = jax.vmap(lambda a, b: jax.vmap(lambda x2: f(a, b, x2))(X))(q, qd)
+    return _pairs_to_maps(C)
+
+
+def potential_maps(kernel, theta, q, X):
+    """V̂(q_r) = A[r] @ α; A (Q, P)."""
+    f = potential_cov_fn(kernel, theta)
+    C = jax.vmap(lambda a: jax.vmap(lambda x2: f(a, x2))(X))(q)
+    return _pairs_to_maps(C)
+
+
+def inertia_maps(kernel, theta, q, X):
+    """M̂(q_r)[i, j] = A[r, i, j] @ α; A (Q, n, n, P), exactly symmetric in (i, j)."""
+    f = inertia_cov_fn(kernel, theta)
+    C = jax.vmap(lambda a: jax.vmap(lambda x2: f(a, x2))(X))(q)  # (Q, m, n, n, n_l)
+    A = _pairs_to_maps(C)
+    return 0.5 * (A + jnp.swapaxes(A, 1, 2))  # removes round-off asymmetry only
+
+
+# --------------------------------------------------------------------------- posterior energies
+def posterior_energies(kernel, theta, X, alpha):
+    """The posterior kinetic and potential energy as functions, from training X (m, 3n) and α (P,).
+
+    Returns ``(T_hat(q, qd), V_hat(q))``: T̂ = Σ_b Cov(T(·), τ(x_b)) α_b, V̂ likewise. Everything
+    else is an operator on these: τ̂ = G(T̂ − V̂), M̂ = ∂²T̂/∂q̇², ĝ = ∂V̂/∂q, ĉ = G T̂ at q̈ = 0."""
+    n = kernel.n_joints
+    A = jnp.asarray(alpha).reshape(n, -1).T  # (m, n_l): α of sample b, joint l
+    kc = kinetic_cov_fn(kernel, theta)
+    pc = potential_cov_fn(kernel, theta)
+
+    def T_hat(q, qd):
+        return jnp.sum(jax.vmap(lambda x2: kc(q, qd, x2))(X) * A)
+
+    def V_hat(q):
+        return jnp.sum(jax.vmap(lambda x2: pc(q, x2))(X) * A)
+
+    return T_hat, V_hat
+
+
+def posterior_inertia(kernel, theta, X, alpha):
+    """q -> M̂(q) (n, n) = Σ_b Cov(M(q), τ(x_b)) α_b, symmetric by construction."""
+    n = kernel.n_joints
+    A = jnp.asarray(alpha).reshape(n, -1).T
+    ic = inertia_cov_fn(kernel, theta)
+
+    def M_hat(q):
+        C = jax.vmap(lambda x2: ic(q, x2))(X)  # (m, n, n, n_l)
+        M = jnp.einsum("bjkl,bl->jk", C, A)
+        return 0.5 * (M + M.T)
+
+    return M_hat
+
+
+def dynamics_from_energies(T_hat, V_hat, M_hat):
+    """(q, qd) -> (M̂, ĉ, ĝ) from posterior energies: ĝ = ∇V̂, ĉ = G T̂ with q̈ = 0."""
+
+    def dyn(q, qd):
+        g = jax.grad(V_hat)(q)
+        c = lagrange(T_hat)(q, qd, jnp.zeros_like(qd))
+        return M_hat(q), c, g
+
+    return dyn
+
+
+# --------------------------------------------------------------------------- inspection
+def inertia_by_inspection(torque, q):
+    """M̂(q) of ANY inverse-dynamics model ``torque(q, qd, qdd) -> (n,)``, by inspection:
+    τ is affine in q̈, so column j is τ(q, 0, e_j) − τ(q, 0, 0). Not symmetric in general."""
+    n = q.shape[-1]
+    z = jnp.zeros(n)
+    g = torque(q, z, z)
+    cols = jax.vmap(lambda e: torque(q, z, e) - g)(jnp.eye(n))  # row j = column j of M
+    return cols.T
+
+
+def gravity_by_inspection(torque, q):
+    """ĝ(q) = τ(q, 0, 0)."""
+    z = jnp.zeros(q.shape[-1])
+    return torque(q, z, z)
+
+
+def coriolis_by_inspection(torque, q, qd):
+    """ĉ(q, q̇) = τ(q, q̇, 0) − τ(q, 0, 0)."""
+    z = jnp.zeros(q.shape[-1])
+    return torque(q, qd, z) - torque(q, z, z)
+
+
+def inspection_inputs(q):
+    """Inputs whose torque maps give M̂ by inspection: for each q_r (Q, n), the n + 1 states
+    (q_r, 0, e_j) for j = 1..n then (q_r, 0, 0). Returns (Q·(n+1), 3n), grouped per q_r."""
+    Q, n = q.shape
+    E = jnp.concatenate([jnp.eye(n), jnp.zeros((1, n))])  # (n+1, n)
+    qq = jnp.repeat(q, n + 1, axis=0)
+    qdd = jnp.tile(E, (Q, 1))
+    return jnp.concatenate([qq, jnp.zeros_like(qq), qdd], axis=1)
+
+
+def inertia_maps_from_torque_maps(A_tau, n: int):
+    """M̂ maps by inspection from torque maps at :func:`inspection_inputs`: (Q·(n+1), n, P) →
+    (Q, n, n, P), with M̂[i, j] = A_τ(q, 0, e_j)[i] − A_τ(q, 0, 0)[i]."""
+    A = A_tau.reshape(-1, n + 1, n, A_tau.shape[-1])
+    cols = A[:, :n] - A[:, n:]  # (Q, j, i, P)
+    return jnp.swapaxes(cols, 1, 2)
