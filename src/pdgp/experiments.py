@@ -101,7 +101,7 @@ def _trim_control(dataset, seconds: float, rate: float = 100.0):
 def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print) -> dict:
     """Run the whole protocol; write results.json, report.md and the figures into out_dir."""
     from pdgp.constraints import constrain
-    from pdgp.control import ControlConfig, run_feedback_linearisation, summarise, true_dynamics
+    from pdgp.control import ControlConfig
     from pdgp.data import load_dataset
     from pdgp.evaluation import evaluate
     from pdgp.model import GPInverseDynamics
@@ -126,7 +126,7 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
                           n_test=config.n_test, n_control=config.n_control, quick=False)
         train = load_dataset(data_dir / "train.npz")
         test = load_dataset(data_dir / "test.npz")
-        control_refs = _trim_control(load_dataset(data_dir / "control.npz"), config.control_seconds)
+        n_refs = load_dataset(data_dir / "control.npz").n_trajectories
 
     models, constraint_results = {}, {}
     with clock.stage("subset"):
@@ -160,18 +160,30 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
             log(f"evaluating {name} on {test.n_trajectories} test trajectories")
             generalisation[name] = evaluate(model, test)
 
+    models_dir = out / "models"
+    models_dir.mkdir(exist_ok=True)
+    for name, model in models.items():
+        model.save(models_dir / f"{name}.npz")
+
     control = {}
     ccfg = ControlConfig()
-    refs = [d for _, d in control_refs.trajectories()]
+    names = [m for m in config.control_models if m == "true" or m in models]
     with clock.stage("control"):
-        for name in config.control_models:
-            if name != "true" and name not in models:
-                continue
-            dyn = true_dynamics(robot) if name == "true" else models[name].dynamics
-            runs = run_feedback_linearisation(dyn, robot, refs, ccfg, progress=progress, label=f"control {name}")
-            control[name] = summarise(runs)
-            control[name]["_errors"] = [r.errors for r in runs]
-            log(f"  {name}: {control[name]['succeeded']}/{control[name]['total']} references tracked")
+        jobs = [(name, None if name == "true" else str(models_dir / f"{name}.npz"), str(data_dir / "control.npz"),
+                 config.control_seconds, ccfg) for name in names]
+        if config.jobs > 1 and len(jobs) > 1:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+
+            # spawn, not fork: JAX and PyBullet are not fork-safe.
+            with ProcessPoolExecutor(max_workers=config.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+                outcomes = list(pool.map(_control_job, jobs, [False] * len(jobs)))
+        else:
+            outcomes = [_control_job(job, progress) for job in jobs]
+        for name, (summary, errors) in zip(names, outcomes):
+            control[name] = summary
+            control[name]["_errors"] = errors
+            log(f"  control {name}: {summary['succeeded']}/{summary['total']} references tracked")
 
     errors_for_plot = {k: v.pop("_errors") for k, v in control.items()}
     min_eigs = {k: g.pop("min_eig_values") for k, g in generalisation.items()}
@@ -184,7 +196,7 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
         "control": control,
         "constraints": constraint_results,
         "data": {"train_samples": len(train), "subset": int(len(subset_index)), "test_samples": len(test),
-                 "control_references": len(refs), "control_seconds": config.control_seconds},
+                 "control_references": n_refs, "control_seconds": config.control_seconds},
     }
     with clock.stage("report"):
         write_report(results, errors_for_plot, out, min_eigs=min_eigs)
@@ -193,6 +205,25 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
     _write_json_atomic(out / "results.json", results)
     write_report(results, errors_for_plot, out, figures=False)
     return results
+
+
+def _control_job(job, progress: bool = False):
+    """One model's control experiment; a module-level function so a spawned worker can run it."""
+    from pdgp.control import run_feedback_linearisation, summarise, true_dynamics
+    from pdgp.data import load_dataset
+    from pdgp.robot import load_robot
+
+    name, model_path, data_path, seconds, ccfg = job
+    robot = load_robot("panda")
+    if model_path is None:
+        dynamics = true_dynamics(robot)
+    else:
+        from pdgp.model import load_model
+
+        dynamics = load_model(model_path).dynamics
+    refs = [d for _, d in _trim_control(load_dataset(data_path), seconds).trajectories()]
+    runs = run_feedback_linearisation(dynamics, robot, refs, ccfg, progress=progress, label=f"control {name}")
+    return summarise(runs), [r.errors for r in runs]
 
 
 def _write_json_atomic(path: Path, obj) -> None:
