@@ -188,7 +188,7 @@ def validate_arrays(
     if "traj" in arrs:
         traj_arr = arrs["traj"]
         if traj_arr.dtype.kind == "f" and np.any(traj_arr != np.round(traj_arr)):
-            raise PdgpError(f"{source}: array 'traj' must hold integers; found {traj_arr[traj_arr != np.round(traj_arr)][0]!r}")
+            raise PdgpError(f"{source}: array 'traj' must hold integers; found {float(traj_arr[traj_arr != np.round(traj_arr)][0])!r}")
         if np.any(traj_arr < 0):
             raise PdgpError(f"{source}: array 'traj' must be non-negative; found {int(traj_arr.min())}")
         if traj_arr.dtype.kind == "u" and traj_arr.dtype.itemsize == 8 and traj_arr.max() > np.iinfo(np.int64).max:
@@ -208,7 +208,7 @@ def validate_arrays(
             i, j = int(order[k]), int(order[k + 1])
             raise PdgpError(
                 f"{source}: array 't' is not strictly increasing within trajectory {int(out['traj'][j])}: "
-                f"t[{j}] = {out['t'][j]!r} follows t[{i}] = {out['t'][i]!r}"
+                f"t[{j}] = {float(out['t'][j])!r} follows t[{i}] = {float(out['t'][i])!r}"
             )
     else:
         # Position within the trajectory, in order of appearance: a unit-less stand-in for time.
@@ -522,7 +522,7 @@ def _read_csv(path: Path, n_joints: int | None) -> dict:
         traj = _numbers(path, rows, line_numbers, index["traj"], "traj")
         if np.any(traj != np.round(traj)) or np.any(traj < 0):
             k = int(np.flatnonzero((traj != np.round(traj)) | (traj < 0))[0])
-            raise PdgpError(f"{path}: line {line_numbers[k]}, column 'traj': {traj[k]!r} is not a non-negative integer")
+            raise PdgpError(f"{path}: line {line_numbers[k]}, column 'traj': {float(traj[k])!r} is not a non-negative integer")
         out["traj"] = traj.astype(np.int64)
     return out
 
@@ -592,7 +592,7 @@ def import_csv(
                 k = int(np.flatnonzero(dt <= 0)[0])
                 lines = raw["lines"][rows]
                 raise PdgpError(f"{label}: t is not strictly increasing at line {lines[k + 1]} "
-                                f"(t = {t[k + 1]!r} after {t[k]!r})")
+                                f"(t = {float(t[k + 1])!r} after {float(t[k])!r})")
             if t.size < 2:
                 raise PdgpError(f"{label}: a trajectory with {t.size} row(s); at least 2 needed")
             cols = {k: raw[k][rows] for k in ("q", "qd", "qdd", "tau") if k in raw}
