@@ -371,3 +371,46 @@ def test_simulate_datasets_rejects_bad_arguments(tmp_path, kwargs, match):
     with pytest.raises(PdgpError, match=match):
         simulate_datasets(FakeRobot(), tmp_path, progress=False, **kwargs)
     assert not any(tmp_path.iterdir())
+
+
+# -- the real simulated Panda ------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def panda():
+    import pdgp
+
+    return pdgp.load_robot("panda")
+
+
+def test_simulate_datasets_with_the_real_panda_quick(panda, tmp_path):
+    summary = simulate_datasets(panda, tmp_path, seed=0, quick=True, progress=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["control.npz", "meta.json", "test.npz", "train.npz"]
+    expected = {"train": (5000, 1), "test": (5 * 100, 5), "control": (2 * 1000, 2)}
+    for name, (n_samples, n_traj) in expected.items():
+        with np.load(tmp_path / f"{name}.npz", allow_pickle=False) as npz:
+            assert sorted(npz.files) == sorted(ARRAYS)
+            for key in ("q", "qd", "qdd", "tau", "tau_true"):
+                assert npz[key].shape == (n_samples, 7) and npz[key].dtype == np.float64
+            assert npz["t"].shape == (n_samples,) and npz["traj"].dtype == np.int64
+        d = load_dataset(tmp_path / f"{name}.npz", n_joints=7)
+        assert d.n_trajectories == n_traj
+        np.testing.assert_allclose(d.tau_true[:50], panda.inverse_dynamics(d.q[:50], d.qd[:50], d.qdd[:50]), rtol=1e-12)
+        assert np.all((d.q >= panda.lower) & (d.q <= panda.upper))
+        assert np.all(np.abs(d.qd) <= panda.velocity_limit) and np.all(np.abs(d.qdd) <= panda.acceleration_limit)
+    meta = json.loads((tmp_path / "meta.json").read_text())
+    assert meta["robot"]["name"] == "panda" and meta["robot"]["urdf_path"] == str(panda.urdf_path)
+    assert meta["robot"]["effort_limit"] == panda.effort_limit.tolist()
+    assert summary["n_test_trajectories"] == 5
+
+
+def test_full_size_simulation_is_fast(panda, tmp_path):
+    """The paper-sized data (5000 + 50×100 + 10×5000 samples) in well under a minute (≈1 s measured)."""
+    import time
+
+    start = time.perf_counter()
+    simulate_datasets(panda, tmp_path, seed=1, progress=False)
+    elapsed = time.perf_counter() - start
+    assert len(load_dataset(tmp_path / "control.npz")) == 50_000
+    assert len(load_dataset(tmp_path / "test.npz")) == 5_000
+    assert elapsed < 30.0, f"full-size simulate_datasets took {elapsed:.1f} s"
