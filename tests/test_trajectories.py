@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pdgp.data import ARRAYS, load_dataset
 from pdgp.errors import PdgpError
@@ -80,6 +82,33 @@ def test_limits_hold_on_the_sample_grid_and_a_fine_grid(name, seed):
     exc = sample_excitation(*LIMITS, config=config, rng=seed)
     assert_within_limits(exc, config.times(), config)
     assert_within_limits(exc, fine_grid(config.duration), config)
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    n=st.integers(1, 4),
+    n_sines=st.integers(1, 12),
+    omega_f=st.floats(0.05, 3.0),
+    duration=st.sampled_from([2.0, 5.0, 13.0]),
+    fractions=st.tuples(*[st.floats(0.1, 1.0)] * 3),
+    seed=st.integers(0, 2**32 - 1),
+    data=st.data(),
+)
+def test_limits_hold_for_random_limits_and_configs(n, n_sines, omega_f, duration, fractions, seed, data):
+    lower = np.array(data.draw(st.lists(st.floats(-3.0, 1.0), min_size=n, max_size=n)))
+    width = np.array(data.draw(st.lists(st.floats(0.01, 4.0), min_size=n, max_size=n)))
+    vel = np.array(data.draw(st.lists(st.floats(0.01, 5.0), min_size=n, max_size=n)))
+    acc = np.array(data.draw(st.lists(st.floats(0.01, 50.0), min_size=n, max_size=n)))
+    upper = lower + width
+    config = ExcitationConfig(n_sines=n_sines, omega_f=omega_f, duration=duration, rate=20.0,
+                              position_fraction=fractions[0], velocity_fraction=fractions[1],
+                              acceleration_fraction=fractions[2])
+    exc = sample_excitation(lower, upper, vel, acc, config=config, rng=seed)
+    q, qd, qdd = exc.evaluate(np.linspace(0.0, duration, 20_001))
+    eps = 1e-12
+    assert np.all(np.abs(q - 0.5 * (lower + upper)) <= fractions[0] * 0.5 * width * (1 + eps))
+    assert np.all(np.abs(qd) <= fractions[1] * vel * (1 + eps))
+    assert np.all(np.abs(qdd) <= fractions[2] * acc * (1 + eps))
 
 
 @pytest.mark.parametrize("seed", range(4))
