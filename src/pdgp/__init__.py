@@ -11,6 +11,20 @@ __version__ = "0.1.0"
 
 from pdgp.errors import PdgpError  # noqa: E402
 from pdgp.robot import Robot, load_robot  # noqa: E402
-from pdgp.data import Dataset, load_dataset, save_dataset  # noqa: E402
+from pdgp.data import Dataset, import_csv, load_dataset, save_dataset, validate_arrays  # noqa: E402
+from pdgp.trajectories import ExcitationConfig, sample_excitation, simulate_datasets  # noqa: E402
 
-__all__ = ["PdgpError", "Robot", "load_robot", "Dataset", "load_dataset", "save_dataset", "__version__"]
+__all__ = [
+    "PdgpError",
+    "Robot",
+    "load_robot",
+    "Dataset",
+    "load_dataset",
+    "save_dataset",
+    "validate_arrays",
+    "import_csv",
+    "ExcitationConfig",
+    "sample_excitation",
+    "simulate_datasets",
+    "__version__",
+]
