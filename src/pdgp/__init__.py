@@ -28,3 +28,7 @@ __all__ = [
     "simulate_datasets",
     "__version__",
 ]
+
+from pdgp.model import GPInverseDynamics, load_model  # noqa: E402
+
+__all__ += ["GPInverseDynamics", "load_model"]

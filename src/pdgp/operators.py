@@ -29,7 +29,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from pdgp.kernels.lip import features
+from pdgp.kernels.lip import features, pair_features
 
 
 def split(x, n: int):
@@ -120,23 +120,31 @@ def torque_gram(kernel, theta, X1, X2, *, chunk_pairs: int = 8192):
     X1 = jnp.asarray(X1)
     X2 = jnp.asarray(X2)
     N1, N2 = X1.shape[0], X2.shape[0]
-    block = pair_block_fn(kernel, theta)
-    row = jax.vmap(block, in_axes=(None, 0))  # one x1 against all X2: (N2, n, n)
+    n = kernel.n_joints
+    if _has_fast(kernel):
+        # closed form broadcast over pairs: (n, n, rows, N2) per chunk, joint axes leading
+        def chunk(Xc):
+            f1, f2 = pair_features(Xc, X2)
+            return kernel.torque_block(theta, f1, f2)
+
+        to_matrix = lambda B: jnp.transpose(B, (0, 2, 1, 3))  # noqa: E731  (j, a, l, b)
+    else:
+        block = pair_block_fn(kernel, theta)
+
+        def chunk(Xc):
+            B = jax.vmap(jax.vmap(block, in_axes=(None, 0)), in_axes=(0, None))(Xc, X2)
+            return jnp.transpose(B, (2, 3, 0, 1))  # (j, l, a, b)
+
+        to_matrix = lambda B: jnp.transpose(B, (0, 2, 1, 3))  # noqa: E731
     rows = max(1, min(N1, chunk_pairs // max(N2, 1)))
     if rows >= N1:
-        B = jax.vmap(row, in_axes=(0, None))(X1, X2)
-        return _blocks_to_matrix(B)
+        return to_matrix(chunk(X1)).reshape(n * N1, n * N2)
     n_chunks = -(-N1 // rows)
     pad = n_chunks * rows - N1
     Xp = jnp.concatenate([X1, jnp.broadcast_to(X1[:1], (pad, X1.shape[1]))]) if pad else X1
-
-    @jax.checkpoint
-    def chunk(Xc):
-        return jax.vmap(row, in_axes=(0, None))(Xc, X2)
-
-    B = jax.lax.map(chunk, Xp.reshape(n_chunks, rows, X1.shape[1]))
-    B = B.reshape(n_chunks * rows, N2, *B.shape[2:])[:N1]
-    return _blocks_to_matrix(B)
+    B = jax.lax.map(jax.checkpoint(chunk), Xp.reshape(n_chunks, rows, X1.shape[1]))  # (C, j, l, r, b)
+    B = jnp.moveaxis(B, 0, 2).reshape(n, n, n_chunks * rows, N2)[:, :, :N1]
+    return to_matrix(B).reshape(n * N1, n * N2)
 
 
 def torque_maps(kernel, theta, Xs, X):
@@ -148,57 +156,51 @@ def torque_maps(kernel, theta, Xs, X):
 
 
 def kinetic_cov_fn(kernel, theta):
-    """(q1, qd1, x2) -> Cov(T(q1, q̇1), τ(x2)) (n,)."""
+    """(q1, qd1, X) -> Cov(T(q1, q̇1), τ_l(X[b])) as (n_l, m): one state against all of X."""
     n = kernel.n_joints
     if hasattr(kernel, "kinetic_cov"):
-        return lambda q1, qd1, x2: kernel.kinetic_cov(theta, q1, qd1, features(x2))
+        return lambda q1, qd1, X: kernel.kinetic_cov(theta, q1, qd1, features(X))
     kin = lambda a, b, c, d: kernel.kinetic(theta, a, b, c, d)  # noqa: E731
-    return lambda q1, qd1, x2: kinetic_cov_autodiff(kin, q1, qd1, x2, n)
+    return lambda q1, qd1, X: jax.vmap(lambda x2: kinetic_cov_autodiff(kin, q1, qd1, x2, n))(X).T
 
 
 def potential_cov_fn(kernel, theta):
-    """(q1, x2) -> Cov(V(q1), τ(x2)) (n,)."""
+    """(q1, X) -> Cov(V(q1), τ_l(X[b])) as (n_l, m)."""
     n = kernel.n_joints
     if hasattr(kernel, "potential_cov"):
-        return lambda q1, x2: kernel.potential_cov(theta, q1, features(x2))
+        return lambda q1, X: kernel.potential_cov(theta, q1, features(X))
     pot = lambda a, b: kernel.potential(theta, a, b)  # noqa: E731
-    return lambda q1, x2: potential_cov_autodiff(pot, q1, x2, n)
+    return lambda q1, X: jax.vmap(lambda x2: potential_cov_autodiff(pot, q1, x2, n))(X).T
 
 
 def inertia_cov_fn(kernel, theta):
-    """(q1, x2) -> Cov(M(q1), τ(x2)) (n, n, n) [j, k, l]."""
+    """(q1, X) -> Cov(M_jk(q1), τ_l(X[b])) as (n, n, n_l, m)."""
     n = kernel.n_joints
     if hasattr(kernel, "inertia_cov"):
-        return lambda q1, x2: kernel.inertia_cov(theta, q1, features(x2))
+        return lambda q1, X: kernel.inertia_cov(theta, q1, features(X))
     kin = lambda a, b, c, d: kernel.kinetic(theta, a, b, c, d)  # noqa: E731
-    return lambda q1, x2: inertia_cov_autodiff(kin, q1, x2, n)
-
-
-def _pairs_to_maps(C):
-    """(Q, m, ..., n_l) per-pair covariances → (Q, ..., P) with P joint-major (l outer)."""
-    C = jnp.moveaxis(C, 1, -1)  # (Q, ..., n_l, m)
-    return C.reshape(*C.shape[:-2], -1)
+    return lambda q1, X: jnp.moveaxis(
+        jax.vmap(lambda x2: inertia_cov_autodiff(kin, q1, x2, n))(X), 0, -1
+    )
 
 
 def kinetic_maps(kernel, theta, q, qd, X):
     """T̂(q_r, q̇_r) = A[r] @ α; A (Q, P)."""
     f = kinetic_cov_fn(kernel, theta)
-    C = jax.vmap(lambda a, b: jax.vmap(lambda x2: f(a, b, x2))(X))(q, qd)
-    return _pairs_to_maps(C)
+    return jax.vmap(lambda a, b: f(a, b, X).reshape(-1))(q, qd)
 
 
 def potential_maps(kernel, theta, q, X):
     """V̂(q_r) = A[r] @ α; A (Q, P)."""
     f = potential_cov_fn(kernel, theta)
-    C = jax.vmap(lambda a: jax.vmap(lambda x2: f(a, x2))(X))(q)
-    return _pairs_to_maps(C)
+    return jax.vmap(lambda a: f(a, X).reshape(-1))(q)
 
 
 def inertia_maps(kernel, theta, q, X):
     """M̂(q_r)[i, j] = A[r, i, j] @ α; A (Q, n, n, P), exactly symmetric in (i, j)."""
     f = inertia_cov_fn(kernel, theta)
-    C = jax.vmap(lambda a: jax.vmap(lambda x2: f(a, x2))(X))(q)  # (Q, m, n, n, n_l)
-    A = _pairs_to_maps(C)
+    n = kernel.n_joints
+    A = jax.vmap(lambda a: f(a, X).reshape(n, n, -1))(q)
     return 0.5 * (A + jnp.swapaxes(A, 1, 2))  # removes round-off asymmetry only
 
 
@@ -209,15 +211,15 @@ def posterior_energies(kernel, theta, X, alpha):
     Returns ``(T_hat(q, qd), V_hat(q))``: T̂ = Σ_b Cov(T(·), τ(x_b)) α_b, V̂ likewise. Everything
     else is an operator on these: τ̂ = G(T̂ − V̂), M̂ = ∂²T̂/∂q̇², ĝ = ∂V̂/∂q, ĉ = G T̂ at q̈ = 0."""
     n = kernel.n_joints
-    A = jnp.asarray(alpha).reshape(n, -1).T  # (m, n_l): α of sample b, joint l
+    A = jnp.asarray(alpha).reshape(n, -1)  # [l, b], joint-major
     kc = kinetic_cov_fn(kernel, theta)
     pc = potential_cov_fn(kernel, theta)
 
     def T_hat(q, qd):
-        return jnp.sum(jax.vmap(lambda x2: kc(q, qd, x2))(X) * A)
+        return jnp.sum(kc(q, qd, X) * A)
 
     def V_hat(q):
-        return jnp.sum(jax.vmap(lambda x2: pc(q, x2))(X) * A)
+        return jnp.sum(pc(q, X) * A)
 
     return T_hat, V_hat
 
@@ -225,12 +227,11 @@ def posterior_energies(kernel, theta, X, alpha):
 def posterior_inertia(kernel, theta, X, alpha):
     """q -> M̂(q) (n, n) = Σ_b Cov(M(q), τ(x_b)) α_b, symmetric by construction."""
     n = kernel.n_joints
-    A = jnp.asarray(alpha).reshape(n, -1).T
+    A = jnp.asarray(alpha).reshape(n, -1)
     ic = inertia_cov_fn(kernel, theta)
 
     def M_hat(q):
-        C = jax.vmap(lambda x2: ic(q, x2))(X)  # (m, n, n, n_l)
-        M = jnp.einsum("bjkl,bl->jk", C, A)
+        M = jnp.sum(ic(q, X) * A, axis=(-2, -1))
         return 0.5 * (M + M.T)
 
     return M_hat

@@ -49,7 +49,11 @@ class LIPWeights(NamedTuple):
 
 
 class Features(NamedTuple):
-    """Per-point features the fast LIP formulas consume: sin q, cos q, q̇, q̈ (each (..., n))."""
+    """Per-point features the fast LIP formulas consume: sin q, cos q, q̇, q̈.
+
+    Joint axis FIRST, batch axes after: each array is (n, *batch). Putting the (small) joint axis
+    in front and the point axes last lets XLA vectorise over points; for a Gram matrix use
+    batch shapes (N1, 1) and (1, N2) so the pair axes broadcast (see :func:`pair_features`)."""
 
     s: jnp.ndarray
     c: jnp.ndarray
@@ -58,22 +62,58 @@ class Features(NamedTuple):
 
 
 def features(X) -> Features:
-    """Features of inputs X (..., 3n) = [q, q̇, q̈]."""
+    """Features of inputs X (*batch, 3n) = [q, q̇, q̈] → arrays (n, *batch)."""
     X = jnp.asarray(X)
     n = X.shape[-1] // 3
-    q = X[..., :n]
-    return Features(jnp.sin(q), jnp.cos(q), X[..., n : 2 * n], X[..., 2 * n :])
+    Xt = jnp.moveaxis(X, -1, 0)
+    q = Xt[:n]
+    return Features(jnp.sin(q), jnp.cos(q), Xt[n : 2 * n], Xt[2 * n : 3 * n])
+
+
+def pair_features(X1, X2) -> tuple[Features, Features]:
+    """Features of X1 (N1, 3n) and X2 (N2, 3n) shaped (n, N1, 1) and (n, 1, N2) for broadcasting."""
+    f1 = features(X1)
+    f2 = features(X2)
+    return Features(*(v[:, :, None] for v in f1)), Features(*(v[:, None, :] for v in f2))
 
 
 def _exclusive_prod(v):
-    """Π_{k≠m} v_k along the last axis, without division (prefix × suffix products), so a
-    factor that is exactly zero is handled correctly."""
-    ones = jnp.ones_like(v[..., :1])
-    prefix = jnp.cumprod(jnp.concatenate([ones, v[..., :-1]], axis=-1), axis=-1)
-    suffix = jnp.flip(
-        jnp.cumprod(jnp.concatenate([ones, jnp.flip(v[..., 1:], -1)], axis=-1), axis=-1), -1
-    )
-    return prefix * suffix
+    """[Π_{k≠m} v_k for m] along the FIRST axis, without division (prefix × suffix products), so
+    a factor that is exactly zero is handled correctly. Unrolled over the small static axis."""
+    n = v.shape[0]
+    one = jnp.ones_like(v[0])
+    prefix = [one]
+    for k in range(n - 1):
+        prefix.append(prefix[-1] * v[k])
+    suffix = [one]
+    for k in range(n - 1, 0, -1):
+        suffix.append(suffix[-1] * v[k])
+    suffix = suffix[::-1]
+    return jnp.stack([prefix[k] * suffix[k] for k in range(n)])
+
+
+def _pairwise_exclusive_prod(v):
+    """E[m, m'] = Π_{k≠m, m'} v_k along the first axis (E[m, m] = Π_{k≠m} v_k), no division."""
+    d = v.shape[0]
+    eye = np.eye(d, dtype=bool).reshape(d, d, *([1] * (v.ndim - 1)))
+    rep = jnp.where(eye, 1.0, v[None])  # row m: v with entry m replaced by one
+    return jnp.moveaxis(_exclusive_prod(jnp.moveaxis(rep, 1, 0)), 0, 1)
+
+
+def _mixed_hessian_of_product(g, g_q, g_p, g_qp):
+    """For Φ = Π_m g_m(q_m, q'_m): (Φ, ∂Φ/∂q (d, …), ∂Φ/∂q' (d, …), ∂²Φ/∂q∂q' (d, d, …))."""
+    d = g.shape[0]
+    ex1 = _exclusive_prod(g)
+    phi = ex1[0] * g[0]
+    ex2 = _pairwise_exclusive_prod(g)
+    eye = np.eye(d, dtype=bool).reshape(d, d, *([1] * (g.ndim - 1)))
+    H = jnp.where(eye, (ex1 * g_qp)[:, None], ex2 * g_q[:, None] * g_p[None, :])
+    return phi, ex1 * g_q, ex1 * g_p, H
+
+
+def _bw(w, nb):
+    """Weights (d,) → (d, 1, …, 1) to broadcast against (d, *batch) with nb batch axes."""
+    return jnp.reshape(w, w.shape + (1,) * nb)
 
 
 @dataclass(frozen=True)
@@ -139,7 +179,7 @@ class LIPKernel:
         s1, c1, s2, c2 = jnp.sin(q1), jnp.cos(q1), jnp.sin(q2), jnp.cos(q2)
         f = W.b[..., 0] * (s1 * s2) + W.b[..., 1] * (c1 * c2) + W.b[..., 2]  # (i, m)
         h = jnp.prod(jnp.where(self._mask, f * f, 1.0), axis=1)
-        u = W.a @ (qd1 * qd2)
+        u = jnp.sum(W.a * (qd1 * qd2), axis=-1)
         return jnp.sum(u * u * h)
 
     def potential(self, theta, q1, q2):
@@ -153,7 +193,7 @@ class LIPKernel:
         return self.kinetic(theta, q1, qd1, q2, qd2) + self.potential(theta, q1, q2)
 
     # ------------------------------------------------------------------ fast closed forms
-    # Notation for one pair and kinetic term i (a = a_i, h = h_i = Π_m φ_m, φ_m = f_im²):
+    # Notation for one pair and kinetic term i (a = a_i, h = h_i = Π_{m≤i} φ_m, φ_m = f_im²):
     #   u = Σ a_k q̇_k q̇'_k,  v' = Σ a_k q̇_k q̈'_k,  w = Σ a_k q̈_k q̈'_k,  z = Σ a_k q̈_k q̇'_k
     #   ∂h, ∂'h: gradients in q and q';  H_mm' = ∂_m ∂'_m' h;  D = q̇·∂,  D' = q̇'·∂'.
     # G'_l (u² h)  = 2 a_l q̇_l (h v' + u D'h) − u² ∂'_l h                      (kinetic_cov)
@@ -161,110 +201,125 @@ class LIPKernel:
     #     + 2 a_j (h q̈'_j + D'h q̇'_j) a_l q̈_l
     #     + 2 [a_j (Dh q̈'_j + DD'h q̇'_j) − ∂_j h v' − u (H q̇')_j] a_l q̇_l
     #     − 2 a_j q̇'_j (z ∂'_l h + u (Hᵀ q̇)_l) + u² H_jl                          (torque_block)
+    # Term i involves joints 1..i only, so it is computed on those d = i joints and added into the
+    # leading d × d block: Σ_d d³ ≈ n⁴/4 work per pair instead of n⁴.
+    # All closed forms take features (n, *batch) and broadcast over the batch axes, so the same
+    # code is the one-pair function and, with pair_features, the whole Gram matrix.
 
-    def _kinetic_factors(self, W, s1, c1, s2, c2, second_order: bool):
-        """h, ∂h, ∂'h (and H) for every kinetic term, from per-joint factors f_im."""
-        mask = self._mask
-        bs, bc, b0 = W.b[..., 0], W.b[..., 1], W.b[..., 2]
-        f = bs * (s1 * s2) + bc * (c1 * c2) + b0  # (i, m)
+    def _kin_term(self, W, i, s1, c1, s2, c2, second_order):
+        d = i + 1
+        nb = s1.ndim - 1
+        bs, bc, b0 = (_bw(W.b[i, :d, col], nb) for col in range(3))
+        s1, c1, s2, c2 = s1[:d], c1[:d], s2[:d], c2[:d]
+        f = bs * (s1 * s2) + bc * (c1 * c2) + b0
         f_q = bs * (c1 * s2) - bc * (s1 * c2)  # ∂f/∂q_m
         f_p = bs * (s1 * c2) - bc * (c1 * s2)  # ∂f/∂q'_m
-        phi = jnp.where(mask, f * f, 1.0)
-        phi_q = jnp.where(mask, 2.0 * f * f_q, 0.0)
-        phi_p = jnp.where(mask, 2.0 * f * f_p, 0.0)
-        ex1 = _exclusive_prod(phi)
-        h = jnp.prod(phi, axis=-1)
-        dh = ex1 * phi_q
-        dph = ex1 * phi_p
+        phi, phi_q, phi_p = f * f, 2.0 * f * f_q, 2.0 * f * f_p
         if not second_order:
-            return h, dh, dph, None
-        n = self.n_joints
-        eye = np.eye(n, dtype=bool)
+            ex1 = _exclusive_prod(phi)
+            return ex1[0] * phi[0], ex1 * phi_q, ex1 * phi_p, None
         f_qp = bs * (c1 * c2) + bc * (s1 * s2)
-        phi_qp = jnp.where(mask, 2.0 * (f_q * f_p + f * f_qp), 0.0)
-        # ex2[i, m, m'] = Π_{k ≠ m, m'} φ_ik: exclusive product of φ with entry m set to one.
-        ex2 = _exclusive_prod(jnp.where(eye, 1.0, phi[..., None, :]))
-        H = jnp.where(eye, (ex1 * phi_qp)[..., :, None], ex2 * phi_q[..., :, None] * phi_p[..., None, :])
-        return h, dh, dph, H
+        phi_qp = 2.0 * (f_q * f_p + f * f_qp)
+        return _mixed_hessian_of_product(phi, phi_q, phi_p, phi_qp)
 
-    def _potential_factors(self, W, s1, c1, s2, c2, second_order: bool):
-        ps, pc, p0 = W.p[:, 0], W.p[:, 1], W.p[:, 2]
+    def _potential_terms(self, W, s1, c1, s2, c2, second_order):
+        nb = s1.ndim - 1
+        ps, pc, p0 = (_bw(W.p[:, col], nb) for col in range(3))
         g = ps * s1 * s2 + pc * c1 * c2 + p0
-        g_p = ps * s1 * c2 - pc * c1 * s2
-        ex1 = _exclusive_prod(g)
-        if not second_order:
-            return ex1 * g_p, None
         g_q = ps * c1 * s2 - pc * s1 * c2
+        g_p = ps * s1 * c2 - pc * c1 * s2
+        if not second_order:
+            return _exclusive_prod(g) * g_p, None
         g_qp = ps * c1 * c2 + pc * s1 * s2
-        n = self.n_joints
-        eye = np.eye(n, dtype=bool)
-        ex2 = _exclusive_prod(jnp.where(eye, 1.0, g[None, :]))
-        HV = jnp.where(eye, jnp.diag(ex1 * g_qp), ex2 * g_q[:, None] * g_p[None, :])
-        return ex1 * g_p, HV
+        _, _, dV, HV = _mixed_hessian_of_product(g, g_q, g_p, g_qp)
+        return dV, HV
 
     def torque_block(self, theta, f1: Features, f2: Features):
-        """K_jl = G_j G'_l k_L for one pair, (n, n), in closed form (see derivation above)."""
+        """K_jl = G_j G'_l k_L in closed form, shape (n, n, *batch) (see derivation above).
+
+        With one pair (features (n,)) this is the (n, n) block; with :func:`pair_features` it is
+        every block of a Gram matrix at once, (n, n, N1, N2)."""
         W = self.weights(theta)
-        a = W.a
-        h, dh, dph, H = self._kinetic_factors(W, f1.s, f1.c, f2.s, f2.c, True)
-        qd1, qdd1, qd2, qdd2 = f1.qd, f1.qdd, f2.qd, f2.qdd
-        u = a @ (qd1 * qd2)
-        v = a @ (qd1 * qdd2)
-        w = a @ (qdd1 * qdd2)
-        z = a @ (qdd1 * qd2)
-        Dh = dh @ qd1
-        Dph = dph @ qd2
-        Hq2 = H @ qd2  # (i, j): (H q̇')_j
-        Hq1 = jnp.einsum("imk,m->ik", H, qd1)  # (i, l): (Hᵀ q̇)_l
-        DDh = Hq2 @ qd1
-        beta = a * qd1  # a_l q̇_l
-        gamma = a * qdd1  # a_l q̈_l
-        aq2 = a * qd2  # a_j q̇'_j
-        diag = 2.0 * jnp.sum(a * (h * w + z * Dph + Dh * v + u * DDh)[:, None], axis=0)
-        left1 = a * (h[:, None] * qdd2 + Dph[:, None] * qd2)
-        left2 = a * (Dh[:, None] * qdd2 + DDh[:, None] * qd2) - dh * v[:, None] - u[:, None] * Hq2
-        right3 = z[:, None] * dph + u[:, None] * Hq1
-        KT = (
-            jnp.diag(diag)
-            + 2.0 * jnp.einsum("ij,il->jl", left1, gamma)
-            + 2.0 * jnp.einsum("ij,il->jl", left2, beta)
-            - 2.0 * jnp.einsum("ij,il->jl", aq2, right3)
-            + jnp.einsum("i,ijl->jl", u * u, H)
-        )
-        _, HV = self._potential_factors(W, f1.s, f1.c, f2.s, f2.c, True)
-        return KT + HV
+        n = self.n_joints
+        _, HV = self._potential_terms(W, f1.s, f1.c, f2.s, f2.c, True)
+        K = HV
+        nb = f1.s.ndim - 1
+        for i in range(n):
+            d = i + 1
+            a = _bw(W.a[i, :d], nb)
+            qd1, qdd1, qd2, qdd2 = f1.qd[:d], f1.qdd[:d], f2.qd[:d], f2.qdd[:d]
+            h, dh, dph, H = self._kin_term(W, i, f1.s, f1.c, f2.s, f2.c, True)
+            u = jnp.sum(a * qd1 * qd2, 0)
+            v = jnp.sum(a * qd1 * qdd2, 0)
+            w = jnp.sum(a * qdd1 * qdd2, 0)
+            z = jnp.sum(a * qdd1 * qd2, 0)
+            Dh = jnp.sum(dh * qd1, 0)
+            Dph = jnp.sum(dph * qd2, 0)
+            Hq2 = jnp.sum(H * qd2[None], 1)  # (H q̇')_j
+            Hq1 = jnp.sum(H * qd1[:, None], 0)  # (Hᵀ q̇)_l
+            DDh = jnp.sum(Hq2 * qd1, 0)
+            left1 = a * (h * qdd2 + Dph * qd2)
+            left2 = a * (Dh * qdd2 + DDh * qd2) - dh * v - u * Hq2
+            right3 = z * dph + u * Hq1
+            diag = 2.0 * a * (h * w + z * Dph + Dh * v + u * DDh)
+            eye = np.eye(d).reshape(d, d, *([1] * nb))
+            blk = (
+                eye * diag[None]
+                + 2.0 * (left1[:, None] * (a * qdd1)[None] + left2[:, None] * (a * qd1)[None])
+                - 2.0 * (a * qd2)[:, None] * right3[None]
+                + (u * u) * H
+            )
+            if d < n:
+                blk = jnp.pad(blk, [(0, n - d), (0, n - d)] + [(0, 0)] * (blk.ndim - 2))
+            K = K + blk
+        return K
 
     def kinetic_cov(self, theta, q1, qd1, f2: Features):
-        """Cov(T(q1, q̇1), τ_l(x2)) = G'_l k_T, (n,). q1 raw so JAX can differentiate in it."""
+        """Cov(T(q1, q̇1), τ_l(x2)) = G'_l k_T, shape (n, *batch). q1 (n,) and q̇1 (n,) are raw
+        so JAX can differentiate in them (ĉ = G T̂); f2 has any batch shape."""
         W = self.weights(theta)
-        a = W.a
-        s1, c1 = jnp.sin(q1), jnp.cos(q1)
-        h, _, dph, _ = self._kinetic_factors(W, s1, c1, f2.s, f2.c, False)
-        u = a @ (qd1 * f2.qd)
-        v = a @ (qd1 * f2.qdd)
-        Dph = dph @ f2.qd
-        return jnp.sum(2.0 * a * qd1 * (h * v + u * Dph)[:, None] - (u * u)[:, None] * dph, axis=0)
+        n = self.n_joints
+        nb = f2.s.ndim - 1
+        s1, c1, qd1 = (_bw(v, nb) for v in (jnp.sin(q1), jnp.cos(q1), qd1))
+        out = jnp.zeros((n,) + f2.s.shape[1:])
+        for i in range(n):
+            d = i + 1
+            a = _bw(W.a[i, :d], nb)
+            h, _, dph, _ = self._kin_term(W, i, s1, c1, f2.s, f2.c, False)
+            u = jnp.sum(a * qd1[:d] * f2.qd[:d], 0)
+            v = jnp.sum(a * qd1[:d] * f2.qdd[:d], 0)
+            Dph = jnp.sum(dph * f2.qd[:d], 0)
+            out = out.at[:d].add(2.0 * a * qd1[:d] * (h * v + u * Dph) - (u * u) * dph)
+        return out
 
     def potential_cov(self, theta, q1, f2: Features):
-        """Cov(V(q1), τ_l(x2)) = +∂k_V/∂q'_l (τ contains +∂V/∂q), (n,)."""
+        """Cov(V(q1), τ_l(x2)) = +∂k_V/∂q'_l (τ contains +∂V/∂q), shape (n, *batch)."""
         W = self.weights(theta)
-        dV, _ = self._potential_factors(W, jnp.sin(q1), jnp.cos(q1), f2.s, f2.c, False)
+        nb = f2.s.ndim - 1
+        dV, _ = self._potential_terms(W, _bw(jnp.sin(q1), nb), _bw(jnp.cos(q1), nb), f2.s, f2.c, False)
         return dV
 
     def inertia_cov(self, theta, q1, f2: Features):
-        """Cov(M_jk(q1), τ_l(x2)) = ∂²/∂q̇_j∂q̇_k G'_l k_T, shape (n, n, n) indexed [j, k, l];
-        symmetric in (j, k) by construction. From kinetic_cov:
-        Σ_i 2 a_l h (δ_lj a_k q̈'_k + δ_lk a_j q̈'_j) + 2 a_l D'h (δ_lj a_k q̇'_k + δ_lk a_j q̇'_j)
-            − 2 a_j q̇'_j a_k q̇'_k ∂'_l h."""
+        """Cov(M_jk(q1), τ_l(x2)) = ∂²/∂q̇_j∂q̇_k G'_l k_T, shape (n, n, n, *batch) indexed
+        [j, k, l]; symmetric in (j, k) by construction. From kinetic_cov, per term:
+        2 a_l h (δ_lj a_k q̈'_k + δ_lk a_j q̈'_j) + 2 a_l D'h (δ_lj a_k q̇'_k + δ_lk a_j q̇'_j)
+        − 2 a_j q̇'_j a_k q̇'_k ∂'_l h."""
         W = self.weights(theta)
-        a = W.a
-        h, _, dph, _ = self._kinetic_factors(W, jnp.sin(q1), jnp.cos(q1), f2.s, f2.c, False)
-        Dph = dph @ f2.qd
-        r = a * (2.0 * h[:, None] * f2.qdd + 2.0 * Dph[:, None] * f2.qd)  # (i, k)
-        P = jnp.einsum("il,ik->lk", a, r)  # Σ_i a_il r_ik: term δ_lj (first index j = l)
-        eye = jnp.eye(self.n_joints)
-        # A[j, k, l] = δ_lj P[l, k] + δ_lk P[l, j]
-        A = jnp.einsum("jl,lk->jkl", eye, P) + jnp.einsum("kl,lj->jkl", eye, P)
-        aq = a * f2.qd
-        A = A - 2.0 * jnp.einsum("ij,ik,il->jkl", aq, aq, dph)
-        return A
+        n = self.n_joints
+        nb = f2.s.ndim - 1
+        s1, c1 = _bw(jnp.sin(q1), nb), _bw(jnp.cos(q1), nb)
+        out = jnp.zeros((n, n, n) + f2.s.shape[1:])
+        for i in range(n):
+            d = i + 1
+            a = _bw(W.a[i, :d], nb)
+            h, _, dph, _ = self._kin_term(W, i, s1, c1, f2.s, f2.c, False)
+            Dph = jnp.sum(dph * f2.qd[:d], 0)
+            r = 2.0 * a * (h * f2.qdd[:d] + Dph * f2.qd[:d])  # (k, …)
+            ar = a[:, None] * r[None, :]  # [l, k] = a_l r_k
+            eye = np.eye(d)
+            # A[j, k, l] = δ_lj a_l r_k + δ_lk a_l r_j
+            A = jnp.einsum("jl,lk...->jkl...", eye, ar) + jnp.einsum("kl,lj...->jkl...", eye, ar)
+            aq = a * f2.qd[:d]
+            A = A - 2.0 * aq[:, None, None] * aq[None, :, None] * dph[None, None, :]
+            out = out.at[:d, :d, :d].add(A)
+        return out

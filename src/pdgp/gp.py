@@ -1,0 +1,195 @@
+"""Exact Gaussian-process regression in JAX, float64: factorisation, posterior, NLL, training.
+
+Everything here works on an assembled Gram matrix K (P × P) and a stacked target y (P,) in the
+joint-major layout of :mod:`pdgp.operators` (y[j*m + a] = τ_j of sample a), with a per-output noise
+variance vector (σ² repeated for a multi-output kernel, σ_j² per joint block for independent GPs).
+
+* :func:`cholesky` — Cholesky of K + diag(noise) with escalating jitter; raises
+  :class:`~pdgp.errors.PdgpError` when it never factors.
+* :func:`posterior_alpha`, :func:`posterior_mean`, :func:`posterior_variance`.
+* :func:`nll` — negative log marginal likelihood, jit/grad-friendly (fixed relative jitter).
+* :func:`train` — hyper-parameter optimisation with optax: full-batch L-BFGS (default) or Adam on
+  mini-batches (the authors' recipe); progress bar, NLL trace, NaN → clear error, explicit seed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from pdgp.errors import PdgpError
+
+#: relative jitter (× mean diagonal) added inside the differentiable NLL for round-off safety
+NLL_JITTER = 1e-10
+
+
+def cholesky(K, noise, *, max_tries: int = 10, start: float = 1e-12):
+    """Lower Cholesky factor of K + diag(noise), escalating jitter ×10 from 0 then ``start``·mean
+    diagonal until it factors. Returns (L, jitter_added). Raises PdgpError if it never factors."""
+    K = jnp.asarray(K)
+    A = K + jnp.diag(jnp.broadcast_to(jnp.asarray(noise), (K.shape[0],)))
+    if not bool(jnp.all(jnp.isfinite(A))):
+        raise PdgpError("Gram matrix contains NaN or inf; check the inputs and hyper-parameters")
+    scale = float(jnp.mean(jnp.diag(A)))
+    jitter = 0.0
+    for attempt in range(max_tries + 1):
+        L = jnp.linalg.cholesky(A + jitter * jnp.eye(A.shape[0]))
+        if bool(jnp.all(jnp.isfinite(L))):
+            return L, jitter
+        jitter = start * scale * (10.0**attempt)
+    raise PdgpError(
+        f"Cholesky of the {A.shape[0]}×{A.shape[0]} Gram matrix failed even with jitter "
+        f"{jitter / 10:.3g} (relative {start * 10 ** (max_tries - 1):.1g}); the kernel matrix is "
+        "not positive definite — check for duplicated inputs or an extreme hyper-parameter"
+    )
+
+
+def cho_solve(L, b):
+    """(L Lᵀ)⁻¹ b."""
+    return jax.scipy.linalg.cho_solve((L, True), b)
+
+
+def posterior_alpha(K, y, noise):
+    """α* = (K + diag(noise))⁻¹ y via a jittered Cholesky. Returns (alpha, L)."""
+    L, _ = cholesky(K, noise)
+    return cho_solve(L, jnp.asarray(y)), L
+
+
+def posterior_mean(K_star, alpha):
+    """f̂ = K_{*X} α (any leading shape of K_star, last axis P)."""
+    return jnp.asarray(K_star) @ alpha
+
+
+def posterior_variance(k_star_diag, K_star, L):
+    """diag Cov = k(x*, x*) − diag(K_{*X} (K + Σ)⁻¹ K_{X*}), K_star (Q, P), L the Cholesky factor."""
+    V = jax.scipy.linalg.solve_triangular(L, jnp.asarray(K_star).T, lower=True)
+    return jnp.asarray(k_star_diag) - jnp.sum(V * V, axis=0)
+
+
+def nll(K, y, noise):
+    """Negative log marginal likelihood ½ yᵀA⁻¹y + ½ log|A| + P/2 log 2π, A = K + diag(noise).
+
+    Differentiable and jit-able: a fixed tiny relative jitter stands in for the escalation of
+    :func:`cholesky` (a failed factorisation shows up as NaN and :func:`train` reports it)."""
+    P = K.shape[0]
+    A = K + jnp.diag(jnp.broadcast_to(noise, (P,)))
+    A = A + NLL_JITTER * jnp.mean(jnp.diag(A)) * jnp.eye(P)
+    L = jnp.linalg.cholesky(A)
+    z = jax.scipy.linalg.solve_triangular(L, y, lower=True)
+    return 0.5 * jnp.dot(z, z) + jnp.sum(jnp.log(jnp.diag(L))) + 0.5 * P * jnp.log(2.0 * jnp.pi)
+
+
+@dataclass
+class TrainResult:
+    """Outcome of :func:`train`: final parameters, NLL trace (one value per step; for Adam the
+    mini-batch NLL per sample), method and step count."""
+
+    params: np.ndarray
+    trace: list = field(default_factory=list)
+    method: str = "lbfgs"
+    n_steps: int = 0
+    converged: bool = False
+
+
+def _check_finite(value, grad, step, method):
+    if not (np.isfinite(value) and np.all(np.isfinite(grad))):
+        raise PdgpError(
+            f"hyper-parameter training ({method}) produced a non-finite NLL or gradient at step "
+            f"{step} (NLL={value}); try a smaller learning rate, fewer steps, or check the data "
+            "for NaN/inf and duplicated samples"
+        )
+
+
+def train(
+    loss,
+    params0,
+    n_data: int,
+    *,
+    method: str = "lbfgs",
+    max_steps: int = 100,
+    learning_rate: float = 0.01,
+    batch_size: int = 100,
+    seed: int = 0,
+    progress: bool = True,
+    tol: float = 1e-7,
+    desc: str = "NLL",
+):
+    """Minimise ``loss(params, index)`` over params with optax.
+
+    ``loss(params, idx)`` is the NLL of the data subset ``idx`` (an int array). With
+    ``method="lbfgs"`` the full index is used every step (deterministic; stops when the relative
+    NLL change falls under ``tol``); with ``method="adam"`` each step uses a mini-batch of
+    ``batch_size`` samples drawn without replacement per epoch from ``np.random.default_rng(seed)``
+    (the authors' recipe: Adam, lr 0.01, mini-batches of 100 treated as exact GPs);
+    ``max_steps`` counts optimiser steps for L-BFGS and epochs for Adam.
+    """
+    from tqdm.auto import tqdm
+
+    params = jnp.asarray(params0, dtype=jnp.float64)
+    full = jnp.arange(n_data)
+    trace: list[float] = []
+    if method == "lbfgs":
+        fn = lambda p: loss(p, full)  # noqa: E731
+        opt = optax.lbfgs()
+        value_and_grad = optax.value_and_grad_from_state(fn)
+
+        @jax.jit
+        def step(p, state):
+            v, g = value_and_grad(p, state=state)
+            upd, state = opt.update(g, state, p, value=v, grad=g, value_fn=fn)
+            return optax.apply_updates(p, upd), state, v, g
+
+        state = opt.init(params)
+        converged = False
+        bar = tqdm(range(max_steps), desc=f"{desc} (L-BFGS)", disable=not progress, leave=False)
+        for k in bar:
+            new_params, new_state, v, g = step(params, state)
+            v = float(v)
+            _check_finite(v, np.asarray(g), k, "L-BFGS")
+            trace.append(v)
+            bar.set_postfix(nll=f"{v:.4g}")
+            if not bool(jnp.all(jnp.isfinite(new_params))):
+                _check_finite(float("nan"), np.asarray(g), k, "L-BFGS")
+            params, state = new_params, new_state
+            if k > 0 and abs(trace[-2] - v) <= tol * max(1.0, abs(v)):
+                converged = True
+                break
+        bar.close()
+        final = float(fn(params))
+        _check_finite(final, np.zeros(1), len(trace), "L-BFGS")
+        trace.append(final)
+        return TrainResult(np.asarray(params), trace, "lbfgs", len(trace) - 1, converged)
+
+    if method != "adam":
+        raise PdgpError(f"optimizer must be 'lbfgs' or 'adam', got {method!r}")
+    opt = optax.adam(learning_rate)
+    state = opt.init(params)
+    grad_fn = jax.jit(jax.value_and_grad(loss))
+
+    @jax.jit
+    def apply(p, g, state):
+        upd, state = opt.update(g, state, p)
+        return optax.apply_updates(p, upd), state
+
+    rng = np.random.default_rng(seed)
+    bs = max(1, min(batch_size, n_data))
+    n_batches = n_data // bs  # drop the ragged tail so every batch has one compiled shape
+    bar = tqdm(range(max_steps), desc=f"{desc} (Adam)", disable=not progress, leave=False)
+    k = 0
+    for _epoch in bar:
+        perm = rng.permutation(n_data)
+        for b in range(n_batches):
+            idx = jnp.asarray(np.sort(perm[b * bs : (b + 1) * bs]))
+            v, g = grad_fn(params, idx)
+            v = float(v)
+            _check_finite(v, np.asarray(g), k, "Adam")
+            trace.append(v / bs)
+            params, state = apply(params, g, state)
+            k += 1
+        bar.set_postfix(nll=f"{trace[-1]:.4g}")
+    bar.close()
+    return TrainResult(np.asarray(params), trace, "adam", k, False)

@@ -1,0 +1,604 @@
+"""The user-facing estimator: :class:`GPInverseDynamics` and :func:`load_model`.
+
+    model = GPInverseDynamics(kernel="lip").fit(dataset)          # subset=250 informative samples
+    tau = model.predict(q, qd, qdd)                               # (Q, n)
+    M, c, g = model.dynamics(q, qd)                               # jit-compiled, batched
+    model.save("lip.npz"); same = load_model("lip.npz")
+
+Two kernels:
+
+* ``"lip"`` — the multi-output LIP kernel (:mod:`pdgp.kernels.lip`): GP priors on kinetic and
+  potential energy, torques by the Lagrange operator. Hyper-parameters: θ (133 for 7 joints,
+  initialised at θ₀ = 0, i.e. all weights 1) and one noise std σ, initialised at
+  0.1 · mean std of the training torques. M̂, ĉ, ĝ, T̂, V̂ come from the operator route (M̂ exactly
+  symmetric).
+* ``"rbf"`` — the paper's baseline: one independent GP per joint, ARD lengthscales on the 3n raw
+  inputs, own signal variance and noise (init in :meth:`pdgp.kernels.RBFKernel.init_params`).
+  M̂, ĉ, ĝ by inspection (M̂ not symmetric in general); no energies.
+
+Multi-output layout: joint-major, y[j*m + a] = τ_j of training sample a; α the same (P = n·m).
+
+Training (``fit``): choose the informative subset (:mod:`pdgp.subset`) if ``subset`` is an int
+smaller than the dataset, then minimise the negative log marginal likelihood on it
+(``optimizer="lbfgs"``, full batch, default ``n_steps=200`` iterations — on a 250-sample subset this
+beat Adam mini-batches in accuracy per second; ``optimizer="adam"`` gives the authors' recipe,
+lr 0.01, mini-batches of 100, ``n_steps`` epochs), then α* = (K + Σ)⁻¹ y.
+
+File format (``save`` / :func:`load_model`), version :data:`FORMAT_VERSION`: one NPZ archive,
+no pickled objects (read with ``allow_pickle=False``). Arrays:
+
+    header            uint8   UTF-8 JSON (below)
+    params            float64 hyper-parameters (LIP: [θ, log σ]; RBF: [log ℓ (n·3n), log λ (n), log σ (n)])
+    X_train           float64 (m, 3n) training inputs [q, q̇, q̈]
+    y_train           float64 (P,) stacked targets, joint-major
+    alpha             float64 (P,) coefficients used for prediction
+    alpha_unconstrained float64 (P,) α* of the unconstrained fit
+    q_lower, q_upper  float64 (n,) range of q in the full training dataset
+    subset_index      int64   (m,) indices of the subset in the training dataset (−1 if unknown)
+    nll_trace         float64 NLL per optimiser step
+
+JSON header: ``format`` = "pdgp-model", ``format_version``, ``kernel``, ``n_joints``,
+``package_version``, ``data_sha256`` (SHA-256 of X_train, y_train, params, alpha,
+alpha_unconstrained bytes), ``constraints`` (dict; {} when unconstrained), ``fit`` (dict with
+optimizer, steps, seconds, ...). A newer format version, a checksum mismatch, a missing array or
+a file that is not a pdgp model raises :class:`~pdgp.errors.PdgpError` naming the problem.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import time
+import zipfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from pdgp import gp, operators
+from pdgp.errors import PdgpError
+from pdgp.kernels import LIPKernel, RBFKernel
+from pdgp.kernels.lip import features
+
+FORMAT_NAME = "pdgp-model"
+#: current version of the model file format written by :meth:`GPInverseDynamics.save`
+FORMAT_VERSION = 1
+KERNELS = ("lip", "rbf")
+_ARRAYS = ("params", "X_train", "y_train", "alpha", "alpha_unconstrained", "q_lower", "q_upper",
+           "subset_index", "nll_trace")
+
+
+# --------------------------------------------------------------------------- input validation
+def _as_states(name: str, x, n: int | None):
+    """float64 (Q, n) array from (n,) or (Q, n); PdgpError naming ``name`` otherwise.
+    Returns (array, was_single)."""
+    try:
+        a = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise PdgpError(f"{name} must be a numeric array, got {type(x).__name__}") from exc
+    single = a.ndim == 1
+    if single:
+        a = a[None, :]
+    if a.ndim != 2:
+        raise PdgpError(f"{name} must have shape (n,) or (Q, n), got {a.shape}")
+    if n is not None and a.shape[1] != n:
+        raise PdgpError(f"{name} has {a.shape[1]} joints, the model has {n}")
+    if a.shape[0] == 0:
+        raise PdgpError(f"{name} is empty")
+    if not np.all(np.isfinite(a)):
+        raise PdgpError(f"{name} contains NaN or inf")
+    return a, single
+
+
+def _same_rows(**arrays):
+    rows = {k: v.shape[0] for k, v in arrays.items()}
+    if len(set(rows.values())) > 1:
+        raise PdgpError("arguments must have the same number of rows: " + ", ".join(f"{k}={v}" for k, v in rows.items()))
+
+
+def _check_dataset(dataset):
+    for field in ("q", "qd", "qdd", "tau"):
+        if not hasattr(dataset, field):
+            raise PdgpError(f"dataset must be a pdgp.data.Dataset (missing {field!r})")
+    q = np.asarray(dataset.q, dtype=np.float64)
+    if q.ndim != 2 or q.shape[1] < 1:
+        raise PdgpError(f"dataset.q must be (N, n), got {q.shape}")
+    N, n = q.shape
+    out = {}
+    for field in ("q", "qd", "qdd", "tau"):
+        a = np.asarray(getattr(dataset, field), dtype=np.float64)
+        if a.shape != (N, n):
+            raise PdgpError(f"dataset.{field} must have shape {(N, n)}, got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise PdgpError(f"dataset.{field} contains NaN or inf")
+        out[field] = a
+    if N < 1:
+        raise PdgpError("dataset is empty")
+    return out
+
+
+# --------------------------------------------------------------------------- the estimator
+class GPInverseDynamics:
+    """GP inverse-dynamics estimator τ = f(q, q̇, q̈) with physically meaningful M̂, ĉ, ĝ.
+
+    Parameters
+    ----------
+    kernel : "lip" or "rbf"
+    optimizer : "lbfgs" (full batch on the subset, default) or "adam" (mini-batches)
+    n_steps : L-BFGS iterations or Adam epochs (default 200 for L-BFGS, 300 for Adam); small
+        values (e.g. 5) give a quick end-to-end run; 0 keeps the initial hyper-parameters.
+    learning_rate, batch_size : Adam settings (authors: 0.01 and 100)
+    seed : seed of every random draw (Adam batches); the subset choice is deterministic
+    progress : show a tqdm progress bar during training
+    subset_kernel : kernel driving the informative subset ("lip" by default, see
+        :func:`pdgp.subset.select_informative`)
+
+    Fitted attributes (trailing underscore): ``X_train_``, ``y_train_``, ``params_``,
+    ``alpha_``, ``alpha_unconstrained_``, ``subset_index_``, ``nll_trace_``, ``constraints_``,
+    ``fit_info_``, ``q_lower_``, ``q_upper_``.
+    """
+
+    def __init__(self, kernel: str = "lip", *, optimizer: str = "lbfgs", n_steps: int | None = None,
+                 learning_rate: float = 0.01, batch_size: int = 100, seed: int = 0, progress: bool = True,
+                 subset_kernel: str = "lip"):
+        if kernel not in KERNELS:
+            raise PdgpError(f"kernel must be one of {KERNELS}, got {kernel!r}")
+        if optimizer not in ("lbfgs", "adam"):
+            raise PdgpError(f"optimizer must be 'lbfgs' or 'adam', got {optimizer!r}")
+        if n_steps is not None and (not isinstance(n_steps, (int, np.integer)) or n_steps < 0):
+            raise PdgpError(f"n_steps must be a non-negative integer, got {n_steps!r}")
+        self.kernel = kernel
+        self.optimizer = optimizer
+        self.n_steps = n_steps
+        self.learning_rate = float(learning_rate)
+        self.batch_size = int(batch_size)
+        self.seed = int(seed)
+        self.progress = bool(progress)
+        self.subset_kernel = subset_kernel
+
+    # ------------------------------------------------------------------ basics
+    def __repr__(self):
+        state = f"fitted on {self.X_train_.shape[0]} samples" if self._fitted else "not fitted"
+        return f"GPInverseDynamics(kernel={self.kernel!r}, {state})"
+
+    @property
+    def _fitted(self) -> bool:
+        return hasattr(self, "alpha_")
+
+    def _require_fit(self):
+        if not self._fitted:
+            raise PdgpError("this GPInverseDynamics is not fitted yet; call fit(dataset) first")
+
+    @property
+    def n_joints(self) -> int:
+        """Number of joints n (after fit or load)."""
+        if not hasattr(self, "X_train_"):
+            self._require_fit()
+        return int(self.X_train_.shape[1] // 3)
+
+    def _kernel_obj(self):
+        n = self.X_train_.shape[1] // 3
+        return LIPKernel(n) if self.kernel == "lip" else RBFKernel(n)
+
+    # ------------------------------------------------------------------ fitting
+    def fit(self, dataset, subset=250, seed: int | None = None, n_steps: int | None = None):
+        """Fit to a :class:`~pdgp.data.Dataset`.
+
+        ``subset``: an int m (the m most informative samples if m < len(dataset), else all),
+        "all", or an index array. Then hyper-parameters by marginal likelihood on the subset and
+        α* = (K + Σ)⁻¹ y. Returns self."""
+        arrays = _check_dataset(dataset)
+        N, n = arrays["q"].shape
+        seed = self.seed if seed is None else int(seed)
+        steps = self.n_steps if n_steps is None else int(n_steps)
+        if steps is None:
+            steps = 200 if self.optimizer == "lbfgs" else 300
+        t0 = time.perf_counter()
+        X_all = np.concatenate([arrays["q"], arrays["qd"], arrays["qdd"]], axis=1)
+        if isinstance(subset, str):
+            if subset != "all":
+                raise PdgpError(f"subset must be an int, 'all' or an index array, got {subset!r}")
+            idx = np.arange(N)
+        elif isinstance(subset, (int, np.integer)) and not isinstance(subset, (bool, np.bool_)):
+            if subset < 1:
+                raise PdgpError(f"subset must be a positive integer, got {subset}")
+            if subset < N:
+                from pdgp.subset import select_informative
+
+                idx = select_informative(X_all, int(subset), kernel=self.subset_kernel) if self.subset_kernel != "rbf" \
+                    else select_informative(dataset, int(subset), kernel="rbf")
+            else:
+                idx = np.arange(N)
+        else:
+            idx = np.asarray(subset)
+            if idx.ndim != 1 or idx.size == 0 or not np.issubdtype(idx.dtype, np.integer):
+                raise PdgpError("subset index array must be a non-empty 1-D integer array")
+            if idx.min() < -N or idx.max() >= N:
+                raise PdgpError(f"subset indices must lie in [0, {N}), got range [{idx.min()}, {idx.max()}]")
+            idx = np.mod(idx, N)
+            if np.unique(idx).size != idx.size:
+                raise PdgpError("subset index array contains repeated samples")
+        t_subset = time.perf_counter() - t0
+        X = X_all[idx]
+        Y = arrays["tau"][idx]
+        m = X.shape[0]
+        y = Y.T.reshape(-1)  # joint-major
+        kern = LIPKernel(n) if self.kernel == "lip" else RBFKernel(n)
+        Xj = jnp.asarray(X)
+        Yj = jnp.asarray(Y)
+        if self.kernel == "lip":
+            noise0 = max(0.1 * float(np.mean(Y.std(axis=0))), 1e-4)
+            params0 = np.concatenate([kern.init_params(), [np.log(noise0)]])
+
+            def loss(p, sel):
+                Xs = Xj[sel]
+                K = operators.torque_gram(kern, p[:-1], Xs, Xs)
+                return gp.nll(K, Yj[sel].T.reshape(-1), jnp.exp(2.0 * p[-1]))
+        else:
+            params0 = kern.init_params(X, Y)
+
+            def loss(p, sel):
+                Xs = Xj[sel]
+                _, _, log_noise = kern.unpack(p)
+                Ks = jax.vmap(lambda j: kern.gram_joint(p, j, Xs, Xs))(jnp.arange(n))
+                return jnp.sum(jax.vmap(gp.nll)(Ks, Yj[sel].T, jnp.exp(2.0 * log_noise)))
+
+        t1 = time.perf_counter()
+        if steps > 0:
+            res = gp.train(loss, params0, m, method=self.optimizer, max_steps=steps,
+                           learning_rate=self.learning_rate, batch_size=self.batch_size, seed=seed,
+                           progress=self.progress, desc=f"fit {self.kernel}")
+            params, trace, used = res.params, res.trace, res.n_steps
+        else:
+            params, trace, used = np.asarray(params0), [float(loss(jnp.asarray(params0), jnp.arange(m)))], 0
+        t_train = time.perf_counter() - t1
+        self.X_train_ = X
+        self.y_train_ = y
+        self.params_ = np.asarray(params, dtype=np.float64)
+        self.subset_index_ = np.asarray(idx, dtype=np.int64)
+        self.q_lower_ = arrays["q"].min(axis=0)
+        self.q_upper_ = arrays["q"].max(axis=0)
+        self.nll_trace_ = np.asarray(trace, dtype=np.float64)
+        K = self._compute_gram()
+        alpha, _ = gp.posterior_alpha(K, jnp.asarray(y), jnp.asarray(self.noise_variances()))
+        self._gram = np.asarray(K)
+        self.alpha_unconstrained_ = np.asarray(alpha)
+        self.alpha_ = self.alpha_unconstrained_.copy()
+        self.constraints_ = {}
+        self.fit_info_ = {"optimizer": self.optimizer, "n_steps": int(used), "requested_steps": int(steps),
+                          "seed": seed, "n_dataset": int(N), "n_subset": int(m),
+                          "subset_seconds": t_subset, "train_seconds": t_train,
+                          "total_seconds": time.perf_counter() - t0,
+                          "nll_initial": float(trace[0]) if len(trace) else None,
+                          "nll_final": float(trace[-1]) if len(trace) else None}
+        self._build()
+        return self
+
+    # ------------------------------------------------------------------ GP pieces (interface for constraints)
+    def _theta(self):
+        return jnp.asarray(self.params_[:-1]) if self.kernel == "lip" else jnp.asarray(self.params_)
+
+    def _compute_gram(self):
+        X = jnp.asarray(self.X_train_)
+        kern = self._kernel_obj()
+        if self.kernel == "lip":
+            return jax.jit(lambda th, X: operators.torque_gram(kern, th, X, X))(self._theta(), X)
+        n = kern.n_joints
+        Ks = jax.vmap(lambda j: kern.gram_joint(self._theta(), j, X, X))(jnp.arange(n))
+        return jax.scipy.linalg.block_diag(*[Ks[j] for j in range(n)])
+
+    def gram(self) -> np.ndarray:
+        """K_XX (P, P) on the training subset, without noise, joint-major."""
+        self._require_fit()
+        if getattr(self, "_gram", None) is None:
+            self._gram = np.asarray(self._compute_gram())
+        return self._gram
+
+    def targets(self) -> np.ndarray:
+        """Stacked training torques y (P,), joint-major."""
+        self._require_fit()
+        return self.y_train_
+
+    def noise_variances(self) -> np.ndarray:
+        """Per-output noise variance (P,): σ² repeated (LIP) or σ_j² per joint block (RBF)."""
+        m = self.X_train_.shape[0]
+        if self.kernel == "lip":
+            return np.full(self.n_joints * m, np.exp(2.0 * self.params_[-1]))
+        _, _, log_noise = RBFKernel(self.n_joints).unpack(self.params_)
+        return np.repeat(np.exp(2.0 * np.asarray(log_noise)), m)
+
+    def training_range(self):
+        """(lower (n,), upper (n,)) of the joint positions q in the full training dataset."""
+        self._require_fit()
+        return self.q_lower_.copy(), self.q_upper_.copy()
+
+    @property
+    def hyperparameters(self) -> dict:
+        """Learned hyper-parameters as a dict of numpy arrays (positive values, not logs)."""
+        self._require_fit()
+        n = self.n_joints
+        if self.kernel == "lip":
+            W = LIPKernel(n).weights(self.params_[:-1])
+            return {"a": np.asarray(W.a), "b": np.asarray(W.b), "p": np.asarray(W.p),
+                    "noise_std": float(np.exp(self.params_[-1]))}
+        log_ls, log_var, log_noise = RBFKernel(n).unpack(self.params_)
+        return {"lengthscales": np.exp(np.asarray(log_ls)), "signal_variance": np.exp(np.asarray(log_var)),
+                "noise_std": np.exp(np.asarray(log_noise))}
+
+    def with_alpha(self, alpha, constraints_info: dict):
+        """A NEW fitted estimator with the same hyper-parameters and training set that uses
+        ``alpha`` (P,) for every prediction, and records ``constraints_info`` (saved in the file)."""
+        self._require_fit()
+        a = np.asarray(alpha, dtype=np.float64)
+        if a.shape != self.alpha_.shape:
+            raise PdgpError(f"alpha must have shape {self.alpha_.shape}, got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise PdgpError("alpha contains NaN or inf")
+        if not isinstance(constraints_info, dict):
+            raise PdgpError("constraints_info must be a dict")
+        try:
+            json.dumps(constraints_info)
+        except TypeError as exc:
+            raise PdgpError(f"constraints_info must be JSON-serialisable: {exc}") from exc
+        new = copy.copy(self)
+        new.alpha_ = a.copy()
+        new.constraints_ = copy.deepcopy(constraints_info)
+        new._build()
+        return new
+
+    # ------------------------------------------------------------------ compiled predictors
+    def _build(self):
+        """Compile the prediction functions for the current α; everything that depends only on
+        the training set and α is closed over as constants."""
+        kern = self._kernel_obj()
+        n = kern.n_joints
+        X = jnp.asarray(self.X_train_)
+        alpha = jnp.asarray(self.alpha_)
+        theta = self._theta()
+        self._L = None
+        if self.kernel == "lip":
+            T_hat, V_hat = operators.posterior_energies(kern, theta, X, alpha)
+            M_hat = operators.posterior_inertia(kern, theta, X, alpha)
+            dyn = operators.dynamics_from_energies(T_hat, V_hat, M_hat)
+
+            def torque_maps(Xs):
+                return operators.torque_maps(kern, theta, Xs, X)
+
+            self._kinetic = jax.jit(jax.vmap(T_hat))
+            self._potential = jax.jit(jax.vmap(V_hat))
+            self._inertia = jax.jit(jax.vmap(M_hat))
+            self._dyn = jax.jit(jax.vmap(dyn))
+
+            def prior_diag(Xs):
+                f = features(Xs)
+                B = kern.torque_block(theta, f, f)  # (n, n, Q)
+                return jnp.diagonal(B, axis1=0, axis2=1)  # (Q, n)
+        else:
+            m = X.shape[0]
+
+            def torque_maps(Xs):
+                Ks = jax.vmap(lambda j: kern.gram_joint(theta, j, Xs, X))(jnp.arange(n))  # (n, Q, m)
+                eye = jnp.eye(n)
+                A = eye[None, :, :, None] * jnp.transpose(Ks, (1, 0, 2))[:, :, None, :]  # (Q, j, l, m)
+                return A.reshape(Xs.shape[0], n, n * m)
+
+            def torque(q, qd, qdd):
+                return torque_maps(jnp.concatenate([q, qd, qdd])[None])[0] @ alpha
+
+            def dyn(q, qd):
+                M = operators.inertia_by_inspection(torque, q)
+                return M, operators.coriolis_by_inspection(torque, q, qd), operators.gravity_by_inspection(torque, q)
+
+            self._inertia = jax.jit(jax.vmap(lambda q: operators.inertia_by_inspection(torque, q)))
+            self._dyn = jax.jit(jax.vmap(dyn))
+            self._kinetic = self._potential = None
+            log_var = kern.unpack(theta)[1]
+
+            def prior_diag(Xs):
+                return jnp.broadcast_to(jnp.exp(log_var), (Xs.shape[0], n))
+
+        self._torque_maps = jax.jit(torque_maps)
+        self._predict = jax.jit(lambda Xs: torque_maps(Xs) @ alpha)
+        self._prior_diag = jax.jit(prior_diag)
+
+    def _inputs(self, q, qd, qdd):
+        n = self.n_joints
+        q, single = _as_states("q", q, n)
+        qd, _ = _as_states("qd", qd, n)
+        qdd, _ = _as_states("qdd", qdd, n)
+        _same_rows(q=q, qd=qd, qdd=qdd)
+        return np.concatenate([q, qd, qdd], axis=1), single
+
+    @staticmethod
+    def _out(a, single):
+        a = np.asarray(a)
+        return a[0] if single else a
+
+    # ------------------------------------------------------------------ predictions
+    def predict(self, q, qd, qdd) -> np.ndarray:
+        """Posterior mean torque τ̂ (Q, n) (or (n,) for one state) = K_{xX} α."""
+        self._require_fit()
+        Xs, single = self._inputs(q, qd, qdd)
+        return self._out(self._predict(jnp.asarray(Xs)), single)
+
+    def predict_var(self, q, qd, qdd, include_noise: bool = False) -> np.ndarray:
+        """Posterior variance of each torque (Q, n) (latent f; add σ² with include_noise)."""
+        self._require_fit()
+        Xs, single = self._inputs(q, qd, qdd)
+        if self._L is None:
+            self._L, _ = gp.cholesky(jnp.asarray(self.gram()), jnp.asarray(self.noise_variances()))
+        A = self._torque_maps(jnp.asarray(Xs))  # (Q, n, P)
+        Q, n, P = A.shape
+        var = gp.posterior_variance(self._prior_diag(jnp.asarray(Xs)).reshape(-1), A.reshape(Q * n, P), self._L)
+        var = np.maximum(np.asarray(var).reshape(Q, n), 0.0)
+        if include_noise:
+            var = var + self.noise_variances()[:: self.X_train_.shape[0]][None, :]
+        return self._out(var, single)
+
+    def inertia(self, q) -> np.ndarray:
+        """M̂(q) (Q, n, n) (or (n, n)); LIP: operator route (symmetric), RBF: by inspection."""
+        self._require_fit()
+        q, single = _as_states("q", q, self.n_joints)
+        return self._out(self._inertia(jnp.asarray(q)), single)
+
+    def coriolis(self, q, qd) -> np.ndarray:
+        """ĉ(q, q̇) (Q, n) = τ̂(q, q̇, 0) − ĝ(q)."""
+        return self._dyn_part(q, qd, 1)
+
+    def gravity(self, q) -> np.ndarray:
+        """ĝ(q) (Q, n) = τ̂(q, 0, 0)."""
+        q_, _ = _as_states("q", q, self.n_joints) if self._fitted else (None, None)
+        self._require_fit()
+        return self._dyn_part(q, np.zeros_like(q_) if np.ndim(q) == 2 else np.zeros(self.n_joints), 2)
+
+    def _dyn_part(self, q, qd, k):
+        self._require_fit()
+        q, single = _as_states("q", q, self.n_joints)
+        qd, _ = _as_states("qd", qd, self.n_joints)
+        _same_rows(q=q, qd=qd)
+        return self._out(self._dyn(jnp.asarray(q), jnp.asarray(qd))[k], single)
+
+    def dynamics(self, q, qd):
+        """(M̂ (Q, n, n), ĉ (Q, n), ĝ (Q, n)) in one compiled call; a single state (n,) gives
+        unbatched shapes. Compiled once per batch size."""
+        self._require_fit()
+        q, single = _as_states("q", q, self.n_joints)
+        qd, _ = _as_states("qd", qd, self.n_joints)
+        _same_rows(q=q, qd=qd)
+        M, c, g = self._dyn(jnp.asarray(q), jnp.asarray(qd))
+        return self._out(M, single), self._out(c, single), self._out(g, single)
+
+    def kinetic_energy(self, q, qd) -> np.ndarray:
+        """T̂(q, q̇) (Q,) (LIP only)."""
+        self._require_fit()
+        if self._kinetic is None:
+            raise PdgpError("the RBF model has no energy decomposition; kinetic_energy needs kernel='lip'")
+        q, single = _as_states("q", q, self.n_joints)
+        qd, _ = _as_states("qd", qd, self.n_joints)
+        _same_rows(q=q, qd=qd)
+        return self._out(self._kinetic(jnp.asarray(q), jnp.asarray(qd)), single)
+
+    def potential_energy(self, q) -> np.ndarray:
+        """V̂(q) (Q,) (LIP only; defined up to the GP's zero-mean prior, no additive constant)."""
+        self._require_fit()
+        if self._potential is None:
+            raise PdgpError("the RBF model has no energy decomposition; potential_energy needs kernel='lip'")
+        q, single = _as_states("q", q, self.n_joints)
+        return self._out(self._potential(jnp.asarray(q)), single)
+
+    # ------------------------------------------------------------------ linear maps (constraints)
+    def torque_maps(self, q, qd, qdd) -> np.ndarray:
+        """A (Q, n, P) with τ̂(x_r) = A[r] @ α."""
+        self._require_fit()
+        Xs, _ = self._inputs(q, qd, qdd)
+        return np.asarray(self._torque_maps(jnp.asarray(Xs)))
+
+    def inertia_maps(self, q) -> np.ndarray:
+        """A (Q, n, n, P) with M̂(q_r)[i, j] = A[r, i, j] @ α (LIP: operator route, exactly
+        symmetric; RBF: by inspection)."""
+        self._require_fit()
+        q, _ = _as_states("q", q, self.n_joints)
+        n = self.n_joints
+        if self.kernel == "lip":
+            kern = self._kernel_obj()
+            f = jax.jit(lambda q: operators.inertia_maps(kern, self._theta(), q, jnp.asarray(self.X_train_)))
+            return np.asarray(f(jnp.asarray(q)))
+        A = self._torque_maps(operators.inspection_inputs(jnp.asarray(q)))
+        return np.asarray(operators.inertia_maps_from_torque_maps(A, n))
+
+    # ------------------------------------------------------------------ persistence
+    def _checksum(self) -> str:
+        h = hashlib.sha256()
+        for a in (self.X_train_, self.y_train_, self.params_, self.alpha_, self.alpha_unconstrained_):
+            h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+        return h.hexdigest()
+
+    def save(self, path) -> None:
+        """Write the fitted model to ``path`` (NPZ + JSON header, see module docstring)."""
+        self._require_fit()
+        from pdgp import __version__
+
+        header = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "kernel": self.kernel,
+                  "n_joints": self.n_joints, "package_version": __version__, "data_sha256": self._checksum(),
+                  "constraints": self.constraints_, "fit": self.fit_info_,
+                  "settings": {"optimizer": self.optimizer, "n_steps": self.n_steps,
+                               "learning_rate": self.learning_rate, "batch_size": self.batch_size,
+                               "seed": self.seed, "subset_kernel": self.subset_kernel}}
+        arrays = {name: np.asarray(getattr(self, name + "_")) for name in _ARRAYS if name != "params"}
+        arrays["params"] = self.params_
+        arrays["header"] = np.frombuffer(json.dumps(header).encode("utf-8"), dtype=np.uint8)
+        path = Path(path)
+        with open(path, "wb") as fh:
+            np.savez(fh, **arrays)
+
+
+def _set_arrays(model, arrays):
+    model.params_ = arrays["params"]
+    for name in _ARRAYS:
+        if name != "params":
+            setattr(model, name + "_", arrays[name])
+
+
+def load_model(path) -> GPInverseDynamics:
+    """Read a model written by :meth:`GPInverseDynamics.save`; predictions are bit-identical."""
+    path = Path(path)
+    if not path.is_file():
+        raise PdgpError(f"model file {path} does not exist")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            files = set(z.files)
+            if "header" not in files:
+                raise PdgpError(f"{path} is not a pdgp model file (no header)")
+            raw = {name: np.array(z[name]) for name in files}
+    except PdgpError:
+        raise
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+        raise PdgpError(f"{path} is not a readable pdgp model file: {exc}") from exc
+    try:
+        header = json.loads(raw["header"].astype(np.uint8).tobytes().decode("utf-8"))
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise PdgpError(f"{path}: model header is not valid JSON: {exc}") from exc
+    if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
+        raise PdgpError(f"{path} is not a pdgp model file (format {header.get('format') if isinstance(header, dict) else None!r})")
+    version = header.get("format_version")
+    if not isinstance(version, int):
+        raise PdgpError(f"{path}: model header has no integer format_version")
+    if version > FORMAT_VERSION:
+        raise PdgpError(f"{path}: model format version {version} is newer than this pdgp supports "
+                        f"({FORMAT_VERSION}); upgrade pdgp")
+    kernel = header.get("kernel")
+    if kernel not in KERNELS:
+        raise PdgpError(f"{path}: unknown kernel {kernel!r} in model header")
+    missing = [name for name in _ARRAYS if name not in raw]
+    if missing:
+        raise PdgpError(f"{path}: model file lacks arrays {missing}")
+    arrays = {name: raw[name] for name in _ARRAYS}
+    for name in _ARRAYS:
+        if name != "subset_index" and arrays[name].dtype != np.float64:
+            raise PdgpError(f"{path}: array {name} must be float64, got {arrays[name].dtype}")
+    n = header.get("n_joints")
+    X = arrays["X_train"]
+    if not isinstance(n, int) or X.ndim != 2 or X.shape[1] != 3 * n:
+        raise PdgpError(f"{path}: X_train shape {X.shape} does not match n_joints={n}")
+    P = n * X.shape[0]
+    for name in ("y_train", "alpha", "alpha_unconstrained"):
+        if arrays[name].shape != (P,):
+            raise PdgpError(f"{path}: {name} must have shape ({P},), got {arrays[name].shape}")
+    n_params = LIPKernel(n).n_params + 1 if kernel == "lip" else RBFKernel(n).n_params
+    if arrays["params"].shape != (n_params,):
+        raise PdgpError(f"{path}: params must have shape ({n_params},), got {arrays['params'].shape}")
+    settings = header.get("settings", {})
+    model = GPInverseDynamics(kernel=kernel, optimizer=settings.get("optimizer", "lbfgs"),
+                              n_steps=settings.get("n_steps"), learning_rate=settings.get("learning_rate", 0.01),
+                              batch_size=settings.get("batch_size", 100), seed=settings.get("seed", 0),
+                              progress=False, subset_kernel=settings.get("subset_kernel", "lip"))
+    _set_arrays(model, arrays)
+    if model._checksum() != header.get("data_sha256"):
+        raise PdgpError(f"{path}: data checksum mismatch — the file is corrupt or was modified")
+    model.constraints_ = header.get("constraints", {}) or {}
+    model.fit_info_ = header.get("fit", {}) or {}
+    model._gram = None
+    model._build()
+    return model

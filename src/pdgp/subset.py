@@ -1,0 +1,140 @@
+"""Informative subset selection: greedy information gain = block-pivoted Cholesky.
+
+The rule (DESIGN.md §3): starting from the empty set, repeatedly add the sample a whose n torque
+outputs most increase log det of the noisy Gram matrix of the chosen set,
+
+    gain(a) = log det( S_a + σ² I_n ),   S_a = K_aa − K_aS (K_SS + σ² I)⁻¹ K_Sa,
+
+i.e. the sample with the largest posterior (log-)generalised variance given the samples chosen so
+far. Maintaining the Cholesky factor of K_SS + σ²I column block by column block gives every S_a
+by rank-n downdates, so each step costs one kernel column block K(X, x_a) (N blocks of n × n) and
+one O(N · n² · |S|) product; m steps cost O(N m² n²) flops (times n for the block structure) and
+O(N n · m n) memory for the factor — never an N × N matrix. Ties go to the lowest index, so the
+result is deterministic; chosen samples have their gain set to −∞, so none repeats.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from pdgp.errors import PdgpError
+
+
+def _block_fns(kernel, theta):
+    """(diag(X) -> (N, n, n), cross(X, x) -> (N, n, n)) torque-covariance blocks for a kernel."""
+    from pdgp.kernels import RBFKernel
+    from pdgp.kernels.lip import features
+    from pdgp.operators import pair_block_fn
+
+    n = kernel.n_joints
+    if isinstance(kernel, RBFKernel):
+
+        def cross(X, x):
+            k = jax.vmap(lambda j: jax.vmap(lambda xa: kernel.scalar(theta, j, xa, x))(X))(jnp.arange(n))
+            return jax.vmap(jnp.diag)(k.T)
+
+        def diag(X):
+            k = jnp.exp(kernel.unpack(theta)[1])
+            return jnp.broadcast_to(jnp.diag(k), (X.shape[0], n, n))
+
+    elif hasattr(kernel, "torque_block"):
+
+        def cross(X, x):
+            return jnp.moveaxis(kernel.torque_block(theta, features(X), features(x)[..., None]), -1, 0)
+
+        def diag(X):
+            f = features(X)
+            return jnp.moveaxis(kernel.torque_block(theta, f, f), -1, 0)
+
+    else:
+        block = pair_block_fn(kernel, theta)
+
+        def cross(X, x):
+            return jax.vmap(lambda xa: block(xa, x))(X)
+
+        def diag(X):
+            return jax.vmap(lambda xa: block(xa, xa))(X)
+
+    return jax.jit(diag), jax.jit(cross)
+
+
+def informative_subset(X, m: int, kernel, theta, *, noise_var: float | None = None, relative_noise: float = 1e-4):
+    """Indices of the m most informative rows of X (N, 3n) under ``kernel`` with parameters
+    ``theta``, chosen greedily by log-det gain (see module docstring).
+
+    ``noise_var`` (σ² in the gain) defaults to ``relative_noise`` × the mean prior variance of
+    the outputs, which makes the rule essentially a block-pivoted Cholesky of K while keeping the
+    log-determinants finite. Returns an int64 array of m distinct indices in selection order."""
+    X = np.asarray(X, dtype=float)
+    N = X.shape[0]
+    n = kernel.n_joints
+    if not (isinstance(m, (int, np.integer)) and 1 <= m <= N):
+        raise PdgpError(f"subset size must be an integer in [1, {N}], got {m!r}")
+    diag_fn, cross_fn = _block_fns(kernel, theta)
+    Xj = jnp.asarray(X)
+    S = np.array(diag_fn(Xj))  # (N, n, n) prior blocks
+    if noise_var is None:
+        noise_var = relative_noise * float(np.mean(np.trace(S, axis1=1, axis2=2)) / n)
+    S += noise_var * np.eye(n)
+    L = np.zeros((N, n, m * n))
+    chosen = np.zeros(N, dtype=bool)
+    order = np.empty(m, dtype=np.int64)
+    for t in range(m):
+        sign, logdet = np.linalg.slogdet(S)
+        score = np.where(sign > 0, logdet, -np.inf)
+        score[chosen] = -np.inf
+        a = int(np.argmax(score))  # first maximum: deterministic tie-breaking
+        if not np.isfinite(score[a]):
+            raise PdgpError(f"informative subset: no positive-definite candidate left after {t} picks")
+        r = t * n
+        C = np.array(cross_fn(Xj, Xj[a]))  # (N, n, n) = K(x_b, x_a)
+        C[a] += noise_var * np.eye(n)
+        if r:
+            C -= (L[:, :, :r].reshape(N * n, r) @ L[a, :, :r].T).reshape(N, n, n)
+        try:
+            P = np.linalg.cholesky(0.5 * (C[a] + C[a].T))
+        except np.linalg.LinAlgError as exc:
+            raise PdgpError(f"informative subset: pivot block not positive definite at step {t}") from exc
+        # new factor columns: L_b,new = C_b P^{-T}
+        Lnew = np.linalg.solve(P, C.reshape(N * n, n).T).T.reshape(N, n, n)
+        L[:, :, r : r + n] = Lnew
+        S -= Lnew @ np.swapaxes(Lnew, 1, 2)
+        chosen[a] = True
+        order[t] = a
+    return order
+
+
+def select_informative(dataset, m: int = 250, *, kernel: str | object = "lip", theta=None, noise_var=None):
+    """Informative subset of a :class:`~pdgp.data.Dataset` (or an (N, 3n) input array).
+
+    ``kernel`` is "lip" (default: the LIP kernel at its documented initial hyper-parameters θ₀ = 0,
+    one multi-output physics prior for every model, as the paper chooses one subset), "rbf" (the
+    per-joint RBF kernels at their data-driven initialisation) or a kernel object with ``theta``.
+    Returns int64 indices in selection order; if m ≥ N, all indices 0..N−1."""
+    from pdgp.kernels import LIPKernel, RBFKernel
+
+    X = dataset.inputs() if hasattr(dataset, "inputs") else np.asarray(dataset, dtype=float)
+    if X.ndim != 2 or X.shape[1] % 3:
+        raise PdgpError(f"inputs must be (N, 3n), got shape {X.shape}")
+    if not np.all(np.isfinite(X)):
+        raise PdgpError("inputs contain NaN or inf")
+    N, n = X.shape[0], X.shape[1] // 3
+    if isinstance(m, (bool, np.bool_)) or not isinstance(m, (int, np.integer)) or m < 1:
+        raise PdgpError(f"subset size must be a positive integer, got {m!r}")
+    if m >= N:
+        return np.arange(N, dtype=np.int64)
+    if kernel == "lip":
+        k = LIPKernel(n)
+        theta = k.init_params() if theta is None else theta
+    elif kernel == "rbf":
+        k = RBFKernel(n)
+        if theta is None:
+            Y = dataset.tau if hasattr(dataset, "tau") else np.zeros((N, n))
+            theta = k.init_params(X, Y)
+    else:
+        k = kernel
+        if theta is None:
+            raise PdgpError("a kernel object needs its hyper-parameters theta")
+    return informative_subset(X, int(m), k, theta, noise_var=noise_var)
