@@ -1,0 +1,135 @@
+"""A dense primal-dual interior-point method for the small dual sub-problem of the SDP route.
+
+The sub-problem (see `pdgp.constraints.sdp`) is
+
+    min_λ  q(λ) = ¼ λᵀ G λ + hᵀ λ      s.t.  Λ_b = smat(λ_b) ⪰ 0 for every block b,
+
+with G (m×m) dense PSD and m = t·B small (t = n(n+1)/2 per 7×7 block, B active blocks). Its
+optimality conditions are a monotone semidefinite complementarity problem:
+
+    s = h + ½ G λ,   Λ_b ⪰ 0,  S_b ⪰ 0,  Λ_b S_b = 0,
+
+where S_b is the value of the b-th LMI at the primal point the multipliers imply. This module
+solves it by an infeasible-start Mehrotra predictor-corrector method with the HKM search direction
+(ΔS = σμΛ⁻¹ − S − sym(S ΔΛ Λ⁻¹)); each iteration is one Cholesky factorisation of the SPD matrix
+½G + blockdiag(S ⊛ Λ⁻¹). A general conic solver treats G as a sparse matrix and is several times
+slower at this size; Clarabel remains the fallback and the infeasibility oracle.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+
+from pdgp.constraints._linalg import max_psd_step, smat, svec, sym_kron
+
+
+_DEBUG = False
+
+
+@dataclass(frozen=True)
+class IpmResult:
+    """λ (m,), the implied slacks s = h + ½Gλ (m,), iterations and a status string.
+
+    status: "converged", "diverged" (λ grows without bound: the LMIs are likely infeasible) or
+    "max_iter"/"stalled".
+    """
+
+    lam: np.ndarray
+    s: np.ndarray
+    iterations: int
+    status: str
+
+
+def solve_dual_qp(
+    g: np.ndarray,
+    h: np.ndarray,
+    n: int,
+    *,
+    tol: float = 1e-11,
+    max_iter: int = 100,
+) -> IpmResult:
+    """Solve min ¼λᵀGλ + hᵀλ over products of n×n PSD cones (svec coordinates).
+
+    The data are rescaled so that h and the diagonal of G are O(1) before iterating; `tol` applies
+    to the rescaled residuals (relative complementarity and feasibility).
+    """
+    t = n * (n + 1) // 2
+    m = h.shape[0]
+    nb = m // t
+    h_s = float(np.max(np.abs(h))) or 1.0
+    g_s = float(np.mean(np.diag(g))) or 1.0
+    gn = g / g_s
+    hn = h / h_s
+    kappa = h_s / g_s  # λ = κ λ', s = h_s s'
+    eye = np.broadcast_to(np.eye(n), (nb, n, n))
+    lam_m = eye.copy()
+    s_m = eye.copy()
+    lam = svec(lam_m).reshape(m)
+    s = svec(s_m).reshape(m)
+    nu = n * nb
+    status = "max_iter"
+    it = 0
+    for it in range(1, max_iter + 1):
+        rp = hn + 0.5 * (gn @ lam) - s
+        mu = float(lam @ s) / nu
+        obj = 0.25 * float(lam @ (gn @ lam)) + float(hn @ lam)
+        if np.max(np.abs(rp)) <= tol * (1.0 + np.max(np.abs(hn))) and mu * nu <= tol * abs(obj):
+            status = "converged"
+            it -= 1
+            break
+        if np.max(np.abs(lam)) > 1e12:
+            status = "diverged"
+            break
+        lam_inv = np.linalg.inv(lam_m)
+        f = sym_kron(s_m, lam_inv)
+        mat = 0.5 * gn
+        for b in range(nb):
+            sl = slice(b * t, (b + 1) * t)
+            mat[sl, sl] += f[b]
+        try:
+            chol = scipy.linalg.cho_factor(mat, lower=True, check_finite=False)
+        except np.linalg.LinAlgError:
+            mat[np.diag_indices(m)] += 1e-14 * np.max(np.diag(mat))
+            try:
+                chol = scipy.linalg.cho_factor(mat, lower=True, check_finite=False)
+            except np.linalg.LinAlgError:
+                status = "stalled"
+                break
+
+        def direction(rc_m):
+            rc = svec(rc_m).reshape(m)
+            dlam = scipy.linalg.cho_solve(chol, rc - rp, check_finite=False)
+            ds = rp + 0.5 * (gn @ dlam)
+            return dlam, ds
+
+        # Predictor (affine scaling, σ = 0).
+        dlam_a, ds_a = direction(-s_m)
+        dlam_am = smat(dlam_a.reshape(nb, t), n)
+        ds_am = smat(ds_a.reshape(nb, t), n)
+        step_a = min(1.0, max_psd_step(lam_m, dlam_am), max_psd_step(s_m, ds_am))
+        mu_aff = float((lam + step_a * dlam_a) @ (s + step_a * ds_a)) / nu
+        sigma = min(1.0, (max(mu_aff, 0.0) / mu) ** 3) if mu > 0 else 0.0
+        # Corrector: centring plus the second-order term of the complementarity equation.
+        corr = ds_am @ dlam_am @ lam_inv
+        corr = 0.5 * (corr + np.swapaxes(corr, -1, -2))
+        rc_m = sigma * mu * lam_inv - s_m - corr
+        dlam, ds = direction(rc_m)
+        dlam_m = smat(dlam.reshape(nb, t), n)
+        ds_m = smat(ds.reshape(nb, t), n)
+        step_max = min(max_psd_step(lam_m, dlam_m), max_psd_step(s_m, ds_m))
+        step = min(1.0, 0.99 * step_max)
+        if _DEBUG:
+            print(it, mu, np.max(np.abs(rp)), step_a, sigma, step, obj)
+        if step < 1e-10:
+            status = "stalled"
+            break
+        lam = lam + step * dlam
+        s = s + step * ds
+        lam_m = smat(lam.reshape(nb, t), n)
+        s_m = smat(s.reshape(nb, t), n)
+    lam_out = kappa * lam
+    s_out = h + 0.5 * (g @ lam_out)
+    return IpmResult(lam_out, s_out, it, status)

@@ -1,0 +1,107 @@
+"""Small dense linear-algebra helpers for blocks of symmetric n×n matrices.
+
+Conventions (shared by every solver in this package):
+
+* ``svec`` stacks the upper triangle column by column -- (0,0), (0,1), (1,1), (0,2), ... -- with
+  off-diagonal entries multiplied by √2, so that ``svec(X) · svec(Y) = trace(X Y)``. This is the
+  order and scaling of Clarabel's ``PSDTriangleConeT`` (checked in the tests), and it makes the
+  inner product on svec vectors the trace inner product on matrices.
+* Batched arrays put the block index first: ``(B, n, n)`` matrices, ``(B, t)`` svecs with
+  ``t = n(n+1)/2``.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+SQRT2 = float(np.sqrt(2.0))
+
+
+@lru_cache(maxsize=16)
+def svec_indices(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Row indices, column indices and scale factors of the svec entries of an n×n matrix."""
+    rows, cols = [], []
+    for j in range(n):
+        for i in range(j + 1):
+            rows.append(i)
+            cols.append(j)
+    rows_a = np.array(rows, dtype=np.intp)
+    cols_a = np.array(cols, dtype=np.intp)
+    scale = np.where(rows_a == cols_a, 1.0, SQRT2)
+    for a in (rows_a, cols_a, scale):
+        a.setflags(write=False)
+    return rows_a, cols_a, scale
+
+
+def svec(x: np.ndarray) -> np.ndarray:
+    """svec of a symmetric matrix (..., n, n) -> (..., n(n+1)/2)."""
+    n = x.shape[-1]
+    rows, cols, scale = svec_indices(n)
+    return x[..., rows, cols] * scale
+
+
+def smat(v: np.ndarray, n: int) -> np.ndarray:
+    """Inverse of `svec`: (..., n(n+1)/2) -> symmetric (..., n, n)."""
+    rows, cols, scale = svec_indices(n)
+    out = np.zeros(v.shape[:-1] + (n, n))
+    vals = v / scale
+    out[..., rows, cols] = vals
+    out[..., cols, rows] = vals
+    return out
+
+
+def svec_maps(maps: np.ndarray) -> np.ndarray:
+    """svec of linear maps: (B, n, n, P) -> (B, t, P), so svec(M̂_r(α)) = out[r] @ α."""
+    n = maps.shape[1]
+    rows, cols, scale = svec_indices(n)
+    return maps[:, rows, cols, :] * scale[None, :, None]
+
+
+@lru_cache(maxsize=16)
+def svec_to_vec(n: int) -> np.ndarray:
+    """U (n², t) with vec(X) = U svec(X) for symmetric X (row-major vec); Uᵀ U = I."""
+    rows, cols, _ = svec_indices(n)
+    u = np.zeros((n * n, len(rows)))
+    for k, (i, j) in enumerate(zip(rows, cols)):
+        if i == j:
+            u[i * n + i, k] = 1.0
+        else:
+            u[i * n + j, k] = 1.0 / SQRT2
+            u[j * n + i, k] = 1.0 / SQRT2
+    u.setflags(write=False)
+    return u
+
+
+def sym_kron(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Batched symmetric Kronecker product in svec coordinates.
+
+    Returns F (B, t, t) with F @ svec(X) = svec(½(a X b + b X a)) for symmetric a, b, X.
+    """
+    n = a.shape[-1]
+    u = svec_to_vec(n)
+    # vec(a X b) = (a ⊗ bᵀ) vec(X) in row-major vec; b is symmetric.
+    k = np.einsum("bik,bjl->bijkl", a, b).reshape(a.shape[0], n * n, n * n)
+    k = 0.5 * (k + np.einsum("bik,bjl->bijkl", b, a).reshape(a.shape[0], n * n, n * n))
+    return u.T @ k @ u
+
+
+def apply_maps(maps: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """M̂_r(α) for every block: (B, n, n, P) @ (P,) -> (B, n, n)."""
+    return maps @ alpha
+
+
+def min_eigs(mats: np.ndarray) -> np.ndarray:
+    """Smallest eigenvalue of each symmetric block (B, n, n) -> (B,), by eigen-decomposition."""
+    return np.linalg.eigvalsh(0.5 * (mats + np.swapaxes(mats, -1, -2)))[:, 0]
+
+
+def max_psd_step(x: np.ndarray, dx: np.ndarray) -> float:
+    """Largest t ≥ 0 with x + t·dx ⪰ 0 for every block (B, n, n); inf if unbounded, 0 if x ⪰̸ 0."""
+    w, v = np.linalg.eigh(x)
+    if np.min(w) <= 0.0:
+        return 0.0
+    isq = v / np.sqrt(w)[:, None, :]
+    worst = float(np.min(np.linalg.eigvalsh(np.swapaxes(isq, -1, -2) @ dx @ isq)[:, 0]))
+    return np.inf if worst >= 0.0 else -1.0 / worst

@@ -1,0 +1,149 @@
+"""Entry points: `solve` on a `Problem`, and `constrain` on a fitted model."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pdgp.constraints.ipopt import solve_ipopt
+from pdgp.constraints.points import AdaptiveReport, random_points, solve_adaptive
+from pdgp.constraints.problem import DEFAULT_MARGIN, Problem, make_problem
+from pdgp.constraints.result import ConstraintResult
+from pdgp.constraints.sdp import solve_sdp
+from pdgp.errors import PdgpError
+
+SOLVERS = ("sdp", "ipopt-minors", "ipopt-eig")
+
+
+def solve(problem: Problem, solver: str = "sdp", **opts) -> ConstraintResult:
+    """Solve `problem` with "sdp" (`solve_sdp`), "ipopt-minors" or "ipopt-eig" (`solve_ipopt`).
+
+    ``opts`` go to the solver; ``initial_active`` (an SDP warm start) is dropped for Ipopt.
+    """
+    if solver == "sdp":
+        return solve_sdp(problem, **opts)
+    if solver in ("ipopt-minors", "ipopt-eig"):
+        opts.pop("initial_active", None)
+        return solve_ipopt(problem, kind=solver.split("-", 1)[1], **opts)
+    raise PdgpError(f"solver: expected one of {SOLVERS}, got {solver!r}")
+
+
+def parse_points(points, model_or_box, seed: int = 0):
+    """Resolve a points spec to an array (N, n), or the string "adaptive".
+
+    ``points``: "train", "random:N", "adaptive" or an array (N, n). ``model_or_box``: a model
+    (training configurations and range) or a tuple (train_q, lower, upper).
+    """
+    if isinstance(points, str):
+        if points == "adaptive":
+            return "adaptive"
+        if points == "train":
+            return np.asarray(_train_q(model_or_box), dtype=float)
+        if points.startswith("random:"):
+            text = points.split(":", 1)[1]
+            try:
+                count = int(text)
+            except ValueError:
+                raise PdgpError(f"points: expected 'random:N' with an integer N, got {points!r}") from None
+            if count <= 0:
+                raise PdgpError(f"points: expected N > 0 in 'random:N', got {points!r}")
+            lower, upper = _box_of(model_or_box)
+            return random_points(count, lower, upper, seed)
+        raise PdgpError(f"points: expected 'train', 'random:N', 'adaptive' or an array (N, n), got {points!r}")
+    arr = np.asarray(points, dtype=float)
+    n = _n_joints(model_or_box)
+    if arr.ndim != 2 or arr.shape[1] != n or arr.shape[0] == 0:
+        raise PdgpError(f"points: expected an array of shape (N, {n}) with N > 0, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise PdgpError("points: expected finite configurations")
+    return arr
+
+
+def _train_q(model):
+    if isinstance(model, tuple):
+        return model[0]
+    return np.asarray(model.X_train_)[:, : model.n_joints]
+
+
+def _box_of(model):
+    if isinstance(model, tuple):
+        return model[1], model[2]
+    return model.training_range()
+
+
+def _n_joints(model):
+    if isinstance(model, tuple):
+        return np.asarray(model[1]).size
+    return int(model.n_joints)
+
+
+def constrain(
+    model,
+    points="random:400",
+    solver: str = "sdp",
+    margin: float = DEFAULT_MARGIN,
+    seed: int = 0,
+    **opts,
+):
+    """Constrained coefficients for a fitted GP model: M̂(q_r) ⪰ εI at the constraint points.
+
+    The model must provide gram() (P, P), targets() (P,), noise_variances() (P,),
+    alpha_unconstrained_ (P,), X_train_ (m, 3n) with q in the first n columns, n_joints,
+    training_range() -> (lower, upper), inertia_maps(q (Q, n)) -> (Q, n, n, P) and
+    with_alpha(alpha, constraints_info: dict) -> new model.
+
+    Args:
+        points: "train", "random:N" (uniform in the training range, seeded by `seed`), an array
+            (N, n) or "adaptive" (see `pdgp.constraints.points.solve_adaptive`; its options --
+            probe, add_per_round, max_rounds, n_initial, ... -- may be passed in ``opts`` under
+            the key ``adaptive``, a dict).
+        solver: "sdp" (exact, default), "ipopt-minors" or "ipopt-eig".
+        margin: ε in M̂ ⪰ εI (inertia units; default `DEFAULT_MARGIN`).
+        seed: seed for random and adaptive points.
+        opts: solver options (see `solve_sdp` / `solve_ipopt`).
+
+    Returns:
+        (new_model, result): the model with the constrained α (also when the solve did not
+        converge -- check ``result.succeeded``; the info dict says so) and the `ConstraintResult`.
+    """
+    if solver not in SOLVERS:
+        raise PdgpError(f"solver: expected one of {SOLVERS}, got {solver!r}")
+    if not (isinstance(margin, (int, float, np.floating)) and np.isfinite(margin) and margin >= 0):
+        raise PdgpError(f"margin: expected a finite number >= 0, got {margin!r}")
+    adaptive_opts = dict(opts.pop("adaptive", {}) or {})
+    spec = parse_points(points, model, seed)
+    n = int(model.n_joints)
+    base = make_problem(
+        model.gram(), model.targets(), model.noise_variances(),
+        np.zeros((0, n, n, np.asarray(model.alpha_unconstrained_).size)), margin,
+        alpha_star=np.asarray(model.alpha_unconstrained_, dtype=float),
+    )
+    report: AdaptiveReport | None = None
+    asymmetry = 0.0
+    if isinstance(spec, str):
+        lower, upper = model.training_range()
+
+        def run(problem, active):
+            return solve(problem, solver, initial_active=active, **opts)
+
+        result, q_points, report = solve_adaptive(base, model.inertia_maps, lower, upper, run, seed=seed,
+                                                  **adaptive_opts)
+    else:
+        q_points = spec
+        problem = base.with_maps(np.asarray(model.inertia_maps(q_points)))
+        result = solve(problem, solver, **opts)
+        asymmetry = problem.asymmetry
+    info = {
+        "points": points if isinstance(points, str) else "array",
+        "n_points": int(q_points.shape[0]),
+        "q_points": np.asarray(q_points).tolist(),
+        "solver": solver,
+        "margin": float(margin),
+        "seed": int(seed),
+        "result": result.to_dict(),
+    }
+    if report is not None:
+        info["adaptive"] = report.to_dict()
+    if asymmetry > 0:
+        info["map_asymmetry"] = asymmetry
+    new_model = model.with_alpha(result.alpha, info)
+    return new_model, result

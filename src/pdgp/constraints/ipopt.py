@@ -1,0 +1,294 @@
+"""The paper's route: Ipopt on the constrained problem in α with JAX derivatives (eq. 22).
+
+Two constraint forms per block X_r = M̂_r(α) − εI:
+
+* ``minors``: leading principal minors Δ_d(X_r) ≥ 0, d = 1..n (Sylvester; the paper's choice).
+  Minors scale like λ^d -- about 1e-10 for a 7×7 inertia with eigenvalues near 1e-2 -- which is far
+  below Ipopt's constraint tolerance, so a plain formulation "converges" while M̂ is indefinite. By
+  default each minor is divided by the same minor of a reference matrix R_r (X_r at α* with its
+  eigenvalues replaced by max(|λ|, 1e-3·max|λ|)), making every constraint O(1) near the solution
+  and its violation a *relative* error in each LDLᵀ pivot. ``scaling="pivots"`` uses the pivots
+  Δ_d/Δ_{d−1} (divided by the block scale) instead, ``scaling="none"`` the raw minors (to show the
+  failure mode). Minors are evaluated by a division-free Laplace expansion so that JAX's first and
+  second derivatives exist everywhere, including at singular blocks.
+* ``eig``: λ_min(X_r)/s_r ≥ 0 (s_r = max|λ(X_r(α*))|), derivatives through JAX's eigh.
+
+Derivatives: the objective is an exact quadratic (gradient 2Hδ, Hessian 2H); each constraint is a
+function of the block's svec v_r = S_r α only, so JAX gives its Jacobian (n_c × t) and Hessian
+(t × t) with respect to v_r, chained exactly through the linear map. The Hessian of the Lagrangian
+is therefore exact: Ipopt's Newton steps then converge in tens of iterations, where L-BFGS on a
+1750-variable problem with a dense, badly scaled quadratic needs hundreds.
+
+The constraints are imposed with a small positive lower bound (``slack``, relative units) so that
+Ipopt's own relaxation of bounds (bound_relax_factor) cannot leave the verified M̂ below εI. The
+verified eigenvalues, not Ipopt's status, decide the result: "Solve_Succeeded" with an indefinite
+block is reported as "failed".
+"""
+
+from __future__ import annotations
+
+import time
+from functools import lru_cache
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from pdgp.constraints._linalg import smat, svec, svec_maps
+from pdgp.constraints.problem import Problem, block_min_eigs, max_violation, objective, objective_raw
+from pdgp.constraints.result import ConstraintResult
+from pdgp.constraints.sdp import DEFAULT_FEAS_TOL, active_count
+from pdgp.errors import PdgpError
+
+jax.config.update("jax_enable_x64", True)
+
+_SCALINGS = ("power", "reference", "pivots", "none")
+_IPOPT_LIMIT_CODES = {-1: "maximum iterations", -4: "maximum CPU time", -5: "maximum wall time"}
+
+
+def leading_minors(x):
+    """All leading principal minors Δ_1..Δ_n of x (n, n), as a polynomial (no divisions).
+
+    Laplace expansion along the last row of each leading block, memoised on column subsets: 2^n
+    sub-determinants, so ~n·2^n products (under 10³ for n = 7) instead of n! terms.
+    """
+    n = x.shape[-1]
+    memo = {(): jnp.asarray(1.0, dtype=x.dtype)}
+
+    def det(cols: tuple[int, ...]):
+        if cols in memo:
+            return memo[cols]
+        row = len(cols) - 1
+        total = 0.0
+        for idx, c in enumerate(cols):
+            sign = -1.0 if (row + idx) % 2 else 1.0
+            total = total + sign * x[row, c] * det(cols[:idx] + cols[idx + 1:])
+        memo[cols] = total
+        return total
+
+    return jnp.stack([det(tuple(range(d))) for d in range(1, n + 1)])
+
+
+def _smat_jax(v, n):
+    rows, cols, scale = (np.asarray(a) for a in _svec_idx(n))
+    vals = v / scale
+    x = jnp.zeros((n, n), dtype=v.dtype)
+    x = x.at[rows, cols].set(vals)
+    return x.at[cols, rows].set(vals)
+
+
+@lru_cache(maxsize=8)
+def _svec_idx(n):
+    from pdgp.constraints._linalg import svec_indices
+
+    return svec_indices(n)
+
+
+@lru_cache(maxsize=16)
+def _constraint_kernels(kind: str, scaling: str, n: int):
+    """jit-compiled batched (value, Jacobian, weighted Hessian) of the per-block constraints.
+
+    Each takes v (B, t) -- svec of X_r = M̂_r − εI -- and ref (B, n) per-block normalisers.
+    """
+
+    def cons(v, ref):
+        x = _smat_jax(v, n)
+        if kind == "eig":
+            return jnp.linalg.eigvalsh(x)[:1] / ref[0]
+        minors = leading_minors(x)
+        if scaling == "pivots":
+            prev = jnp.concatenate([jnp.ones(1, dtype=v.dtype), minors[:-1]])
+            return minors / prev / ref
+        return minors / ref
+
+    def weighted(v, ref, mu):
+        return jnp.dot(mu, cons(v, ref))
+
+    f = jax.jit(jax.vmap(cons))
+    jac = jax.jit(jax.vmap(jax.jacfwd(cons)))
+    hess = jax.jit(jax.vmap(jax.hessian(weighted)))
+    return f, jac, hess
+
+
+def _references(x_star: np.ndarray, kind: str, scaling: str) -> np.ndarray:
+    """Per-block normalisers (B, n) from X_r(α*) (B, n, n); see the module docstring."""
+    nb, n, _ = x_star.shape
+    w, v = np.linalg.eigh(x_star)
+    top = np.max(np.abs(w), axis=1)
+    top = np.where(top > 0, top, 1.0)
+    if kind == "eig" or scaling == "pivots":
+        return np.repeat(top[:, None], n, axis=1)
+    if scaling == "none":
+        return np.ones((nb, n))
+    if scaling == "power":
+        return top[:, None] ** np.arange(1, n + 1)[None, :]
+    floor = 1e-3 * top
+    wr = np.maximum(np.abs(w), floor[:, None])
+    ref_m = np.einsum("bij,bj,bkj->bik", v, wr, v)
+    ref = np.stack([np.linalg.det(ref_m[:, :d, :d]) for d in range(1, n + 1)], axis=1)
+    return np.where(ref > 0, ref, 1.0)
+
+
+class _Nlp:
+    """cyipopt callbacks; arrays precomputed once, JAX only for the per-block constraint maths."""
+
+    def __init__(self, problem: Problem, kind: str, scaling: str, exact_hessian: bool):
+        self.p = problem
+        n = problem.n_joints
+        self.n = n
+        self.t = n * (n + 1) // 2
+        self.nc = 1 if kind == "eig" else n
+        self.sv = svec_maps(problem.maps)  # (B, t, P)
+        self.shift = svec(problem.margin * np.eye(n))  # svec(εI)
+        self.h = problem.gram @ (problem.gram / problem.noise[:, None]) + problem.gram
+        self.h = 0.5 * (self.h + self.h.T)
+        kstar = problem.gram @ problem.alpha_star
+        self.grad_star = 2.0 * (problem.gram @ ((kstar - problem.targets) / problem.noise) + kstar)
+        x_star = problem.maps @ problem.alpha_star - problem.margin * np.eye(n)
+        self.ref = _references(x_star, kind, scaling)
+        self.f, self.jac, self.hess = _constraint_kernels(kind, scaling, n)
+        self.exact_hessian = exact_hessian
+        nb, pdim = problem.n_blocks, problem.n_params
+        self.jac_rows, self.jac_cols = np.unravel_index(np.arange(nb * self.nc * pdim), (nb * self.nc, pdim))
+        self.hess_rows, self.hess_cols = np.tril_indices(pdim)
+        self.iterations = 0
+
+    def _v(self, x):
+        return self.sv @ x - self.shift  # (B, t)
+
+    def objective(self, x):
+        d = x - self.p.alpha_star
+        return float(d @ self.grad_star + d @ (self.h @ d))
+
+    def gradient(self, x):
+        return self.grad_star + 2.0 * (self.h @ (x - self.p.alpha_star))
+
+    def constraints(self, x):
+        return np.asarray(self.f(self._v(x), self.ref)).reshape(-1)
+
+    def jacobianstructure(self):
+        return self.jac_rows, self.jac_cols
+
+    def jacobian(self, x):
+        jv = np.asarray(self.jac(self._v(x), self.ref))  # (B, nc, t)
+        return np.einsum("bct,btp->bcp", jv, self.sv, optimize=True).reshape(-1)
+
+    def hessianstructure(self):
+        return self.hess_rows, self.hess_cols
+
+    def hessian(self, x, lagrange, obj_factor):
+        mu = np.asarray(lagrange).reshape(-1, self.nc)
+        hv = np.asarray(self.hess(self._v(x), self.ref, mu))  # (B, t, t)
+        hv = np.nan_to_num(hv)
+        tmp = np.einsum("bst,btp->bsp", hv, self.sv, optimize=True)
+        full = 2.0 * obj_factor * self.h + self.sv.reshape(-1, self.sv.shape[-1]).T @ tmp.reshape(-1, tmp.shape[-1])
+        return full[self.hess_rows, self.hess_cols]
+
+    def intermediate(self, alg_mod, iter_count, *args):
+        self.iterations = int(iter_count)
+        return True
+
+
+def solve_ipopt(
+    problem: Problem,
+    kind: str = "minors",
+    *,
+    scaling: str = "reference",
+    exact_hessian: bool = True,
+    slack: float = 1e-7,
+    tol: float = 1e-9,
+    max_iter: int = 500,
+    max_wall_time: float | None = None,
+    feas_tol: float = DEFAULT_FEAS_TOL,
+    print_level: int = 0,
+    options: dict | None = None,
+) -> ConstraintResult:
+    """Solve the constrained problem with Ipopt, warm-started at α*, and verify by eigh.
+
+    Args:
+        problem: the problem.
+        kind: "minors" (solver name "ipopt-minors") or "eig" ("ipopt-eig").
+        scaling: minors normalisation, "reference" (default), "pivots" or "none".
+        exact_hessian: exact Lagrangian Hessian (default) or Ipopt's L-BFGS.
+        slack: lower bound of each normalised constraint (0 for the plain formulation).
+        tol, max_iter, max_wall_time, print_level: Ipopt's options of those names.
+        feas_tol: verified max violation accepted as feasible.
+        options: further Ipopt options.
+    """
+    import cyipopt
+
+    if kind not in ("minors", "eig"):
+        raise PdgpError(f"kind: expected 'minors' or 'eig', got {kind!r}")
+    if scaling not in _SCALINGS:
+        raise PdgpError(f"scaling: expected one of {_SCALINGS}, got {scaling!r}")
+    solver_name = f"ipopt-{kind}"
+    t0 = time.perf_counter()
+    eps = problem.margin
+    eig0 = block_min_eigs(problem, problem.alpha_star)
+    before = objective(problem, problem.alpha_star)
+    common = dict(
+        objective_before=before,
+        objective_scaling=problem.objective_scaling,
+        min_eig_before=float(np.min(eig0)) if eig0.size else float("inf"),
+        n_constraints=problem.n_blocks,
+        solver=solver_name,
+        margin=eps,
+    )
+    if problem.n_blocks == 0 or np.all(eig0 >= eps):
+        return ConstraintResult(
+            status="converged", alpha=problem.alpha_star.copy(), objective_after=before,
+            max_violation=max_violation(problem, eig0), min_eig=common["min_eig_before"],
+            n_active=active_count(problem, problem.alpha_star), iterations=0, wall_time_s=time.perf_counter() - t0,
+            message="no constraint is violated at the unconstrained optimum; alpha = alpha*", **common,
+        )
+    nlp = _Nlp(problem, kind, scaling, exact_hessian)
+    m = problem.n_blocks * nlp.nc
+    ipopt_problem = cyipopt.Problem(
+        n=problem.n_params, m=m, problem_obj=nlp,
+        lb=None, ub=None, cl=np.full(m, slack), cu=np.full(m, 2e19),
+    )
+    ipopt_problem.add_option("print_level", int(print_level))
+    ipopt_problem.add_option("tol", float(tol))
+    ipopt_problem.add_option("max_iter", int(max_iter))
+    ipopt_problem.add_option("sb", "yes")
+    ipopt_problem.add_option("mu_strategy", "adaptive")
+    if max_wall_time is not None:
+        ipopt_problem.add_option("max_wall_time", float(max_wall_time))
+    if not exact_hessian:
+        ipopt_problem.add_option("hessian_approximation", "limited-memory")
+    for key, value in (options or {}).items():
+        ipopt_problem.add_option(key, value)
+    alpha, info = ipopt_problem.solve(problem.alpha_star.copy())
+    alpha = np.asarray(alpha, dtype=float)
+    code = int(info["status"])
+    ipopt_msg = info["status_msg"].decode() if isinstance(info["status_msg"], bytes) else str(info["status_msg"])
+    eig = block_min_eigs(problem, alpha)
+    viol = max_violation(problem, eig)
+    if not np.all(np.isfinite(alpha)):
+        status, message = "failed", f"Ipopt returned non-finite coefficients ({ipopt_msg})"
+    elif code in (0, 1):
+        if viol <= feas_tol:
+            status, message = "converged", f"Ipopt: {ipopt_msg}; verified max violation {viol:.3e}"
+        else:
+            status = "failed"
+            message = (f"Ipopt reported '{ipopt_msg}' but the verified min eigenvalue is {np.min(eig):.3e} "
+                       f"(max violation {viol:.3e} > feas_tol {feas_tol:.1e})")
+    elif code in _IPOPT_LIMIT_CODES:
+        status = "iteration_limit"
+        message = f"Ipopt stopped at its {_IPOPT_LIMIT_CODES[code]}; verified max violation {viol:.3e}"
+    elif code == 2:
+        status = "infeasible"
+        message = f"Ipopt: {ipopt_msg} (local infeasibility, not a certificate)"
+    else:
+        status, message = "failed", f"Ipopt: {ipopt_msg} (status {code})"
+    after = problem.objective_scale * (objective_raw(problem, problem.alpha_star) + nlp.objective(alpha)) \
+        if np.all(np.isfinite(alpha)) else float("nan")
+    return ConstraintResult(
+        status=status, alpha=alpha, objective_after=after, max_violation=viol,
+        min_eig=float(np.min(eig)) if np.all(np.isfinite(eig)) else float("nan"),
+        n_active=active_count(problem, alpha) if np.all(np.isfinite(alpha)) else 0, iterations=nlp.iterations,
+        wall_time_s=time.perf_counter() - t0, message=message,
+        info={"ipopt_status": code, "ipopt_message": ipopt_msg, "scaling": scaling,
+              "exact_hessian": exact_hessian, "slack": slack},
+        **common,
+    )

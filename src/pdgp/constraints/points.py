@@ -1,0 +1,196 @@
+"""Constraint configurations: uniform random points in a box, and adaptive placement.
+
+Adaptive placement: constraints only hold at the chosen configurations, so after each solve a
+large seeded random probe of the box (evaluated in chunks, λ_min of M̂(q) only) plus a few steps of
+bounded local minimisation of λ_min from the worst probe points looks for configurations with
+λ_min(M̂) < ε; the worst few are added and the problem re-solved, warm-started from the previous
+active set, until a probe finds nothing below ``accept`` or a budget is spent.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+import scipy.optimize
+
+from pdgp.constraints._linalg import min_eigs
+from pdgp.constraints.problem import Problem
+from pdgp.constraints.result import ConstraintResult
+from pdgp.errors import PdgpError
+
+
+def random_points(n_points: int, lower, upper, seed: int = 0) -> np.ndarray:
+    """`n_points` configurations uniform in the box [lower, upper] (each (n,)), seeded."""
+    if not isinstance(n_points, (int, np.integer)) or n_points <= 0:
+        raise PdgpError(f"n_points: expected a positive integer, got {n_points!r}")
+    lo, hi = _box(lower, upper)
+    rng = np.random.default_rng(seed)
+    return lo + (hi - lo) * rng.random((int(n_points), lo.size))
+
+
+def _box(lower, upper) -> tuple[np.ndarray, np.ndarray]:
+    lo = np.atleast_1d(np.asarray(lower, dtype=float))
+    hi = np.atleast_1d(np.asarray(upper, dtype=float))
+    if lo.shape != hi.shape or lo.ndim != 1 or not np.all(np.isfinite(lo)) or not np.all(np.isfinite(hi)):
+        raise PdgpError("lower/upper: expected finite arrays of the same shape (n,)")
+    if np.any(hi < lo):
+        raise PdgpError("lower/upper: expected lower <= upper in every coordinate")
+    return lo, hi
+
+
+def probe_min_eigs(
+    maps_at: Callable[[np.ndarray], np.ndarray],
+    alpha: np.ndarray,
+    q: np.ndarray,
+    chunk: int = 256,
+) -> np.ndarray:
+    """λ_min(M̂(q)) for many configurations q (Q, n), evaluating the maps `chunk` at a time."""
+    out = np.empty(q.shape[0])
+    for start in range(0, q.shape[0], chunk):
+        stop = min(start + chunk, q.shape[0])
+        out[start:stop] = min_eigs(np.asarray(maps_at(q[start:stop])) @ alpha)
+    return out
+
+
+def refine_worst(
+    maps_at: Callable[[np.ndarray], np.ndarray],
+    alpha: np.ndarray,
+    starts: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    max_iter: int = 10,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Local minimisation of λ_min(M̂(q)) over the box from each start (L-BFGS-B, numeric
+    gradient); returns the refined points and their λ_min."""
+    bounds = list(zip(lower, upper))
+    pts, vals = [], []
+    for q0 in starts:
+        res = scipy.optimize.minimize(
+            lambda q: float(min_eigs(np.asarray(maps_at(q[None, :])) @ alpha)[0]),
+            q0, method="L-BFGS-B", bounds=bounds, options={"maxiter": max_iter},
+        )
+        pts.append(np.clip(res.x, lower, upper))
+        vals.append(float(res.fun))
+    return np.array(pts), np.array(vals)
+
+
+@dataclass(frozen=True)
+class AdaptiveReport:
+    """What adaptive placement did: rounds, points added, the final probe's min eigenvalue."""
+
+    passed: bool
+    rounds: int
+    points_added: int
+    n_points: int
+    probe_size: int
+    final_probe_min_eig: float
+    accept: float
+    history: list[dict[str, Any]] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "passed": self.passed, "rounds": self.rounds, "points_added": self.points_added,
+            "n_points": self.n_points, "probe_size": self.probe_size,
+            "final_probe_min_eig": float(self.final_probe_min_eig), "accept": float(self.accept),
+            "history": self.history,
+        }
+
+
+def solve_adaptive(
+    base: Problem,
+    maps_at: Callable[[np.ndarray], np.ndarray],
+    lower,
+    upper,
+    solve: Callable[[Problem, np.ndarray | None], ConstraintResult],
+    *,
+    initial_points: np.ndarray | None = None,
+    n_initial: int = 50,
+    probe: int = 100_000,
+    chunk: int = 256,
+    add_per_round: int = 10,
+    refine: int = 5,
+    max_rounds: int = 10,
+    max_points: int = 2000,
+    accept: float | None = None,
+    seed: int = 0,
+) -> tuple[ConstraintResult, np.ndarray, AdaptiveReport]:
+    """Adaptive constraint placement.
+
+    Args:
+        base: the problem's objective (its maps are replaced by those of the current points).
+        maps_at: q (Q, n) -> A (Q, n, n, P).
+        lower, upper: the box to search.
+        solve: solver, called as solve(problem, active) with the indices of the previous round's
+            active points (None in the first round) as a warm start.
+        initial_points: starting points (default: `n_initial` random points).
+        probe: probe size per round (≥ 1e5 to claim a pass in the issue's sense).
+        add_per_round: most points added per round; refine: local searches per round.
+        max_rounds, max_points: budget.
+        accept: a probe passes when its min eigenvalue is ≥ accept; default ε/2, because the
+            constraint holds exactly at the points and λ_min may dip slightly between them.
+        seed: seeds the initial points and each round's probe (seed + round).
+
+    Returns: (result of the last solve, the constraint points, report).
+    """
+    lo, hi = _box(lower, upper)
+    eps = base.margin
+    accept = 0.5 * eps if accept is None else float(accept)
+    pts = random_points(n_initial, lo, hi, seed) if initial_points is None else np.asarray(initial_points, float)
+    history: list[dict[str, Any]] = []
+    result = None
+    active_prev = None
+    added = 0
+    rounds = 0
+    final_min = -np.inf
+    passed = False
+    while True:
+        rounds += 1
+        t0 = time.perf_counter()
+        problem = base.with_maps(np.asarray(maps_at(pts)))
+        result = solve(problem, active_prev)
+        if not result.succeeded:
+            history.append({"round": rounds, "n_points": int(pts.shape[0]), "status": result.status})
+            break
+        eig_pts = min_eigs(problem.maps @ result.alpha)
+        active_prev = np.flatnonzero(eig_pts - eps <= 1e-6 * max(eps, 1e-12) + 1e-9)
+        rng = np.random.default_rng(seed + 1000 + rounds)
+        qs = lo + (hi - lo) * rng.random((int(probe), lo.size))
+        vals = probe_min_eigs(maps_at, result.alpha, qs, chunk)
+        worst = np.argsort(vals)[: max(refine, add_per_round)]
+        cand_q, cand_v = qs[worst], vals[worst]
+        if refine > 0:
+            rq, rv = refine_worst(maps_at, result.alpha, qs[worst[:refine]], lo, hi)
+            cand_q = np.concatenate([rq, cand_q])
+            cand_v = np.concatenate([rv, cand_v])
+        final_min = float(min(np.min(vals), np.min(cand_v)))
+        history.append({"round": rounds, "n_points": int(pts.shape[0]), "status": result.status,
+                        "probe_min_eig": final_min, "solve_time_s": result.wall_time_s,
+                        "round_time_s": time.perf_counter() - t0})
+        if final_min >= accept:
+            passed = True
+            break
+        if rounds >= max_rounds or pts.shape[0] >= max_points:
+            break
+        below = np.argsort(cand_v)
+        below = below[cand_v[below] < eps]
+        new = _dedupe(cand_q[below], pts, tol=1e-9 * float(np.max(hi - lo) or 1.0))[:add_per_round]
+        new = new[: max(0, max_points - pts.shape[0])]
+        if new.shape[0] == 0:
+            break
+        pts = np.concatenate([pts, new])
+        added += new.shape[0]
+    report = AdaptiveReport(passed, rounds, added, int(pts.shape[0]), int(probe), final_min, accept, history)
+    return result, pts, report
+
+
+def _dedupe(cands: np.ndarray, existing: np.ndarray, tol: float) -> np.ndarray:
+    keep = []
+    pool = [p for p in existing]
+    for c in cands:
+        if all(np.max(np.abs(c - p)) > tol for p in pool):
+            keep.append(c)
+            pool.append(c)
+    return np.array(keep).reshape(-1, existing.shape[1])

@@ -1,0 +1,207 @@
+"""The constrained-learning problem in numbers (paper eqs. 20-22), independent of any GP code.
+
+Given a PSD Gram K (P×P), targets y (P,), per-output noise variances d (P,) and linear maps
+A (N_c, n, n, P) with M̂_r(α) = A[r] @ α, the problem is
+
+    min_α  J(α) = (y − Kα)ᵀ D⁻¹ (y − Kα) + αᵀ K α     s.t.  M̂_r(α) ⪰ ε I,  r = 1..N_c.
+
+J's unconstrained minimiser is the GP posterior α* = (K + D)⁻¹ y. With D = σ²I, σ²·J is the paper's
+‖y − Kα‖² + σ² αᵀKα; results report that *paper scaling* whenever d is constant and the
+noise-whitened J otherwise (the result says which).
+
+Around α*, J(α* + δ) = J(α*) + 2δᵀ g* + δᵀ H δ with H = K D⁻¹ K + K and g* = Hα* − K D⁻¹ y (zero up
+to round-off). Objectives are evaluated in that form: the increment δᵀHδ is tiny next to J(α*) and
+would drown in cancellation if J were recomputed from scratch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+
+from pdgp.constraints._linalg import min_eigs
+from pdgp.errors import PdgpError
+
+#: Default margin ε in M̂ ⪰ εI, in the units of the inertia matrix (kg·m² for revolute joints).
+#: 1e-3 kg·m² is about the rotor/link inertia of a small wrist joint: large enough that "positive
+#: definite" survives round-off and the gaps between constraint points, small enough that it never
+#: binds on a physically plausible estimate of a manipulator's inertia (whose smallest eigenvalue
+#: is typically 1e-2 .. 1 kg·m²).
+DEFAULT_MARGIN = 1e-3
+
+#: Relative eigenvalue cut-off for range(K): directions of H with eigenvalue below this times the
+#: largest are numerically in the null space of K and change no prediction.
+RANGE_RTOL = 1e-12
+
+
+@dataclass(frozen=True)
+class Problem:
+    """A validated constrained-learning problem. Build it with `make_problem`.
+
+    Attributes:
+        gram: K (P, P), symmetric PSD.
+        targets: y (P,).
+        noise: d (P,), positive noise variances (D = diag(d)).
+        maps: A (N_c, n, n, P), symmetrised in (i, j).
+        margin: ε ≥ 0.
+        alpha_star: the unconstrained minimiser (K + D)⁻¹ y.
+        asymmetry: max |A − Aᵀ| / max |A| of the maps as given (0 for a symmetric map).
+    """
+
+    gram: np.ndarray
+    targets: np.ndarray
+    noise: np.ndarray
+    maps: np.ndarray
+    margin: float
+    alpha_star: np.ndarray
+    asymmetry: float
+
+    @property
+    def n_params(self) -> int:
+        return self.gram.shape[0]
+
+    @property
+    def n_blocks(self) -> int:
+        return self.maps.shape[0]
+
+    @property
+    def n_joints(self) -> int:
+        return self.maps.shape[1]
+
+    @property
+    def constant_noise(self) -> bool:
+        return bool(np.all(self.noise == self.noise[0]))
+
+    @property
+    def objective_scale(self) -> float:
+        """Factor from the noise-whitened J to the reported objective (σ² or 1)."""
+        return float(self.noise[0]) if self.constant_noise else 1.0
+
+    @property
+    def objective_scaling(self) -> str:
+        """Which objective the results report."""
+        if self.constant_noise:
+            return "paper: ||y - K a||^2 + sigma^2 a^T K a"
+        return "noise-whitened: (y - K a)^T D^-1 (y - K a) + a^T K a"
+
+    def with_maps(self, maps: np.ndarray) -> "Problem":
+        """The same objective with other constraint maps (new points); α* is reused."""
+        return make_problem(self.gram, self.targets, self.noise, maps, self.margin, self.alpha_star)
+
+
+def make_problem(
+    gram,
+    targets,
+    noise_variances,
+    maps,
+    margin: float = DEFAULT_MARGIN,
+    alpha_star=None,
+) -> Problem:
+    """Validate the arrays and build a `Problem`.
+
+    ``noise_variances`` may be a scalar σ² or a (P,) vector. A map that is not symmetric in (i, j)
+    is replaced by its symmetric part (M̂ ⪰ εI only constrains the symmetric part); the relative
+    asymmetry is kept in ``Problem.asymmetry`` so callers can report it. ``alpha_star`` defaults to
+    (K + D)⁻¹ y by Cholesky.
+    """
+    k = np.asarray(gram, dtype=float)
+    y = np.asarray(targets, dtype=float)
+    if k.ndim != 2 or k.shape[0] != k.shape[1]:
+        raise PdgpError(f"gram: expected a square (P, P) matrix, got shape {k.shape}")
+    p = k.shape[0]
+    if y.shape != (p,):
+        raise PdgpError(f"targets: expected shape ({p},), got {y.shape}")
+    d = np.asarray(noise_variances, dtype=float)
+    if d.ndim == 0:
+        d = np.full(p, float(d))
+    if d.shape != (p,):
+        raise PdgpError(f"noise_variances: expected a scalar or shape ({p},), got {d.shape}")
+    if not np.all(np.isfinite(d)) or np.any(d <= 0):
+        raise PdgpError("noise_variances: expected positive finite values")
+    a = np.asarray(maps, dtype=float)
+    if a.ndim != 4 or a.shape[1] != a.shape[2] or a.shape[3] != p:
+        raise PdgpError(f"maps: expected shape (N_c, n, n, {p}), got {a.shape}")
+    if not (np.isfinite(margin) and margin >= 0):
+        raise PdgpError(f"margin: expected a finite number >= 0, got {margin!r}")
+    if not (np.all(np.isfinite(k)) and np.all(np.isfinite(y)) and np.all(np.isfinite(a))):
+        raise PdgpError("gram, targets and maps must be finite")
+    k = 0.5 * (k + k.T)
+    a_t = np.swapaxes(a, 1, 2)
+    top = float(np.max(np.abs(a))) if a.size else 0.0
+    asym = float(np.max(np.abs(a - a_t))) / top if top > 0 else 0.0
+    a = 0.5 * (a + a_t) if asym > 0 else a
+    if alpha_star is None:
+        factor = scipy.linalg.cho_factor(k + np.diag(d), lower=True, check_finite=False)
+        alpha_star = scipy.linalg.cho_solve(factor, y, check_finite=False)
+    alpha_star = np.asarray(alpha_star, dtype=float)
+    if alpha_star.shape != (p,):
+        raise PdgpError(f"alpha_star: expected shape ({p},), got {alpha_star.shape}")
+    return Problem(k, y, d, a, float(margin), alpha_star, asym)
+
+
+def objective_raw(problem: Problem, alpha: np.ndarray) -> float:
+    """Noise-whitened J(α), evaluated directly (use `objective` for reporting)."""
+    r = problem.targets - problem.gram @ alpha
+    return float(r @ (r / problem.noise) + alpha @ (problem.gram @ alpha))
+
+
+def objective_increment(problem: Problem, alpha: np.ndarray) -> float:
+    """J(α) − J(α*) in noise-whitened units, by the exact expansion around α*."""
+    delta = alpha - problem.alpha_star
+    kd = problem.gram @ delta
+    kstar = problem.gram @ problem.alpha_star
+    grad_star = 2.0 * (problem.gram @ ((kstar - problem.targets) / problem.noise) + kstar)
+    return float(delta @ grad_star + kd @ (kd / problem.noise) + delta @ kd)
+
+
+def objective(problem: Problem, alpha: np.ndarray) -> float:
+    """Reported objective at α (paper scaling when the noise is constant, see module docstring)."""
+    base = objective_raw(problem, problem.alpha_star)
+    return problem.objective_scale * (base + objective_increment(problem, alpha))
+
+
+def block_min_eigs(problem: Problem, alpha: np.ndarray) -> np.ndarray:
+    """λ_min(M̂_r(α)) for every constraint block, by eigen-decomposition."""
+    return min_eigs(problem.maps @ alpha)
+
+
+def max_violation(problem: Problem, eigs: np.ndarray) -> float:
+    """max_r max(0, ε − λ_min(M̂_r)); 0 when there are no blocks."""
+    if eigs.size == 0:
+        return 0.0
+    return float(max(0.0, np.max(problem.margin - eigs)))
+
+
+@dataclass(frozen=True)
+class Whitening:
+    """α = α* + W (z − z*): J(α) − J(α*) = ‖z − z*‖² for α − α* in range(K) (noise-whitened J).
+
+    ``w`` is (P, P') with P' the numerical rank of H = K D⁻¹ K + K; W = V Λ^{-1/2} for the
+    eigen-decomposition H = V Λ Vᵀ restricted to eigenvalues above RANGE_RTOL·λ_max.
+    """
+
+    w: np.ndarray
+    rank: int
+
+
+def whiten(problem: Problem) -> Whitening:
+    """Whitening of the objective on range(K): one P×P symmetric eigen-decomposition.
+
+    For constant noise σ², H = K(K + σ²I)/σ² shares K's eigenvectors, so K is decomposed directly;
+    otherwise H itself is.
+    """
+    k = problem.gram
+    if problem.constant_noise:
+        s, v = scipy.linalg.eigh(k, driver="evd", check_finite=False)
+        s = np.clip(s, 0.0, None)
+        lam = s * (s + problem.noise[0]) / problem.noise[0]
+    else:
+        h = k @ (k / problem.noise[:, None]) + k
+        lam, v = scipy.linalg.eigh(0.5 * (h + h.T), driver="evd", check_finite=False)
+    keep = lam > RANGE_RTOL * max(float(np.max(lam)), 0.0) if lam.size else lam > 0
+    if not np.any(keep):
+        return Whitening(np.zeros((k.shape[0], 0)), 0)
+    w = v[:, keep] / np.sqrt(lam[keep])[None, :]
+    return Whitening(w, int(np.count_nonzero(keep)))

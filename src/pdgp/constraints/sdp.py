@@ -1,0 +1,347 @@
+"""The exact convex route: the constrained problem as an SDP, solved by constraint generation.
+
+Reduction. Only Kα matters to any prediction, and J(α* + δ) − J(α*) = δᵀHδ with
+H = K D⁻¹ K + K. With H = V Λ Vᵀ on its numerical range and δ = W u, W = V Λ^{-1/2}, the problem is
+the projection of u = 0 onto an intersection of LMIs:
+
+    min_u ‖u‖²   s.t.  M̂_r(α*) + B_r(u) ⪰ εI,   B_r(u) = A_r W u,   r = 1..N_c.
+
+KKT: u = ½ Σ_r B_r*(Λ_r) with Λ_r ⪰ 0 complementary to the r-th LMI, so the optimum moves only in
+the span of the *active* blocks' maps. Eliminating u leaves the small dual over the active set S,
+
+    min_{Λ_r ⪰ 0, r ∈ S}  ¼ λᵀ G λ + hᵀ λ,   G = B_S B_Sᵀ,  h = svec(M̂_r(α*) − εI),
+
+(λ = svec(Λ), m = 28·|S| unknowns for 7 joints) solved by a dense interior-point method (`_ipm`,
+with Clarabel as fallback and infeasibility oracle).
+
+Constraint generation. Start with the blocks α* violates; solve; check *every* block at the new α
+by eigen-decomposition; add those violated; repeat until none is. Each sub-problem is a relaxation
+of the full problem, so when its solution is feasible for all N_c blocks it is the global optimum,
+and the multipliers (zero outside S) are a dual certificate for the full problem: the duality gap
+is ⟨Λ, M̂(α) − εI⟩ up to round-off, and is recomputed from the returned α.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from pdgp.constraints._ipm import solve_dual_qp
+from pdgp.constraints._linalg import smat, svec, svec_maps
+from pdgp.constraints.problem import (
+    Problem,
+    block_min_eigs,
+    max_violation,
+    objective,
+    objective_increment,
+    objective_raw,
+    whiten,
+)
+from pdgp.constraints.result import Certificate, ConstraintResult
+
+#: Default feasibility tolerance on the verified violation max(0, ε − λ_min), in inertia units.
+DEFAULT_FEAS_TOL = 1e-9
+
+
+def active_count(problem: Problem, alpha: np.ndarray, rtol: float = 1e-6) -> int:
+    """Blocks with λ_min(M̂_r) − ε ≤ rtol·max|λ(M̂_r)| (active up to a relative tolerance)."""
+    if problem.n_blocks == 0:
+        return 0
+    w = np.linalg.eigvalsh(problem.maps @ alpha)
+    scale = np.max(np.abs(w), axis=1)
+    return int(np.count_nonzero(w[:, 0] - problem.margin <= rtol * scale))
+
+
+def solve_sdp(
+    problem: Problem,
+    *,
+    feas_tol: float = DEFAULT_FEAS_TOL,
+    max_rounds: int = 50,
+    max_add: int | None = None,
+    initial_active=None,
+    backend: str = "ipm",
+    ipm_tol: float = 1e-9,
+    ipm_max_iter: int = 100,
+    time_limit: float | None = None,
+) -> ConstraintResult:
+    """Global optimum of the convex constrained problem, with a duality certificate.
+
+    Args:
+        problem: the problem (see `make_problem`).
+        feas_tol: verified max violation accepted as feasible.
+        max_rounds: constraint-generation rounds before reporting "iteration_limit".
+        max_add: most blocks added per round (the most violated first); None adds all violated.
+        initial_active: block indices to include from the start (a warm start, e.g. the active set
+            of a previous solve on a subset of these points).
+        backend: "ipm" (dense interior point, Clarabel fallback) or "clarabel".
+        ipm_tol: relative tolerance of the sub-problem solver.
+        ipm_max_iter: interior-point iteration cap per sub-problem.
+        time_limit: wall-clock budget in seconds (None: unlimited); exceeding it reports
+            "iteration_limit".
+    """
+    if backend not in ("ipm", "clarabel"):
+        from pdgp.errors import PdgpError
+
+        raise PdgpError(f"backend: expected 'ipm' or 'clarabel', got {backend!r}")
+    t0 = time.perf_counter()
+    eps = problem.margin
+    alpha_star = problem.alpha_star
+    eig0 = block_min_eigs(problem, alpha_star)
+    before = objective(problem, alpha_star)
+    scale = problem.objective_scale
+    base = objective_raw(problem, alpha_star)
+    common = dict(
+        objective_before=before,
+        objective_scaling=problem.objective_scaling,
+        min_eig_before=float(np.min(eig0)) if eig0.size else float("inf"),
+        n_constraints=problem.n_blocks,
+        solver="sdp",
+        margin=eps,
+    )
+    add_below = eps - 0.1 * feas_tol
+    violated0 = np.flatnonzero(eig0 < add_below)
+    if violated0.size == 0:
+        cert = Certificate("optimality", before, before, 0.0, max_violation(problem, eig0), 0.0, 0.0)
+        return ConstraintResult(
+            status="converged",
+            alpha=alpha_star.copy(),
+            objective_after=before,
+            max_violation=max_violation(problem, eig0),
+            min_eig=common["min_eig_before"],
+            n_active=active_count(problem, alpha_star),
+            iterations=0,
+            wall_time_s=time.perf_counter() - t0,
+            message="no constraint is violated at the unconstrained optimum; alpha = alpha*",
+            certificate=cert,
+            info={"rounds": 0, "active_set_size": 0, "rank": None},
+            **common,
+        )
+
+    n = problem.n_joints
+    t = n * (n + 1) // 2
+    wh = whiten(problem)
+    h_all = svec(problem.maps @ alpha_star - eps * np.eye(n))  # (N_c, t)
+    bw_cache: dict[int, np.ndarray] = {}
+
+    def whitened(rows: np.ndarray) -> np.ndarray:
+        missing = [r for r in rows if r not in bw_cache]
+        if missing:
+            bw = svec_maps(problem.maps[missing]) @ wh.w  # (k, t, P')
+            for r, b in zip(missing, bw):
+                bw_cache[r] = b
+        return np.concatenate([bw_cache[r] for r in rows], axis=0)
+
+    order = violated0[np.argsort(eig0[violated0])]
+    if max_add is not None:
+        order = order[:max_add]
+    active = list(dict.fromkeys([int(r) for r in (initial_active if initial_active is not None else [])] + [int(r) for r in order]))
+    total_iters = 0
+    rounds = 0
+    status = "failed"
+    message = ""
+    alpha = alpha_star.copy()
+    lam = np.zeros(0)
+    eig = eig0
+    history = []
+    # Interior-point sub-solutions may miss an LMI by ~1e-10 relative; if the verified violation
+    # exceeds feas_tol the same set is re-solved with the margin raised by twice the miss.
+    shift = 0.0
+    shift_retries = 0
+    eye_svec = svec(np.eye(n))
+    while True:
+        rounds += 1
+        rows = np.array(active, dtype=np.intp)
+        bs = whitened(rows)  # (m, P')
+        g = bs @ bs.T
+        h = (h_all[rows] - shift * eye_svec).reshape(-1)
+        sub = _solve_subproblem(g, bs, h, n, backend, ipm_tol, ipm_max_iter)
+        total_iters += sub["iterations"]
+        if sub["status"] == "infeasible":
+            return _infeasible_result(problem, sub["ray"], bs, h, rows, total_iters, rounds, t0, common, sub)
+        if sub["status"] != "ok":
+            status = "failed"
+            message = f"sub-problem solver failed in round {rounds}: {sub['detail']}"
+            break
+        lam = sub["lam"]
+        u = 0.5 * (bs.T @ lam)
+        alpha = alpha_star + wh.w @ u
+        eig = block_min_eigs(problem, alpha)
+        outside = np.ones(problem.n_blocks, dtype=bool)
+        outside[rows] = False
+        new = np.flatnonzero(outside & (eig < add_below))
+        history.append({"round": rounds, "active_set_size": len(active), "ipm_iterations": sub["iterations"],
+                        "newly_violated": int(new.size)})
+        if new.size == 0:
+            miss = max_violation(problem, eig)
+            if miss > feas_tol and shift_retries < 3:
+                shift += 2.0 * miss
+                shift_retries += 1
+                continue
+            status = "converged"
+            break
+        if rounds >= max_rounds:
+            status = "iteration_limit"
+            message = f"constraint generation stopped after {rounds} rounds with {new.size} blocks still violated"
+            break
+        if time_limit is not None and time.perf_counter() - t0 > time_limit:
+            status = "iteration_limit"
+            message = f"time limit {time_limit:g} s reached after {rounds} rounds"
+            break
+        new = new[np.argsort(eig[new])]
+        if max_add is not None:
+            new = new[:max_add]
+        active.extend(int(r) for r in new)
+
+    viol = max_violation(problem, eig)
+    inc = objective_increment(problem, alpha)
+    after = scale * (base + inc)
+    cert = None
+    if lam.size:
+        rows = np.array(active[: lam.size // t], dtype=np.intp)
+        cert = _optimality_certificate(lam, whitened(rows), h_all[rows].reshape(-1), n, inc, base, scale, viol, u)
+    if status == "converged" and viol > feas_tol:
+        status = "failed"
+        message = f"verified max violation {viol:.3e} exceeds feas_tol {feas_tol:.1e}"
+    if status == "converged":
+        message = (f"global optimum after {rounds} constraint-generation rounds; "
+                   f"duality gap {cert.duality_gap:.3e}, max violation {viol:.3e}")
+    return ConstraintResult(
+        status=status,
+        alpha=alpha,
+        objective_after=after,
+        max_violation=viol,
+        min_eig=float(np.min(eig)),
+        n_active=active_count(problem, alpha),
+        iterations=total_iters,
+        wall_time_s=time.perf_counter() - t0,
+        message=message,
+        certificate=cert,
+        info={"rounds": rounds, "active_set_size": len(active), "rank": wh.rank, "history": history,
+              "backend": backend, "margin_shift": shift},
+        **common,
+    )
+
+
+def _solve_subproblem(g, bs, h, n, backend, tol, max_iter) -> dict:
+    """Dual sub-problem by the dense IPM (Clarabel on failure) or by Clarabel alone."""
+    detail = ""
+    if backend == "ipm":
+        res = solve_dual_qp(g, h, n, tol=tol, max_iter=max_iter)
+        if res.status == "converged" or (res.status == "stalled" and _good_enough(g, h, res.lam, n)):
+            return {"status": "ok", "lam": res.lam, "iterations": res.iterations, "solver": "ipm"}
+        detail = f"ipm {res.status} after {res.iterations} iterations; "
+        it0 = res.iterations
+    else:
+        it0 = 0
+    out = _clarabel_primal(bs, h, n, tol)
+    out["iterations"] += it0
+    out["detail"] = detail + out.get("detail", "")
+    return out
+
+
+def _good_enough(g, h, lam, n, rtol=1e-7) -> bool:
+    """Accept a stalled IPM when its complementarity gap is small relative to the objective."""
+    t = n * (n + 1) // 2
+    s = h + 0.5 * (g @ lam)
+    gap = float(lam @ s)
+    obj = 0.25 * float(lam @ (g @ lam))
+    lam_ok = np.min(np.linalg.eigvalsh(smat(lam.reshape(-1, t), n))) >= -1e-12 * max(1.0, np.max(np.abs(lam)))
+    s_ok = np.min(np.linalg.eigvalsh(smat(s.reshape(-1, t), n))) >= -1e-12 * max(1.0, np.max(np.abs(h)))
+    return bool(lam_ok and s_ok and abs(gap) <= rtol * max(obj, 1e-300))
+
+
+def _clarabel_primal(bs, h, n, tol) -> dict:
+    """The sub-problem in primal form with Clarabel: min ‖c‖² s.t. h + Rᵀc ∈ PSD, B_Sᵀ = QR.
+
+    Clarabel's cone duals are the multipliers λ (so u = ½B_Sᵀλ = Qc); on primal infeasibility they
+    are a Farkas ray, which `_infeasible_result` verifies.
+    """
+    import clarabel
+    import scipy.sparse as sp
+
+    t = n * (n + 1) // 2
+    m = h.shape[0]
+    nb = m // t
+    _, r = np.linalg.qr(bs.T)  # r (m', m)
+    h_s = float(np.max(np.abs(h))) or 1.0
+    r_s = float(np.max(np.abs(r))) or 1.0
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    settings.max_iter = 200
+    settings.tol_gap_abs = settings.tol_gap_rel = max(tol, 1e-12)
+    settings.tol_feas = max(tol, 1e-12)
+    # Rescaled unknown c' = c·r_s/h_s keeps every entry O(1): s/h_s = h/h_s + (Rᵀ/r_s) c'.
+    solver = clarabel.DefaultSolver(
+        sp.identity(r.shape[0], format="csc") * 2.0, np.zeros(r.shape[0]),
+        sp.csc_matrix(-r.T / r_s), h / h_s, [clarabel.PSDTriangleConeT(n)] * nb, settings,
+    )
+    sol = solver.solve()
+    status = str(sol.status)
+    z = np.asarray(sol.z)
+    if status in ("Solved", "AlmostSolved"):
+        # ‖c'‖² = (r_s/h_s)²‖c‖² and the constraint is divided by h_s, so λ = z·h_s/r_s².
+        return {"status": "ok", "lam": z * (h_s / r_s**2), "iterations": int(sol.iterations), "solver": "clarabel"}
+    if status in ("PrimalInfeasible", "AlmostPrimalInfeasible"):
+        return {"status": "infeasible", "ray": z, "iterations": int(sol.iterations), "solver": "clarabel",
+                "detail": f"clarabel {status}"}
+    return {"status": "failed", "iterations": int(sol.iterations), "detail": f"clarabel {status}"}
+
+
+def _optimality_certificate(lam, bs, h, n, inc, base, scale, viol, u) -> Certificate:
+    """Duality gap of the returned α against the (PSD-clipped) multipliers, reported scaling."""
+    t = n * (n + 1) // 2
+    lam_m = smat(lam.reshape(-1, t), n)
+    w, v = np.linalg.eigh(lam_m)
+    dual_res = float(max(0.0, -np.min(w)))
+    lam_c = svec(np.einsum("bij,bj,bkj->bik", v, np.clip(w, 0.0, None), v)).reshape(-1)
+    step = bs.T @ lam_c
+    dual_inc = -0.25 * float(step @ step) - float(h @ lam_c)
+    stat = float(np.linalg.norm(u - 0.5 * step)) / max(float(np.linalg.norm(u)), 1e-300)
+    primal = scale * (base + inc)
+    dual = scale * (base + dual_inc)
+    return Certificate("optimality", primal, dual, scale * (inc - dual_inc), viol, dual_res, stat)
+
+
+def _infeasible_result(problem, ray, bs, h, rows, iters, rounds, t0, common, sub) -> ConstraintResult:
+    """Verify a Farkas certificate Λ ⪰ 0, B_S*Λ ≈ 0, ⟨Λ, εI − M̂(α*)⟩ > 0 and report infeasible."""
+    n = problem.n_joints
+    t = n * (n + 1) // 2
+    lam_m = smat(ray.reshape(-1, t), n)
+    w, v = np.linalg.eigh(lam_m)
+    lam_c = svec(np.einsum("bij,bj,bkj->bik", v, np.clip(w, 0.0, None), v)).reshape(-1)
+    norm = float(np.linalg.norm(lam_c)) or 1.0
+    lam_c = lam_c / norm
+    farkas = -float(h @ lam_c)
+    resid = float(np.linalg.norm(bs.T @ lam_c))
+    # For any u: ⟨Λ, h + B u⟩ ≤ −farkas + resid·‖u‖ < 0 while ‖u‖ < farkas/resid, so no feasible α
+    # has J(α) − J(α*) = ‖u‖² below radius² (noise-whitened units).
+    radius2 = (farkas / resid) ** 2 if resid > 0 else float("inf")
+    base = objective_raw(problem, problem.alpha_star)
+    verified = farkas > 0 and radius2 >= 1e8 * (1.0 + abs(base))
+    eig0 = block_min_eigs(problem, problem.alpha_star)
+    cert = Certificate("infeasibility", float("nan"), farkas, float("nan"), max_violation(problem, eig0),
+                       float(max(0.0, -np.min(w)) / norm), resid)
+    msg = (f"the LMIs of blocks {rows.tolist()[:10]}{'...' if rows.size > 10 else ''} admit no solution "
+           f"(Farkas certificate: <Lambda, eps I - M(alpha*)> = {farkas:.3e} > 0 with |sum A*(Lambda)| = "
+           f"{resid:.1e}: no alpha with J - J* < {problem.objective_scale * radius2:.1e} is feasible)")
+    status = "infeasible" if verified else "failed"
+    msg = (f"the LMIs of blocks {rows.tolist()[:10]}{'...' if rows.size > 10 else ''} admit no solution "
+           f"(Farkas certificate: <Lambda, eps I - M(alpha*)> = {farkas:.3e} > 0, "
+           f"relative |sum A*(Lambda)| = {resid:.1e})")
+    if not verified:
+        msg = f"{sub['detail']}; the infeasibility certificate did not verify ({msg})"
+    return ConstraintResult(
+        status=status,
+        alpha=problem.alpha_star.copy(),
+        objective_after=common["objective_before"],
+        max_violation=max_violation(problem, eig0),
+        min_eig=common["min_eig_before"],
+        n_active=0,
+        iterations=iters,
+        wall_time_s=time.perf_counter() - t0,
+        message=msg,
+        certificate=cert,
+        info={"rounds": rounds, "active_set_size": int(rows.size)},
+        **common,
+    )

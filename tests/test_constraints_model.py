@@ -1,0 +1,116 @@
+"""`pdgp.constraints.constrain` against a duck-typed model, and adaptive constraint placement."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import pdgp  # noqa: F401
+from pdgp.constraints import constrain, random_points, solve_adaptive, solve_sdp
+from pdgp.constraints.points import probe_min_eigs
+from pdgp.constraints.synthetic import make_synthetic
+from pdgp.errors import PdgpError
+
+
+class FakeModel:
+    """The interface `constrain` codes against, backed by a synthetic feature model."""
+
+    def __init__(self, sm, alpha=None, info=None):
+        self.sm = sm
+        self.n_joints = sm.n_joints
+        p = sm.targets.size
+        rng = np.random.default_rng(7)
+        q = rng.uniform(sm.lower, sm.upper, (p, sm.n_joints))
+        self.X_train_ = np.concatenate([q, np.zeros((p, 2 * sm.n_joints))], axis=1)
+        k = sm.gram()
+        self.alpha_unconstrained_ = np.linalg.solve(k + sm.noise * np.eye(p), sm.targets)
+        self.alpha_ = self.alpha_unconstrained_ if alpha is None else alpha
+        self.constraints_info_ = info
+
+    def gram(self):
+        return self.sm.gram()
+
+    def targets(self):
+        return self.sm.targets
+
+    def noise_variances(self):
+        return np.full(self.sm.targets.size, self.sm.noise)
+
+    def training_range(self):
+        return self.sm.lower, self.sm.upper
+
+    def inertia_maps(self, q):
+        return self.sm.maps_at(q)
+
+    def with_alpha(self, alpha, constraints_info):
+        return FakeModel(self.sm, np.asarray(alpha), constraints_info)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return FakeModel(make_synthetic(n=3, noise=0.2, seed=1))
+
+
+@pytest.mark.parametrize("points", ["train", "random:60", "array"])
+def test_constrain_points_specs(model, points):
+    spec = random_points(30, *model.training_range(), seed=2) if points == "array" else points
+    new, res = constrain(model, points=spec, solver="sdp", seed=3)
+    assert res.succeeded, res.message
+    assert new.constraints_info_["result"]["status"] == "converged"
+    json.dumps(new.constraints_info_, allow_nan=False)
+    q = np.asarray(new.constraints_info_["q_points"])
+    if points == "train":
+        np.testing.assert_array_equal(q, model.X_train_[:, :3])
+    eig = np.linalg.eigvalsh(model.inertia_maps(q) @ new.alpha_)[:, 0]
+    assert np.min(eig) >= res.margin - 1e-9
+    np.testing.assert_array_equal(new.alpha_, res.alpha)
+
+
+def test_constrain_ipopt_agrees_with_sdp(model):
+    _, a = constrain(model, points="random:40", solver="sdp", seed=1)
+    _, b = constrain(model, points="random:40", solver="ipopt-minors", seed=1)
+    assert a.succeeded and b.succeeded
+    assert a.objective_after <= b.objective_after + 1e-9 * abs(b.objective_after)
+    assert b.objective_after == pytest.approx(a.objective_after, rel=1e-5)
+
+
+@pytest.mark.parametrize(
+    "kwargs, word",
+    [
+        ({"solver": "cvxpy"}, "solver"),
+        ({"points": "grid"}, "points"),
+        ({"points": "random:0"}, "points"),
+        ({"points": "random:-3"}, "points"),
+        ({"points": "random:abc"}, "points"),
+        ({"points": np.zeros((4, 2))}, "points"),
+        ({"margin": -1e-3}, "margin"),
+        ({"margin": float("nan")}, "margin"),
+    ],
+)
+def test_constrain_rejects_bad_arguments(model, kwargs, word):
+    with pytest.raises(PdgpError, match=word):
+        constrain(model, **kwargs)
+
+
+def test_adaptive_places_points_until_the_probe_passes(model):
+    new, res = constrain(model, points="adaptive", solver="sdp", seed=0,
+                         adaptive={"n_initial": 5, "probe": 20_000, "max_rounds": 15, "add_per_round": 5})
+    rep = new.constraints_info_["adaptive"]
+    assert res.succeeded
+    assert rep["passed"], rep
+    assert rep["points_added"] > 0 and rep["rounds"] >= 2
+    # An independent probe (other seed) agrees that M̂ is positive definite on the box.
+    qs = random_points(20_000, *model.training_range(), seed=99)
+    assert np.min(probe_min_eigs(model.inertia_maps, new.alpha_, qs)) > 0
+
+
+def test_adaptive_respects_its_budget():
+    sm = make_synthetic(n=3, noise=0.2, seed=1)
+    base = sm.problem(np.zeros((0, 3)))
+    res, pts, rep = solve_adaptive(base, sm.maps_at, sm.lower, sm.upper,
+                                   lambda pr, act: solve_sdp(pr, initial_active=act),
+                                   n_initial=2, probe=5_000, max_rounds=1, seed=0)
+    assert rep.rounds == 1 and not rep.passed and rep.points_added == 0
+    assert rep.final_probe_min_eig < base.margin
