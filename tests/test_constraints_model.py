@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import pdgp  # noqa: F401
-from pdgp.constraints import constrain, random_points, solve_adaptive, solve_sdp
+from pdgp.constraints import constrain, random_points, solve_adaptive, solve_sdp, verify_model
 from pdgp.constraints.points import probe_min_eigs
 from pdgp.constraints.synthetic import make_synthetic
 from pdgp.errors import PdgpError
@@ -27,7 +27,7 @@ class FakeModel:
         k = sm.gram()
         self.alpha_unconstrained_ = np.linalg.solve(k + sm.noise * np.eye(p), sm.targets)
         self.alpha_ = self.alpha_unconstrained_ if alpha is None else alpha
-        self.constraints_info_ = info
+        self.constraints_ = info
 
     def gram(self):
         return self.sm.gram()
@@ -44,6 +44,9 @@ class FakeModel:
     def inertia_maps(self, q):
         return self.sm.maps_at(q)
 
+    def inertia(self, q):
+        return self.sm.maps_at(q) @ self.alpha_
+
     def with_alpha(self, alpha, constraints_info):
         return FakeModel(self.sm, np.asarray(alpha), constraints_info)
 
@@ -58,9 +61,9 @@ def test_constrain_points_specs(model, points):
     spec = random_points(30, *model.training_range(), seed=2) if points == "array" else points
     new, res = constrain(model, points=spec, solver="sdp", seed=3)
     assert res.succeeded, res.message
-    assert new.constraints_info_["result"]["status"] == "converged"
-    json.dumps(new.constraints_info_, allow_nan=False)
-    q = np.asarray(new.constraints_info_["q_points"])
+    assert new.constraints_["result"]["status"] == "converged"
+    json.dumps(new.constraints_, allow_nan=False)
+    q = np.asarray(new.constraints_["q_points"])
     if points == "train":
         np.testing.assert_array_equal(q, model.X_train_[:, :3])
     eig = np.linalg.eigvalsh(model.inertia_maps(q) @ new.alpha_)[:, 0]
@@ -97,7 +100,7 @@ def test_constrain_rejects_bad_arguments(model, kwargs, word):
 def test_adaptive_places_points_until_the_probe_passes(model):
     new, res = constrain(model, points="adaptive", solver="sdp", seed=0,
                          adaptive={"n_initial": 5, "probe": 20_000, "max_rounds": 15, "add_per_round": 5})
-    rep = new.constraints_info_["adaptive"]
+    rep = new.constraints_["adaptive"]
     assert res.succeeded
     assert rep["passed"], rep
     assert rep["points_added"] > 0 and rep["rounds"] >= 2
@@ -114,3 +117,16 @@ def test_adaptive_respects_its_budget():
                                    n_initial=2, probe=5_000, max_rounds=1, seed=0)
     assert rep.rounds == 1 and not rep.passed and rep.points_added == 0
     assert rep.final_probe_min_eig < base.margin
+
+
+def test_verify_model_reports_probe_and_constraint_points(model):
+    new, res = constrain(model, points="random:50", seed=0)
+    rep = verify_model(new, probe=5_000, seed=1)
+    json.dumps(rep, allow_nan=False)
+    assert rep["constraint_points"] == 50
+    assert rep["constraint_min_eig"] >= res.margin - 1e-9
+    assert rep["probe_size"] == 5_000 and rep["constrained"]
+    raw = verify_model(model, probe=5_000, seed=1)
+    assert raw["probe_nonpositive"] > 0 and "constraint_points" not in raw
+    with pytest.raises(PdgpError, match="probe"):
+        verify_model(model, probe=0)

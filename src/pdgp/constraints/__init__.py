@@ -14,7 +14,7 @@ The problem in numbers is `Problem` (built by `make_problem`); three solvers ret
 
 from pdgp.constraints.api import SOLVERS, constrain, parse_points, solve
 from pdgp.constraints.ipopt import leading_minors, solve_ipopt
-from pdgp.constraints.points import AdaptiveReport, probe_min_eigs, random_points, solve_adaptive
+from pdgp.constraints.points import AdaptiveReport, probe_min_eigs, random_points, solve_adaptive, verify_model
 from pdgp.constraints.problem import (
     DEFAULT_MARGIN,
     Problem,
@@ -45,4 +45,5 @@ __all__ = [
     "AdaptiveReport",
     "parse_points",
     "constrain",
+    "verify_model",
 ]

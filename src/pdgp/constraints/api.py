@@ -12,6 +12,7 @@ from pdgp.constraints.sdp import solve_sdp
 from pdgp.errors import PdgpError
 
 SOLVERS = ("sdp", "ipopt-minors", "ipopt-eig")
+_ADAPTIVE_KEYS = ("probe", "n_initial", "add_per_round", "refine", "max_points", "accept", "chunk")
 
 
 def solve(problem: Problem, solver: str = "sdp", **opts) -> ConstraintResult:
@@ -94,8 +95,9 @@ def constrain(
     Args:
         points: "train", "random:N" (uniform in the training range, seeded by `seed`), an array
             (N, n) or "adaptive" (see `pdgp.constraints.points.solve_adaptive`; its options --
-            probe, add_per_round, max_rounds, n_initial, ... -- may be passed in ``opts`` under
-            the key ``adaptive``, a dict).
+            probe, n_initial, add_per_round, refine, max_points, accept, chunk -- may be passed
+            directly or in a dict under the key ``adaptive``; ``adaptive_rounds`` is its
+            max_rounds). The probe uses ``model.with_alpha(α, {}).inertia`` when the model has it.
         solver: "sdp" (exact, default), "ipopt-minors" or "ipopt-eig".
         margin: ε in M̂ ⪰ εI (inertia units; default `DEFAULT_MARGIN`).
         seed: seed for random and adaptive points.
@@ -110,6 +112,11 @@ def constrain(
     if not (isinstance(margin, (int, float, np.floating)) and np.isfinite(margin) and margin >= 0):
         raise PdgpError(f"margin: expected a finite number >= 0, got {margin!r}")
     adaptive_opts = dict(opts.pop("adaptive", {}) or {})
+    for key in _ADAPTIVE_KEYS:
+        if key in opts:
+            adaptive_opts[key] = opts.pop(key)
+    if "adaptive_rounds" in opts:
+        adaptive_opts["max_rounds"] = opts.pop("adaptive_rounds")
     spec = parse_points(points, model, seed)
     n = int(model.n_joints)
     base = make_problem(
@@ -125,8 +132,13 @@ def constrain(
         def run(problem, active):
             return solve(problem, solver, initial_active=active, **opts)
 
+        inertia_for = None
+        if hasattr(model, "inertia"):
+            def inertia_for(alpha):
+                return model.with_alpha(alpha, {}).inertia
+
         result, q_points, report = solve_adaptive(base, model.inertia_maps, lower, upper, run, seed=seed,
-                                                  **adaptive_opts)
+                                                  inertia_for=inertia_for, **adaptive_opts)
     else:
         q_points = spec
         problem = base.with_maps(np.asarray(model.inertia_maps(q_points)))

@@ -42,16 +42,22 @@ def _box(lower, upper) -> tuple[np.ndarray, np.ndarray]:
 
 
 def probe_min_eigs(
-    maps_at: Callable[[np.ndarray], np.ndarray],
+    maps_at: Callable[[np.ndarray], np.ndarray] | None,
     alpha: np.ndarray,
     q: np.ndarray,
     chunk: int = 256,
+    inertia: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> np.ndarray:
-    """λ_min(M̂(q)) for many configurations q (Q, n), evaluating the maps `chunk` at a time."""
+    """λ_min(M̂(q)) for many configurations q (Q, n), `chunk` at a time.
+
+    ``inertia`` (q -> M̂(q) (Q, n, n) for this α), when given, replaces the maps: a model's own
+    predictor costs one pass over the training points instead of materialising (Q, n, n, P).
+    """
     out = np.empty(q.shape[0])
     for start in range(0, q.shape[0], chunk):
         stop = min(start + chunk, q.shape[0])
-        out[start:stop] = min_eigs(np.asarray(maps_at(q[start:stop])) @ alpha)
+        mats = np.asarray(inertia(q[start:stop])) if inertia is not None else np.asarray(maps_at(q[start:stop])) @ alpha
+        out[start:stop] = min_eigs(mats)
     return out
 
 
@@ -116,8 +122,9 @@ def solve_adaptive(
     max_points: int = 2000,
     accept: float | None = None,
     seed: int = 0,
+    inertia_for: Callable[[np.ndarray], Callable[[np.ndarray], np.ndarray]] | None = None,
 ) -> tuple[ConstraintResult, np.ndarray, AdaptiveReport]:
-    """Adaptive constraint placement.
+    """Adaptive constraint placement (see the module docstring).
 
     Args:
         base: the problem's objective (its maps are replaced by those of the current points).
@@ -132,6 +139,7 @@ def solve_adaptive(
         accept: a probe passes when its min eigenvalue is ≥ accept; default ε/2, because the
             constraint holds exactly at the points and λ_min may dip slightly between them.
         seed: seeds the initial points and each round's probe (seed + round).
+        inertia_for: optional α -> (q -> M̂(q)) used for the probe instead of the maps (faster).
 
     Returns: (result of the last solve, the constraint points, report).
     """
@@ -158,7 +166,8 @@ def solve_adaptive(
         active_prev = np.flatnonzero(eig_pts - eps <= 1e-6 * max(eps, 1e-12) + 1e-9)
         rng = np.random.default_rng(seed + 1000 + rounds)
         qs = lo + (hi - lo) * rng.random((int(probe), lo.size))
-        vals = probe_min_eigs(maps_at, result.alpha, qs, chunk)
+        inertia = inertia_for(result.alpha) if inertia_for is not None else None
+        vals = probe_min_eigs(maps_at, result.alpha, qs, chunk if inertia is None else 4096, inertia)
         worst = np.argsort(vals)[: max(refine, add_per_round)]
         cand_q, cand_v = qs[worst], vals[worst]
         if refine > 0:
@@ -194,3 +203,37 @@ def _dedupe(cands: np.ndarray, existing: np.ndarray, tol: float) -> np.ndarray:
             keep.append(c)
             pool.append(c)
     return np.array(keep).reshape(-1, existing.shape[1])
+
+
+def verify_model(model, probe: int = 100_000, seed: int = 0, chunk: int = 4096) -> dict[str, Any]:
+    """λ_min of a model's M̂ over a seeded random probe of its training range and over its
+    constraint points (``model.constraints_["q_points"]`` when constrained).
+
+    Uses ``model.inertia(q)`` (Q, n, n). Returns a JSON-serialisable dict.
+    """
+    if not isinstance(probe, (int, np.integer)) or probe <= 0:
+        raise PdgpError(f"probe: expected a positive integer, got {probe!r}")
+    lower, upper = model.training_range()
+    qs = random_points(int(probe), lower, upper, seed)
+    vals = probe_min_eigs(None, None, qs, chunk, inertia=model.inertia)
+    info = dict(getattr(model, "constraints_", None) or {})
+    margin = float(info.get("margin", 0.0))
+    worst = int(np.argmin(vals))
+    report: dict[str, Any] = {
+        "probe_size": int(probe),
+        "probe_seed": int(seed),
+        "probe_min_eig": float(vals[worst]),
+        "probe_worst_q": [float(v) for v in qs[worst]],
+        "probe_nonpositive": int(np.count_nonzero(vals <= 0)),
+        "probe_below_margin": int(np.count_nonzero(vals < margin)),
+        "margin": margin,
+        "constrained": bool(info),
+    }
+    q_points = info.get("q_points")
+    if q_points:
+        cvals = probe_min_eigs(None, None, np.asarray(q_points, dtype=float), chunk, inertia=model.inertia)
+        report["constraint_points"] = int(cvals.size)
+        report["constraint_min_eig"] = float(np.min(cvals))
+        report["constraints"] = info.get("points")
+        report["solver"] = info.get("solver")
+    return report
