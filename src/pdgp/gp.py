@@ -8,8 +8,8 @@ variance vector (σ² repeated for a multi-output kernel, σ_j² per joint block
   :class:`~pdgp.errors.PdgpError` when it never factors.
 * :func:`posterior_alpha`, :func:`posterior_mean`, :func:`posterior_variance`.
 * :func:`nll` — negative log marginal likelihood, jit/grad-friendly (fixed relative jitter).
-* :func:`train` — hyper-parameter optimisation with optax: full-batch L-BFGS (default) or Adam on
-  mini-batches (the authors' recipe); progress bar, NLL trace, NaN → clear error, explicit seed.
+* :func:`train` — hyper-parameter optimisation: full-batch L-BFGS (SciPy, default) or optax Adam
+  on mini-batches (the authors' recipe); progress bar, NLL trace, NaN → clear error, explicit seed.
 """
 
 from __future__ import annotations
@@ -121,8 +121,10 @@ def train(
     """Minimise ``loss(params, index)`` over params with optax.
 
     ``loss(params, idx)`` is the NLL of the data subset ``idx`` (an int array). With
-    ``method="lbfgs"`` the full index is used every step (deterministic; stops when the relative
-    NLL change falls under ``tol``); with ``method="adam"`` each step uses a mini-batch of
+    ``method="lbfgs"`` the full index is used every step (SciPy L-BFGS-B on a jit-compiled
+    value-and-gradient; deterministic; stops after ``max_steps`` iterations or when the relative
+    NLL change falls under ``tol``; a trial step with non-finite NLL is backed off from, a
+    non-finite NLL at the start or the end raises PdgpError); with ``method="adam"`` each step uses a mini-batch of
     ``batch_size`` samples drawn without replacement per epoch from ``np.random.default_rng(seed)``
     (the authors' recipe: Adam, lr 0.01, mini-batches of 100 treated as exact GPs);
     ``max_steps`` counts optimiser steps for L-BFGS and epochs for Adam.
@@ -133,36 +135,45 @@ def train(
     full = jnp.arange(n_data)
     trace: list[float] = []
     if method == "lbfgs":
-        fn = lambda p: loss(p, full)  # noqa: E731
-        opt = optax.lbfgs()
-        value_and_grad = optax.value_and_grad_from_state(fn)
+        # SciPy's L-BFGS-B drives a jit-compiled value-and-gradient: the line search runs in
+        # Python, so only the NLL and its gradient are compiled (once), not an unrolled search.
+        import scipy.optimize
 
-        @jax.jit
-        def step(p, state):
-            v, g = value_and_grad(p, state=state)
-            upd, state = opt.update(g, state, p, value=v, grad=g, value_fn=fn)
-            return optax.apply_updates(p, upd), state, v, g
+        vg = jax.jit(jax.value_and_grad(lambda p: loss(p, full)))
+        bar = tqdm(total=max_steps, desc=f"{desc} (L-BFGS)", disable=not progress, leave=False)
+        evals = {"n": 0, "bad": 0, "last": None}
 
-        state = opt.init(params)
-        converged = False
-        bar = tqdm(range(max_steps), desc=f"{desc} (L-BFGS)", disable=not progress, leave=False)
-        for k in bar:
-            new_params, new_state, v, g = step(params, state)
-            v = float(v)
-            _check_finite(v, np.asarray(g), k, "L-BFGS")
-            trace.append(v)
-            bar.set_postfix(nll=f"{v:.4g}")
-            if not bool(jnp.all(jnp.isfinite(new_params))):
-                _check_finite(float("nan"), np.asarray(g), k, "L-BFGS")
-            params, state = new_params, new_state
-            if k > 0 and abs(trace[-2] - v) <= tol * max(1.0, abs(v)):
-                converged = True
-                break
+        def fun(x):
+            v, g = vg(jnp.asarray(x))
+            v, g = float(v), np.asarray(g, dtype=np.float64)
+            evals["n"] += 1
+            if not (np.isfinite(v) and np.all(np.isfinite(g))):
+                if evals["n"] == 1:
+                    _check_finite(v, g, 0, "L-BFGS")
+                # a trial step the line search must back off from: huge value, no direction
+                evals["bad"] += 1
+                return 1e300, np.zeros_like(g)
+            evals["last"] = v
+            return v, g
+
+        def callback(xk):
+            trace.append(evals["last"])
+            bar.update(1)
+            bar.set_postfix(nll=f"{evals['last']:.4g}")
+
+        x0 = np.asarray(params, dtype=np.float64)
+        trace.append(float(vg(jnp.asarray(x0))[0]))
+        _check_finite(trace[0], np.zeros(1), 0, "L-BFGS")
+        res = scipy.optimize.minimize(fun, x0, jac=True, method="L-BFGS-B", callback=callback,
+                                      options={"maxiter": max_steps, "ftol": tol, "gtol": 1e-9, "maxcor": 20})
         bar.close()
-        final = float(fn(params))
-        _check_finite(final, np.zeros(1), len(trace), "L-BFGS")
-        trace.append(final)
-        return TrainResult(np.asarray(params), trace, "lbfgs", len(trace) - 1, converged)
+        x = np.asarray(res.x, dtype=np.float64)
+        final = float(vg(jnp.asarray(x))[0])
+        if not np.isfinite(final):
+            _check_finite(final, np.zeros(1), res.nit, "L-BFGS")
+        if trace[-1] != final:
+            trace.append(final)
+        return TrainResult(x, trace, "lbfgs", int(res.nit), bool(res.success))
 
     if method != "adam":
         raise PdgpError(f"optimizer must be 'lbfgs' or 'adam', got {method!r}")
