@@ -25,7 +25,7 @@ from pdgp.errors import PdgpError
 def _block_fns(kernel, theta):
     """(diag(X) -> (N, n, n), cross(X, x) -> (N, n, n)) torque-covariance blocks for a kernel."""
     from pdgp.kernels import RBFKernel
-    from pdgp.kernels.lip import features
+    from pdgp.kernels.lip import Features, features
     from pdgp.operators import pair_block_fn
 
     n = kernel.n_joints
@@ -42,7 +42,7 @@ def _block_fns(kernel, theta):
     elif hasattr(kernel, "torque_block"):
 
         def cross(X, x):
-            return jnp.moveaxis(kernel.torque_block(theta, features(X), features(x)[..., None]), -1, 0)
+            return jnp.moveaxis(kernel.torque_block(theta, features(X), Features(*(v[:, None] for v in features(x)))), -1, 0)
 
         def diag(X):
             f = features(X)

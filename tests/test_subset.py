@@ -1,0 +1,81 @@
+"""Informative subset: deterministic, no repeats, equals brute-force greedy log-det."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import pdgp  # noqa: F401
+from pdgp import operators as ops
+from pdgp.errors import PdgpError
+from pdgp.kernels import LIPKernel, RBFKernel
+from pdgp.subset import informative_subset, select_informative
+
+from twolink import make_dataset
+
+
+def brute_force_greedy(K, n, m, noise):
+    """Greedy log det of the noisy Gram of the chosen set, recomputed from scratch each step."""
+    N = K.shape[0] // n
+    chosen = []
+    for _ in range(m):
+        best, best_val = None, -np.inf
+        for a in range(N):
+            if a in chosen:
+                continue
+            idx = np.concatenate([np.arange(j * N, (j + 1) * N)[np.array(chosen + [a])] for j in range(n)])
+            val = np.linalg.slogdet(K[np.ix_(idx, idx)] + noise * np.eye(idx.size))[1]
+            if val > best_val + 1e-12:
+                best, best_val = a, val
+        chosen.append(best)
+    return np.array(chosen)
+
+
+def test_matches_brute_force_greedy_lip():
+    n, N, m = 2, 25, 6
+    data = make_dataset(N, seed=4)
+    X = data.inputs()
+    k = LIPKernel(n)
+    theta = jnp.zeros(k.n_params)
+    K = np.asarray(jax.jit(lambda X: ops.torque_gram(k, theta, X, X))(jnp.asarray(X)))
+    noise = 1e-2 * float(np.mean(np.diag(K)))
+    got = informative_subset(X, m, k, theta, noise_var=noise)
+    np.testing.assert_array_equal(got, brute_force_greedy(K, n, m, noise))
+
+
+def test_deterministic_and_no_repeats():
+    data = make_dataset(120, seed=5)
+    a = select_informative(data, 40)
+    b = select_informative(data, 40)
+    np.testing.assert_array_equal(a, b)
+    assert a.size == 40 and np.unique(a).size == 40
+    assert a.min() >= 0 and a.max() < 120
+    r = select_informative(data, 30, kernel="rbf")
+    assert np.unique(r).size == 30
+
+
+def test_rbf_subset_matches_brute_force():
+    n, N, m = 2, 20, 5
+    data = make_dataset(N, seed=6)
+    X = data.inputs()
+    k = RBFKernel(n)
+    theta = k.init_params(X, data.tau)
+    Ks = [np.asarray(k.gram_joint(jnp.asarray(theta), j, jnp.asarray(X), jnp.asarray(X))) for j in range(n)]
+    K = np.zeros((n * N, n * N))
+    for j in range(n):
+        K[j * N:(j + 1) * N, j * N:(j + 1) * N] = Ks[j]
+    noise = 1e-3
+    np.testing.assert_array_equal(informative_subset(X, m, k, theta, noise_var=noise), brute_force_greedy(K, n, m, noise))
+
+
+def test_subset_edge_cases():
+    data = make_dataset(10, seed=7)
+    np.testing.assert_array_equal(select_informative(data, 10), np.arange(10))
+    np.testing.assert_array_equal(select_informative(data, 50), np.arange(10))
+    for bad in (0, -3, 2.5, True):
+        with pytest.raises(PdgpError):
+            select_informative(data, bad)
+    X = data.inputs().copy()
+    X[3, 0] = np.nan
+    with pytest.raises(PdgpError, match="NaN"):
+        select_informative(X, 3)
