@@ -1,0 +1,179 @@
+"""The estimator: accuracy on the analytic two-link arm, interface, save/load, validation."""
+
+import json
+import zipfile
+
+import numpy as np
+import pytest
+
+import pdgp
+from pdgp import GPInverseDynamics, load_model
+from pdgp.errors import PdgpError
+
+from twolink import TwoLinkArm, make_dataset
+
+
+def nmse(tau_hat, tau):
+    return 100 * np.mean((tau_hat - tau) ** 2, axis=0) / np.var(tau, axis=0)
+
+
+@pytest.fixture(scope="module")
+def data():
+    return make_dataset(60, seed=0), make_dataset(200, seed=1)
+
+
+@pytest.fixture(scope="module")
+def lip(data):
+    return GPInverseDynamics("lip", n_steps=15, progress=False).fit(data[0], subset="all")
+
+
+@pytest.fixture(scope="module")
+def rbf(data):
+    return GPInverseDynamics("rbf", n_steps=10, progress=False).fit(data[0], subset=40)
+
+
+def test_lip_is_essentially_exact_on_two_link_arm(lip, data):
+    test = data[1]
+    arm = TwoLinkArm()
+    err = nmse(lip.predict(test.q, test.qd, test.qdd), test.tau_true)
+    assert np.all(err < 0.01), err
+    q, qd = test.q[:20], test.qd[:20]
+    M, c, g = lip.dynamics(q, qd)
+    np.testing.assert_allclose(M, arm.inertia(q), atol=1e-3 * np.abs(arm.inertia(q)).max())
+    np.testing.assert_allclose(g, arm.gravity_torque(q), atol=1e-3 * np.abs(arm.gravity_torque(q)).max())
+    np.testing.assert_allclose(c, arm.coriolis(q, qd), atol=1e-3 * np.abs(arm.gravity_torque(q)).max())
+    # energies: T̂ matches ½ q̇ᵀ M q̇; V̂ is defined up to a constant, its gradient is ĝ
+    np.testing.assert_allclose(lip.kinetic_energy(q, qd), arm.kinetic_energy(q, qd), atol=1e-3)
+    assert lip.nll_trace_[-1] < lip.nll_trace_[0]
+
+
+def test_interface_shapes_and_linear_maps(lip, rbf, data):
+    test = data[1]
+    for model, m in ((lip, 60), (rbf, 40)):
+        n, P = 2, 2 * m
+        assert model.n_joints == 2 and model.X_train_.shape == (m, 6)
+        assert model.alpha_.shape == model.alpha_unconstrained_.shape == (P,)
+        K = model.gram()
+        assert K.shape == (P, P) and np.allclose(K, K.T)
+        assert model.targets().shape == (P,) and model.noise_variances().shape == (P,)
+        np.testing.assert_allclose(model.targets().reshape(n, m).T, data[0].tau[model.subset_index_])
+        q, qd, qdd = test.q[:7], test.qd[:7], test.qdd[:7]
+        A = model.torque_maps(q, qd, qdd)
+        assert A.shape == (7, n, P)
+        np.testing.assert_allclose(A @ model.alpha_, model.predict(q, qd, qdd), rtol=1e-10, atol=1e-10)
+        B = model.inertia_maps(q)
+        assert B.shape == (7, n, n, P)
+        np.testing.assert_allclose(B @ model.alpha_, model.inertia(q), rtol=1e-9, atol=1e-9)
+        lo, hi = model.training_range()
+        np.testing.assert_array_equal(lo, data[0].q.min(0))
+        np.testing.assert_array_equal(hi, data[0].q.max(0))
+        # single state in → unbatched shapes out
+        M1, c1, g1 = model.dynamics(q[0], qd[0])
+        assert M1.shape == (n, n) and c1.shape == (n,) and g1.shape == (n,)
+        M, c, g = model.dynamics(q, qd)
+        np.testing.assert_allclose(M[0], M1, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(model.gravity(q), g, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(model.coriolis(q, qd), c, rtol=1e-12, atol=1e-12)
+        assert model.predict_var(q, qd, qdd).shape == (7, n)
+        assert np.all(model.predict_var(q, qd, qdd) >= 0)
+    Bl = lip.inertia_maps(test.q[:5])
+    np.testing.assert_array_equal(Bl, np.swapaxes(Bl, 1, 2))  # LIP: exactly symmetric maps
+    # subset=40 of 60 picked the informative subset, without repeats
+    assert np.unique(rbf.subset_index_).size == 40
+    with pytest.raises(PdgpError, match="energy"):
+        rbf.kinetic_energy(test.q[:2], test.qd[:2])
+
+
+def test_with_alpha_and_save_load_round_trip(lip, rbf, data, tmp_path):
+    test = data[1]
+    q, qd, qdd = test.q[:9], test.qd[:9], test.qdd[:9]
+    new_alpha = lip.alpha_ * 1.5
+    info = {"points": "training", "margin": 1e-3}
+    lc = lip.with_alpha(new_alpha, info)
+    assert lc is not lip and lc.constraints_ == info and lip.constraints_ == {}
+    np.testing.assert_allclose(lc.predict(q, qd, qdd), 1.5 * lip.predict(q, qd, qdd), rtol=1e-10, atol=1e-10)
+    np.testing.assert_array_equal(lc.alpha_unconstrained_, lip.alpha_unconstrained_)
+    for model in (lip, rbf, lc):
+        path = tmp_path / f"{model.kernel}_{len(model.constraints_)}.npz"
+        model.save(path)
+        back = load_model(path)
+        assert back.kernel == model.kernel and back.constraints_ == model.constraints_
+        np.testing.assert_array_equal(back.predict(q, qd, qdd), model.predict(q, qd, qdd))
+        for a, b in zip(back.dynamics(q, qd), model.dynamics(q, qd)):
+            np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(back.inertia(q), model.inertia(q))
+        with np.load(path, allow_pickle=False) as z:
+            header = json.loads(z["header"].tobytes().decode())
+        assert header["format_version"] == pdgp.model.FORMAT_VERSION and header["kernel"] == model.kernel
+        assert header["package_version"] == pdgp.__version__ and len(header["data_sha256"]) == 64
+
+
+def _rewrite(src, dst, header=None, drop=(), change=None):
+    with np.load(src, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files if k not in drop}
+    if header is not None:
+        h = json.loads(arrays["header"].tobytes().decode())
+        h.update(header)
+        arrays["header"] = np.frombuffer(json.dumps(h).encode(), dtype=np.uint8)
+    if change:
+        arrays.update(change)
+    np.savez(dst, **arrays)
+
+
+def test_load_rejects_bad_files(lip, tmp_path):
+    good = tmp_path / "good.npz"
+    lip.save(good)
+    cases = {
+        "newer": (dict(header={"format_version": 99}), "newer"),
+        "foreign": (dict(header={"format": "other"}), "not a pdgp model"),
+        "missing": (dict(drop=("alpha",)), "lacks"),
+        "corrupt": (dict(change={"alpha": lip.alpha_ + 1e-9}), "checksum"),
+        "noheader": (dict(drop=("header",)), "no header"),
+    }
+    for name, (kw, msg) in cases.items():
+        p = tmp_path / f"{name}.npz"
+        _rewrite(good, p, **kw)
+        with pytest.raises(PdgpError, match=msg):
+            load_model(p)
+    text = tmp_path / "notes.npz"
+    text.write_text("hello")
+    with pytest.raises(PdgpError, match="not a readable"):
+        load_model(text)
+    trunc = tmp_path / "trunc.npz"
+    trunc.write_bytes(good.read_bytes()[:200])
+    with pytest.raises(PdgpError):
+        load_model(trunc)
+    with pytest.raises(PdgpError, match="does not exist"):
+        load_model(tmp_path / "nope.npz")
+    assert issubclass(PdgpError, ValueError)
+    assert zipfile.is_zipfile(good)
+
+
+def test_input_validation_names_the_argument(lip, data):
+    test = data[1]
+    q, qd, qdd = test.q[:3], test.qd[:3], test.qdd[:3]
+    bad_q = q.copy()
+    bad_q[1, 0] = np.nan
+    with pytest.raises(PdgpError, match="q contains NaN"):
+        lip.predict(bad_q, qd, qdd)
+    with pytest.raises(PdgpError, match="qdd has 3 joints"):
+        lip.predict(q, qd, np.zeros((3, 3)))
+    with pytest.raises(PdgpError, match="qd"):
+        lip.dynamics(q, np.full((3, 2), np.inf))
+    with pytest.raises(PdgpError, match="same number of rows"):
+        lip.predict(q, qd[:2], qdd)
+    with pytest.raises(PdgpError, match="shape"):
+        lip.inertia(np.zeros((2, 2, 2)))
+    with pytest.raises(PdgpError, match="alpha must have shape"):
+        lip.with_alpha(np.zeros(5), {})
+    with pytest.raises(PdgpError, match="kernel"):
+        GPInverseDynamics("matern")
+    with pytest.raises(PdgpError, match="not fitted"):
+        GPInverseDynamics().predict(q, qd, qdd)
+    train = data[0]
+    broken = pdgp.Dataset(q=train.q, qd=train.qd, qdd=train.qdd, tau=np.where(np.arange(60)[:, None] == 3, np.nan, train.tau),
+                          tau_true=train.tau_true, t=train.t, traj=train.traj)
+    with pytest.raises(PdgpError, match="dataset.tau"):
+        GPInverseDynamics(progress=False).fit(broken)
+    with pytest.raises(PdgpError, match="repeated"):
+        GPInverseDynamics(progress=False).fit(train, subset=np.array([1, 2, 2]))
