@@ -10,10 +10,11 @@ optimality conditions are a monotone semidefinite complementarity problem:
     s = h + ½ G λ,   Λ_b ⪰ 0,  S_b ⪰ 0,  Λ_b S_b = 0,
 
 where S_b is the value of the b-th LMI at the primal point the multipliers imply. This module
-solves it by an infeasible-start Mehrotra predictor-corrector method with the HKM search direction
-(ΔS = σμΛ⁻¹ − S − sym(S ΔΛ Λ⁻¹)); each iteration is one Cholesky factorisation of the SPD matrix
-½G + blockdiag(S ⊛ Λ⁻¹). A general conic solver treats G as a sparse matrix and is several times
-slower at this size; Clarabel remains the fallback and the infeasibility oracle.
+solves it by an infeasible-start Mehrotra predictor-corrector method with the Nesterov-Todd search
+direction (see `_nt_scaling`; the corrector is computed in the NT-scaled space); each iteration is
+one Cholesky factorisation of the SPD matrix ½G + blockdiag(W⁻¹ ⊛ W⁻¹). A general conic solver
+treats G as a sparse matrix and is several times slower at this size; Clarabel remains the
+fallback and the infeasibility oracle.
 """
 
 from __future__ import annotations
@@ -26,7 +27,20 @@ import scipy.linalg
 from pdgp.constraints._linalg import max_psd_step, smat, svec, sym_kron
 
 
-_DEBUG = False
+def _nt_scaling(lam_m: np.ndarray, s_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nesterov-Todd scaling of each block: g (B, n, n) and d (B, n) with W⁻¹ = g gᵀ, W S W = Λ,
+    and gᵀ Λ g = g⁻¹ S g⁻ᵀ = diag(d) (the scaled point).
+
+    g = L_S U D^{-1/2} with Λ = L_Λ L_Λᵀ, S = L_S L_Sᵀ and L_Sᵀ L_Λ = U D Vᵀ: no inverse of the
+    increasingly ill-conditioned Λ or S is formed, and the Schur blocks W⁻¹ ⊛ W⁻¹ have eigenvalues
+    w_i w_j > 0 by construction, so the Newton matrix stays numerically SPD as μ → 0 (HKM's
+    S ⊛ Λ⁻¹ does not, which is what made a first version of this solver stall at gap ~1e-5).
+    """
+    l_lam = np.linalg.cholesky(lam_m)
+    l_s = np.linalg.cholesky(s_m)
+    u, d, _ = np.linalg.svd(np.swapaxes(l_s, -1, -2) @ l_lam)
+    g = l_s @ u / np.sqrt(d)[:, None, :]
+    return g, d
 
 
 @dataclass(frozen=True)
@@ -83,8 +97,14 @@ def solve_dual_qp(
         if np.max(np.abs(lam)) > 1e12:
             status = "diverged"
             break
-        lam_inv = np.linalg.inv(lam_m)
-        f = sym_kron(s_m, lam_inv)
+        try:
+            g_nt, d_nt = _nt_scaling(lam_m, s_m)
+        except np.linalg.LinAlgError:
+            status = "stalled"
+            break
+        g_t = np.swapaxes(g_nt, -1, -2)
+        w_inv = g_nt @ g_t
+        f = sym_kron(w_inv, w_inv)
         mat = 0.5 * gn
         for b in range(nb):
             sl = slice(b * t, (b + 1) * t)
@@ -112,17 +132,21 @@ def solve_dual_qp(
         step_a = min(1.0, max_psd_step(lam_m, dlam_am), max_psd_step(s_m, ds_am))
         mu_aff = float((lam + step_a * dlam_a) @ (s + step_a * ds_a)) / nu
         sigma = min(1.0, (max(mu_aff, 0.0) / mu) ** 3) if mu > 0 else 0.0
-        # Corrector: centring plus the second-order term of the complementarity equation.
-        corr = ds_am @ dlam_am @ lam_inv
-        corr = 0.5 * (corr + np.swapaxes(corr, -1, -2))
-        rc_m = sigma * mu * lam_inv - s_m - corr
+        # Corrector in the scaled space: diag(d)∘(Δλ̃ + Δs̃) = σμI − diag(d)² − Δλ̃_a∘Δs̃_a, with
+        # Δλ̃ = gᵀΔΛg, Δs̃ = g⁻¹ΔS g⁻ᵀ = D⁻¹gᵀΛ ΔS Λg D⁻¹; then rc = g Y gᵀ.
+        dl_t = g_t @ dlam_am @ g_nt
+        lg = lam_m @ g_nt / d_nt[:, None, :]
+        ds_t = np.swapaxes(lg, -1, -2) @ ds_am @ lg
+        prod = 0.5 * (dl_t @ ds_t + ds_t @ dl_t)
+        rhs = -prod
+        rhs[:, np.arange(n), np.arange(n)] += sigma * mu - d_nt**2
+        y = 2.0 * rhs / (d_nt[:, :, None] + d_nt[:, None, :])
+        rc_m = g_nt @ y @ g_t
         dlam, ds = direction(rc_m)
         dlam_m = smat(dlam.reshape(nb, t), n)
         ds_m = smat(ds.reshape(nb, t), n)
         step_max = min(max_psd_step(lam_m, dlam_m), max_psd_step(s_m, ds_m))
         step = min(1.0, 0.99 * step_max)
-        if _DEBUG:
-            print(it, mu, np.max(np.abs(rp)), step_a, sigma, step, obj)
         if step < 1e-10:
             status = "stalled"
             break

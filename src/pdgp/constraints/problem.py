@@ -194,12 +194,14 @@ def whiten(problem: Problem) -> Whitening:
     """
     k = problem.gram
     if problem.constant_noise:
-        s, v = scipy.linalg.eigh(k, driver="evd", check_finite=False)
+        # numpy's LAPACK, like every other dense call here: alternating numpy's and scipy's
+        # OpenBLAS thread pools on a 2-core machine makes either one several times slower.
+        s, v = np.linalg.eigh(k)
         s = np.clip(s, 0.0, None)
         lam = s * (s + problem.noise[0]) / problem.noise[0]
     else:
         h = k @ (k / problem.noise[:, None]) + k
-        lam, v = scipy.linalg.eigh(0.5 * (h + h.T), driver="evd", check_finite=False)
+        lam, v = np.linalg.eigh(0.5 * (h + h.T))
     keep = lam > RANGE_RTOL * max(float(np.max(lam)), 0.0) if lam.size else lam > 0
     if not np.any(keep):
         return Whitening(np.zeros((k.shape[0], 0)), 0)
