@@ -16,7 +16,7 @@ would drown in cancellation if J were recomputed from scratch.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg
@@ -57,6 +57,9 @@ class Problem:
     margin: float
     alpha_star: np.ndarray
     asymmetry: float
+    # Results that depend only on (gram, noise) -- the whitening -- shared by `with_maps` copies,
+    # so adaptive rounds and several constraint sets decompose K once.
+    cache: dict = field(default_factory=dict, compare=False, repr=False)
 
     @property
     def n_params(self) -> int:
@@ -88,7 +91,10 @@ class Problem:
 
     def with_maps(self, maps: np.ndarray) -> "Problem":
         """The same objective with other constraint maps (new points); α* is reused."""
-        return make_problem(self.gram, self.targets, self.noise, maps, self.margin, self.alpha_star)
+        new = make_problem(self.gram, self.targets, self.noise, maps, self.margin, self.alpha_star,
+                           _validated=True)
+        object.__setattr__(new, "cache", self.cache)
+        return new
 
 
 def make_problem(
@@ -98,6 +104,7 @@ def make_problem(
     maps,
     margin: float = DEFAULT_MARGIN,
     alpha_star=None,
+    _validated: bool = False,
 ) -> Problem:
     """Validate the arrays and build a `Problem`.
 
@@ -127,7 +134,8 @@ def make_problem(
         raise PdgpError(f"margin: expected a finite number >= 0, got {margin!r}")
     if not (np.all(np.isfinite(k)) and np.all(np.isfinite(y)) and np.all(np.isfinite(a))):
         raise PdgpError("gram, targets and maps must be finite")
-    k = 0.5 * (k + k.T)
+    if not _validated:
+        k = 0.5 * (k + k.T)
     a_t = np.swapaxes(a, 1, 2)
     top = float(np.max(np.abs(a))) if a.size else 0.0
     asym = float(np.max(np.abs(a - a_t))) / top if top > 0 else 0.0
@@ -187,11 +195,18 @@ class Whitening:
 
 
 def whiten(problem: Problem) -> Whitening:
-    """Whitening of the objective on range(K): one P×P symmetric eigen-decomposition.
+    """Whitening of the objective on range(K): one P×P symmetric eigen-decomposition (cached on
+    the problem and its `with_maps` copies).
 
     For constant noise σ², H = K(K + σ²I)/σ² shares K's eigenvectors, so K is decomposed directly;
     otherwise H itself is.
     """
+    if "whitening" not in problem.cache:
+        problem.cache["whitening"] = _whiten(problem)
+    return problem.cache["whitening"]
+
+
+def _whiten(problem: Problem) -> Whitening:
     k = problem.gram
     if problem.constant_noise:
         # numpy's LAPACK, like every other dense call here: alternating numpy's and scipy's

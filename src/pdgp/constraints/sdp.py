@@ -120,7 +120,11 @@ def solve_sdp(
 
     n = problem.n_joints
     t = n * (n + 1) // 2
+    t_w = time.perf_counter()
+    cached = "whitening" in problem.cache
     wh = whiten(problem)
+    t_whiten = time.perf_counter() - t_w
+    t_sub = 0.0
     h_all = svec(problem.maps @ alpha_star - eps * np.eye(n))  # (N_c, t)
     bw_cache: dict[int, np.ndarray] = {}
 
@@ -155,7 +159,9 @@ def solve_sdp(
         bs = whitened(rows)  # (m, P')
         g = bs @ bs.T
         h = (h_all[rows] - shift * eye_svec).reshape(-1)
+        t_s = time.perf_counter()
         sub = _solve_subproblem(g, bs, h, n, backend, ipm_tol, ipm_max_iter)
+        t_sub += time.perf_counter() - t_s
         total_iters += sub["iterations"]
         if sub["status"] == "infeasible":
             return _infeasible_result(problem, sub["ray"], bs, h, rows, total_iters, rounds, t0, common, sub)
@@ -218,7 +224,8 @@ def solve_sdp(
         message=message,
         certificate=cert,
         info={"rounds": rounds, "active_set_size": len(active), "rank": wh.rank, "history": history,
-              "backend": backend, "margin_shift": shift},
+              "backend": backend, "margin_shift": shift,
+              "whitening_s": t_whiten, "whitening_cached": cached, "subproblem_s": t_sub},
         **common,
     )
 

@@ -1,0 +1,163 @@
+"""Benchmark of the constrained solvers (issue 4): SDP route vs the paper's Ipopt routes.
+
+    python benchmarks/constrained.py [--model MODEL.npz | --synthetic] [--json OUT]
+                                     [--ipopt-time S] [--ipopt-iter N] [--solvers ...]
+
+For each constraint set -- the training configurations ("train"), 200 and 400 random points in the
+training range (seed 0) -- every solver is run on the same problem (same K, y, σ², maps) and the
+table reports wall time, iterations, objective (paper scaling ‖y − Kα‖² + σ²αᵀKα), the verified
+max violation max(0, ε − λ_min) over the constraint points, and the SDP's speed-up over
+Ipopt-minors. Building the maps (the model's inertia_maps) is not timed; every solver's time starts
+from the arrays.
+
+Model: ``--model`` loads a fitted LIP model (`pdgp fit ...`); without it a Panda-shaped synthetic
+problem is used (P = 1750 = 7 × 250, n = 7, feature model from `pdgp.constraints.synthetic`; the
+"train" set is 250 random points) and the JSON says so.
+
+Ipopt caps: on the full problem an Ipopt iteration factorises a dense KKT system of ~4500 rows, so
+each Ipopt run is capped at ``--ipopt-time`` seconds of wall time (default 120) and
+``--ipopt-iter`` iterations (default 300); a capped run is reported with status "iteration_limit"
+and its verified violation, never as converged. The speed-up against a capped Ipopt run is a
+lower bound and is marked as such.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import pdgp  # noqa: F401  (float64)
+from pdgp.constraints import DEFAULT_MARGIN, make_problem, random_points, solve
+from pdgp.constraints.synthetic import make_synthetic
+
+CONSTRAINT_SETS = ("train", "random:200", "random:400")
+SOLVER_ORDER = ("sdp", "ipopt-minors", "ipopt-eig")
+
+
+def _real_model(path):
+    from pdgp.model import load_model
+
+    model = load_model(path)
+    n = model.n_joints
+    lower, upper = model.training_range()
+    base = dict(gram=model.gram(), targets=model.targets(), noise=model.noise_variances(),
+                alpha=np.asarray(model.alpha_unconstrained_))
+    q_train = np.asarray(model.X_train_)[:, :n]
+    return model.inertia_maps, base, q_train, lower, upper, f"model {path}"
+
+
+def _synthetic():
+    sm = make_synthetic(n=7, n_params=1750, n_features=1500, noise=0.1, seed=0)
+    base = dict(gram=sm.gram(), targets=sm.targets, noise=np.full(1750, sm.noise), alpha=None)
+    q_train = random_points(250, sm.lower, sm.upper, seed=123)
+    return sm.maps_at, base, q_train, sm.lower, sm.upper, "synthetic Panda-shaped (P=1750, n=7)"
+
+
+def run(args) -> list[dict]:
+    maps_at, base, q_train, lower, upper, source = _real_model(args.model) if args.model else _synthetic()
+    rows = []
+    for spec in CONSTRAINT_SETS:
+        if spec == "train":
+            q = q_train
+        else:
+            q = random_points(int(spec.split(":")[1]), lower, upper, seed=0)
+        t0 = time.perf_counter()
+        maps = np.asarray(maps_at(q))
+        t_maps = time.perf_counter() - t0
+        problem = make_problem(base["gram"], base["targets"], base["noise"], maps, args.margin, base["alpha"])
+        results = {}
+        for solver in args.solvers:
+            opts = {}
+            if solver.startswith("ipopt"):
+                opts = {"max_wall_time": args.ipopt_time, "max_iter": args.ipopt_iter}
+            res = solve(problem, solver, **opts)
+            results[solver] = res
+            print(f"  {spec:11s} {solver:13s} {res.status:16s} {res.wall_time_s:9.3f} s  {res.message[:90]}",
+                  file=sys.stderr)
+        for solver in args.solvers:
+            res = results[solver]
+            row = {
+                "constraints": spec,
+                "solver": solver,
+                "status": res.status,
+                "time_s": res.wall_time_s,
+                "iterations": res.iterations,
+                "objective": res.objective_after,
+                "objective_before": res.objective_before,
+                "max_violation": res.max_violation,
+                "min_eig": res.min_eig,
+                "min_eig_before": res.min_eig_before,
+                "n_active": res.n_active,
+                "n_constraints": res.n_constraints,
+                "maps_time_s": t_maps,
+                "source": source,
+            }
+            if res.certificate is not None and res.certificate.kind == "optimality":
+                row["duality_gap"] = res.certificate.duality_gap
+            if solver == "sdp" and "ipopt-minors" in results:
+                ref = results["ipopt-minors"]
+                row["speedup_vs_ipopt_minors"] = ref.wall_time_s / res.wall_time_s
+                row["speedup_is_lower_bound"] = ref.status != "converged"
+                row["objective_minus_ipopt_minors"] = res.objective_after - ref.objective_after
+            rows.append(row)
+    return rows
+
+
+def print_table(rows: list[dict]) -> None:
+    head = f"{'constraints':12s} {'solver':13s} {'status':16s} {'time s':>9s} {'iter':>5s} {'objective':>16s} " \
+           f"{'max viol':>9s} {'active':>6s} {'speed-up':>9s}"
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        sp = ""
+        if "speedup_vs_ipopt_minors" in r:
+            sp = f"{r['speedup_vs_ipopt_minors']:.0f}x" + ("+" if r["speedup_is_lower_bound"] else "")
+        print(f"{r['constraints']:12s} {r['solver']:13s} {r['status']:16s} {r['time_s']:9.3f} {r['iterations']:5d} "
+              f"{r['objective']:16.10g} {r['max_violation']:9.2e} {r['n_active']:6d} {sp:>9s}")
+    print("(+ : lower bound, Ipopt-minors stopped at its cap; objective in paper scaling)")
+
+
+def _finite(obj):
+    """JSON has no inf/nan: such values become null."""
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if np.isfinite(obj) else None
+    if isinstance(obj, (np.integer, np.bool_)):
+        return obj.item()
+    return obj
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--model", help="fitted LIP model (.npz); default: synthetic Panda-shaped problem")
+    p.add_argument("--json", help="write the rows as JSON here")
+    p.add_argument("--margin", type=float, default=DEFAULT_MARGIN)
+    p.add_argument("--ipopt-time", type=float, default=120.0, help="wall-time cap per Ipopt run (s)")
+    p.add_argument("--ipopt-iter", type=int, default=300, help="iteration cap per Ipopt run")
+    p.add_argument("--solvers", nargs="+", default=list(SOLVER_ORDER), choices=SOLVER_ORDER)
+    args = p.parse_args(argv)
+    rows = run(args)
+    print_table(rows)
+    if args.json:
+        out = Path(args.json)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        meta = {"cpu_count": os.cpu_count(), "affinity": len(os.sched_getaffinity(0))}
+        for r in rows:
+            r.update(meta)
+        tmp = out.with_name(f".{out.name}.tmp")
+        tmp.write_text(json.dumps(_finite(rows), indent=1, allow_nan=False))
+        os.replace(tmp, out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
