@@ -93,3 +93,22 @@ def test_train_nan_is_a_clear_error():
         gp.train(loss, np.zeros(2), 10, method="adam", max_steps=2, batch_size=5, progress=False)
     with pytest.raises(PdgpError, match="non-finite"):
         gp.train(loss, np.zeros(2), 10, method="lbfgs", max_steps=2, progress=False)
+
+
+def test_nll_custom_gradient_matches_autodiff():
+    import jax
+
+    rng = np.random.default_rng(4)
+    A = rng.standard_normal((7, 7))
+    K, y = jnp.asarray(A @ A.T), jnp.asarray(rng.standard_normal(7))
+
+    def ref(K, y, noise):  # plain autodiff through a dense solve, jitter as in gp.nll
+        M = K + jnp.diag(jnp.broadcast_to(noise, (7,)))
+        M = M + jax.lax.stop_gradient(gp.NLL_JITTER * jnp.mean(jnp.diag(M))) * jnp.eye(7)
+        return 0.5 * y @ jnp.linalg.solve(M, y) + 0.5 * jnp.linalg.slogdet(M)[1] + 3.5 * jnp.log(2 * jnp.pi)
+
+    for noise in (jnp.float64(0.2), jnp.linspace(0.1, 0.3, 7)):
+        got = jax.grad(gp.nll, argnums=(0, 1, 2))(K, y, noise)
+        want = jax.grad(ref, argnums=(0, 1, 2))(K, y, noise)
+        for g, w in zip(got, want):
+            np.testing.assert_allclose(g, w, rtol=1e-9, atol=1e-12)

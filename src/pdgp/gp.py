@@ -70,17 +70,49 @@ def posterior_variance(k_star_diag, K_star, L):
     return jnp.asarray(k_star_diag) - jnp.sum(V * V, axis=0)
 
 
-def nll(K, y, noise):
-    """Negative log marginal likelihood ½ yᵀA⁻¹y + ½ log|A| + P/2 log 2π, A = K + diag(noise).
-
-    Differentiable and jit-able: a fixed tiny relative jitter stands in for the escalation of
-    :func:`cholesky` (a failed factorisation shows up as NaN and :func:`train` reports it)."""
+def _nll_forward(K, y, noise):
     P = K.shape[0]
     A = K + jnp.diag(jnp.broadcast_to(noise, (P,)))
     A = A + NLL_JITTER * jnp.mean(jnp.diag(A)) * jnp.eye(P)
     L = jnp.linalg.cholesky(A)
     z = jax.scipy.linalg.solve_triangular(L, y, lower=True)
-    return 0.5 * jnp.dot(z, z) + jnp.sum(jnp.log(jnp.diag(L))) + 0.5 * P * jnp.log(2.0 * jnp.pi)
+    value = 0.5 * jnp.dot(z, z) + jnp.sum(jnp.log(jnp.diag(L))) + 0.5 * P * jnp.log(2.0 * jnp.pi)
+    return value, L, z
+
+
+@jax.custom_vjp
+def nll(K, y, noise):
+    """Negative log marginal likelihood ½ yᵀA⁻¹y + ½ log|A| + P/2 log 2π, A = K + diag(noise).
+
+    Differentiable and jit-able: a fixed tiny relative jitter stands in for the escalation of
+    :func:`cholesky` (a failed factorisation shows up as NaN and :func:`train` reports it).
+    The gradient is the closed form ∂/∂K = ½(A⁻¹ − ααᵀ), ∂/∂noise = its diagonal,
+    ∂/∂y = α (custom VJP): one Cholesky and one inverse from it, instead of differentiating
+    through the factorisation (about half the flops and no stored intermediates)."""
+    return _nll_forward(K, y, noise)[0]
+
+
+def _nll_fwd(K, y, noise):
+    value, L, z = _nll_forward(K, y, noise)
+    return value, (L, z, jnp.shape(noise))
+
+
+def _nll_bwd(res, g):
+    L, z, noise_shape = res
+    P = L.shape[0]
+    alpha = jax.scipy.linalg.solve_triangular(L, z, lower=True, trans=1)
+    Linv = jax.scipy.linalg.solve_triangular(L, jnp.eye(P), lower=True)
+    W = 0.5 * (Linv.T @ Linv - jnp.outer(alpha, alpha))  # jitter treated as a constant
+    dK = g * W
+    dnoise = jnp.diag(dK)
+    if noise_shape == ():
+        dnoise = jnp.sum(dnoise)
+    else:
+        dnoise = jnp.broadcast_to(dnoise, (P,)) if noise_shape == (P,) else jnp.sum(dnoise).reshape(noise_shape)
+    return dK, g * alpha, dnoise
+
+
+nll.defvjp(_nll_fwd, _nll_bwd)
 
 
 @dataclass

@@ -111,6 +111,14 @@ def _mixed_hessian_of_product(g, g_q, g_p, g_qp):
     return phi, ex1 * g_q, ex1 * g_p, H
 
 
+_TINY = 1e-100
+
+
+def _floor(f):
+    """f with |f| floored at _TINY (sign kept), so quotients by a per-joint factor stay finite."""
+    return jnp.where(jnp.abs(f) < _TINY, jnp.where(f < 0, -_TINY, _TINY), f)
+
+
 def _bw(w, nb):
     """Weights (d,) → (d, 1, …, 1) to broadcast against (d, *batch) with nb batch axes."""
     return jnp.reshape(w, w.shape + (1,) * nb)
@@ -238,40 +246,77 @@ class LIPKernel:
         """K_jl = G_j G'_l k_L in closed form, shape (n, n, *batch) (see derivation above).
 
         With one pair (features (n,)) this is the (n, n) block; with :func:`pair_features` it is
-        every block of a Gram matrix at once, (n, n, N1, N2)."""
+        every block of a Gram matrix at once, (n, n, N1, N2).
+
+        Speed comes from the product structure: for h = Π_m φ_m the mixed Hessian is
+        rank one plus diagonal, H = h (ρ ρ'ᵀ + diag κ) with ρ_m = ∂_m φ_m / φ_m,
+        ρ'_m = ∂'_m φ_m / φ_m, κ_m = ∂_m∂'_m φ_m / φ_m − ρ_m ρ'_m — so every term of the block is
+        a diagonal plus a few outer products, O(n³) per pair in total with no n × n × n
+        intermediates. A factor f = 0 would divide by zero, so |f| is floored at ``_TINY``
+        (1e-100): results change by O(1e-100) there and nowhere else."""
         W = self.weights(theta)
         n = self.n_joints
-        _, HV = self._potential_terms(W, f1.s, f1.c, f2.s, f2.c, True)
-        K = HV
         nb = f1.s.ndim - 1
+        batch = jnp.broadcast_shapes(f1.s.shape[1:], f2.s.shape[1:])
+        lefts, rights = [], []
+        diag = jnp.zeros((n,) + batch)
+
+        def pad(x, d):  # (d, …) → (n, …), zeros for the joints a term does not involve
+            x = jnp.broadcast_to(x, (d,) + batch)
+            return x if d == n else jnp.pad(x, [(0, n - d)] + [(0, 0)] * nb)
+
+        # potential energy: k_V = Π g_m, its mixed Hessian is k_V (ρ ρ'ᵀ + diag κ)
+        ps, pc, p0 = (_bw(W.p[:, col], nb) for col in range(3))
+        s1, c1, s2, c2 = f1.s, f1.c, f2.s, f2.c
+        g = _floor(ps * s1 * s2 + pc * c1 * c2 + p0)
+        rq = (ps * c1 * s2 - pc * s1 * c2) / g
+        rp = (ps * s1 * c2 - pc * c1 * s2) / g
+        kV = jnp.prod(g, axis=0)
+        lefts.append(kV * rq)
+        rights.append(rp)
+        diag = diag + kV * ((ps * c1 * c2 + pc * s1 * s2) / g - rq * rp)
+
         for i in range(n):
             d = i + 1
             a = _bw(W.a[i, :d], nb)
+            bs, bc, b0 = (_bw(W.b[i, :d, col], nb) for col in range(3))
+            s1, c1, s2, c2 = f1.s[:d], f1.c[:d], f2.s[:d], f2.c[:d]
             qd1, qdd1, qd2, qdd2 = f1.qd[:d], f1.qdd[:d], f2.qd[:d], f2.qdd[:d]
-            h, dh, dph, H = self._kin_term(W, i, f1.s, f1.c, f2.s, f2.c, True)
+            f = _floor(bs * (s1 * s2) + bc * (c1 * c2) + b0)
+            f_q = bs * (c1 * s2) - bc * (s1 * c2)
+            f_p = bs * (s1 * c2) - bc * (c1 * s2)
+            f_qp = bs * (c1 * c2) + bc * (s1 * s2)
+            h = jnp.prod(f * f, axis=0)  # φ = f², so ρ = 2 f_q / f, κ = 2 f_qp / f − ρ ρ' / 2
+            rq = 2.0 * f_q / f
+            rp = 2.0 * f_p / f
+            kap = 2.0 * f_qp / f - 0.5 * rq * rp
             u = jnp.sum(a * qd1 * qd2, 0)
             v = jnp.sum(a * qd1 * qdd2, 0)
             w = jnp.sum(a * qdd1 * qdd2, 0)
             z = jnp.sum(a * qdd1 * qd2, 0)
-            Dh = jnp.sum(dh * qd1, 0)
-            Dph = jnp.sum(dph * qd2, 0)
-            Hq2 = jnp.sum(H * qd2[None], 1)  # (H q̇')_j
-            Hq1 = jnp.sum(H * qd1[:, None], 0)  # (Hᵀ q̇)_l
-            DDh = jnp.sum(Hq2 * qd1, 0)
-            left1 = a * (h * qdd2 + Dph * qd2)
-            left2 = a * (Dh * qdd2 + DDh * qd2) - dh * v - u * Hq2
-            right3 = z * dph + u * Hq1
-            diag = 2.0 * a * (h * w + z * Dph + Dh * v + u * DDh)
-            eye = np.eye(d).reshape(d, d, *([1] * nb))
-            blk = (
-                eye * diag[None]
-                + 2.0 * (left1[:, None] * (a * qdd1)[None] + left2[:, None] * (a * qd1)[None])
-                - 2.0 * (a * qd2)[:, None] * right3[None]
-                + (u * u) * H
+            Sq1 = jnp.sum(rq * qd1, 0)  # ρ·q̇
+            Sp2 = jnp.sum(rp * qd2, 0)  # ρ'·q̇'
+            Dh, Dph = h * Sq1, h * Sp2
+            Hq2 = h * (rq * Sp2 + kap * qd2)  # (H q̇')_j
+            Hq1 = h * (rp * Sq1 + kap * qd1)  # (Hᵀ q̇)_l
+            DDh = h * (Sq1 * Sp2 + jnp.sum(kap * qd1 * qd2, 0))
+            uu = u * u
+            diag = diag + pad(2.0 * a * (h * w + z * Dph + Dh * v + u * DDh) + uu * h * kap, d)
+            pairs = (
+                (2.0 * a * (h * qdd2 + Dph * qd2), a * qdd1),
+                (2.0 * (a * (Dh * qdd2 + DDh * qd2) - h * rq * v - u * Hq2), a * qd1),
+                (-2.0 * a * qd2, z * h * rp + u * Hq1),
+                (uu * h * rq, rp),
             )
-            if d < n:
-                blk = jnp.pad(blk, [(0, n - d), (0, n - d)] + [(0, 0)] * (blk.ndim - 2))
-            K = K + blk
+            for left, right in pairs:
+                lefts.append(pad(left, d))
+                rights.append(pad(right, d))
+        # a plain chain of elementwise multiply-adds: XLA fuses it into one loop over the output,
+        # where a stacked (R, n, n, …) product would be materialised first
+        eye = np.eye(n).reshape(n, n, *([1] * nb))
+        K = eye * diag[None]
+        for left, right in zip(lefts, rights):
+            K = K + left[:, None] * right[None, :]
         return K
 
     def kinetic_cov(self, theta, q1, qd1, f2: Features):
