@@ -80,6 +80,23 @@ def _nll_forward(K, y, noise):
     return value, L, z
 
 
+def _potri_host(L):
+    import scipy.linalg
+
+    inv, info = scipy.linalg.lapack.dpotri(np.asarray(L), lower=1)
+    inv = np.tril(inv)
+    return (inv + np.tril(inv, -1).T).astype(np.float64)
+
+
+def _inverse_from_cholesky(L):
+    """A⁻¹ from A = L Lᵀ. On CPU, LAPACK's dpotri (n³/3 flops, through a host callback); on an
+    accelerator L⁻ᵀL⁻¹ with a triangular solve and a matrix product, which is fast there."""
+    if jax.default_backend() == "cpu":
+        return jax.pure_callback(_potri_host, jax.ShapeDtypeStruct(L.shape, L.dtype), L, vmap_method="sequential")
+    Linv = jax.scipy.linalg.solve_triangular(L, jnp.eye(L.shape[0], dtype=L.dtype), lower=True)
+    return Linv.T @ Linv
+
+
 @jax.custom_vjp
 def nll(K, y, noise):
     """Negative log marginal likelihood ½ yᵀA⁻¹y + ½ log|A| + P/2 log 2π, A = K + diag(noise).
@@ -101,8 +118,7 @@ def _nll_bwd(res, g):
     L, z, noise_shape = res
     P = L.shape[0]
     alpha = jax.scipy.linalg.solve_triangular(L, z, lower=True, trans=1)
-    Linv = jax.scipy.linalg.solve_triangular(L, jnp.eye(P), lower=True)
-    W = 0.5 * (Linv.T @ Linv - jnp.outer(alpha, alpha))  # jitter treated as a constant
+    W = 0.5 * (_inverse_from_cholesky(L) - jnp.outer(alpha, alpha))  # jitter treated as a constant
     dK = g * W
     dnoise = jnp.diag(dK)
     if noise_shape == ():

@@ -234,7 +234,7 @@ class GPInverseDynamics:
 
             def loss(p, sel):
                 Xs = Xj[sel]
-                K = operators.torque_gram(kern, p[:-1], Xs, Xs)
+                K = operators.torque_gram(kern, p[:-1], Xs)
                 return gp.nll(K, Yj[sel].T.reshape(-1), jnp.exp(2.0 * p[-1]))
         else:
             params0 = kern.init_params(X, Y)
@@ -284,7 +284,7 @@ class GPInverseDynamics:
         X = jnp.asarray(self.X_train_)
         kern = self._kernel_obj()
         if self.kernel == "lip":
-            return jax.jit(lambda th, X: operators.torque_gram(kern, th, X, X))(self._theta(), X)
+            return jax.jit(lambda th, X: operators.torque_gram(kern, th, X))(self._theta(), X)
         n = kern.n_joints
         Ks = jax.vmap(lambda j: kern.gram_joint(self._theta(), j, X, X))(jnp.arange(n))
         return jax.scipy.linalg.block_diag(*[Ks[j] for j in range(n)])

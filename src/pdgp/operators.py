@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from pdgp.kernels.lip import features, pair_features
 
@@ -111,40 +112,95 @@ def _blocks_to_matrix(B):
     return jnp.transpose(B, (2, 0, 3, 1)).reshape(n * N1, n * N2)
 
 
-def torque_gram(kernel, theta, X1, X2, *, chunk_pairs: int = 8192):
+def _chunked(fn, args, n_items: int, chunk: int, out_axis: int):
+    """fn over the leading axis of every array in ``args`` in chunks of ``chunk`` items
+    (``lax.map`` over a checkpointed chunk function, so reverse mode recomputes each chunk's
+    intermediates instead of storing them); results concatenated along ``out_axis``."""
+    if n_items <= chunk:
+        return fn(*args)
+    n_chunks = -(-n_items // chunk)
+    pad = n_chunks * chunk - n_items
+
+    def prep(a):
+        if pad:
+            a = jnp.concatenate([a, jnp.broadcast_to(a[:1], (pad,) + a.shape[1:])])
+        return a.reshape((n_chunks, chunk) + a.shape[1:])
+
+    out = jax.lax.map(lambda xs: jax.checkpoint(fn)(*xs), tuple(prep(a) for a in args))  # (C, …)
+    out = jnp.moveaxis(out, 0, out_axis)  # chunk axis next to the item axis
+    shape = out.shape[:out_axis] + (n_chunks * chunk,) + out.shape[out_axis + 2 :]
+    return jax.lax.slice_in_dim(out.reshape(shape), 0, n_items, axis=out_axis)
+
+
+def _symmetric_gram(kernel, theta, X, block, chunk_pairs, n_tiles):
+    """K(X, X) from the tiles I ≤ J of a T × T tiling of the sample axis; the tiles below the
+    diagonal are the mirrored ones (K(x_b, x_a) = K(x_a, x_b)ᵀ) and diagonal tiles are
+    symmetrised, so K is exactly symmetric. Assembly is static slicing and concatenation, whose
+    transposes (for the NLL gradient) are cheap — unlike a gather/scatter over pairs."""
+    N = X.shape[0]
+    n = kernel.n_joints
+    T = max(1, min(n_tiles, N))
+    t = -(-N // T)
+    pad = T * t - N
+    Xp = jnp.concatenate([X, jnp.broadcast_to(X[:1], (pad, X.shape[1]))]) if pad else X
+    Xt = Xp.reshape(T, t, X.shape[1])
+    I, J = np.triu_indices(T)  # static tile pairs I ≤ J
+
+    def tiles_fn(A, B):  # (k, t, 3n) × (k, t, 3n) → (n, n, k, t, t)
+        if block is None:
+            fa, fb = features(A), features(B)
+            fa = type(fa)(*(v[..., None] for v in fa))  # (n, k, t, 1)
+            fb = type(fb)(*(v[:, :, None, :] for v in fb))  # (n, k, 1, t)
+            return kernel.torque_block(theta, fa, fb)
+        Bk = jax.vmap(jax.vmap(jax.vmap(block, in_axes=(None, 0)), in_axes=(0, None)))(A, B)
+        return jnp.transpose(Bk, (3, 4, 0, 1, 2))
+
+    per_chunk = max(1, chunk_pairs // (t * t))
+    tiles = _chunked(tiles_fn, (Xt[I], Xt[J]), I.size, per_chunk, out_axis=2)  # (n, n, k, t, t)
+    swap = lambda B: jnp.transpose(B, (1, 0, 3, 2))  # noqa: E731  block of the mirrored pair
+    index = {(int(i), int(j)): k for k, (i, j) in enumerate(zip(I, J))}
+    rows = []
+    for i in range(T):
+        row = []
+        for j in range(T):
+            if i == j:
+                B = tiles[:, :, index[(i, i)]]
+                row.append(0.5 * (B + swap(B)))
+            elif i < j:
+                row.append(tiles[:, :, index[(i, j)]])
+            else:
+                row.append(swap(tiles[:, :, index[(j, i)]]))
+        rows.append(jnp.concatenate(row, axis=3))
+    G = jnp.concatenate(rows, axis=2)[:, :, :N, :N]  # (j, l, a, b)
+    return jnp.transpose(G, (0, 2, 1, 3)).reshape(n * N, n * N)
+
+
+def torque_gram(kernel, theta, X1, X2=None, *, chunk_pairs: int = 8192, n_tiles: int = 8):
     """Torque covariance K(X1, X2), (n·N1, n·N2), joint-major, without noise.
 
-    Rows of X1 are processed in chunks (``lax.map`` over a checkpointed chunk function), so peak
-    memory stays bounded — also under reverse-mode differentiation for the NLL gradient, where
-    each chunk's intermediates are recomputed instead of stored."""
+    With ``X2=None`` this is the training Gram K(X1, X1), computed from the tiles on and above
+    the diagonal of an ``n_tiles`` × ``n_tiles`` tiling (about half the pairs) and exactly
+    symmetric (see :func:`_symmetric_gram`). Pairs are processed in chunks of ``chunk_pairs`` (see :func:`_chunked`),
+    bounding peak memory — also under reverse-mode differentiation for the NLL gradient."""
     X1 = jnp.asarray(X1)
+    n = kernel.n_joints
+    fast = _has_fast(kernel)
+    block = None if fast else pair_block_fn(kernel, theta)
+    if X2 is None:
+        return _symmetric_gram(kernel, theta, X1, block, chunk_pairs, n_tiles)
     X2 = jnp.asarray(X2)
     N1, N2 = X1.shape[0], X2.shape[0]
-    n = kernel.n_joints
-    if _has_fast(kernel):
-        # closed form broadcast over pairs: (n, n, rows, N2) per chunk, joint axes leading
-        def chunk(Xc):
+
+    def rows_fn(Xc):  # (r, 3n) against all of X2 → (n, n, r, N2)
+        if fast:
             f1, f2 = pair_features(Xc, X2)
             return kernel.torque_block(theta, f1, f2)
+        B = jax.vmap(jax.vmap(block, in_axes=(None, 0)), in_axes=(0, None))(Xc, X2)
+        return jnp.transpose(B, (2, 3, 0, 1))
 
-        to_matrix = lambda B: jnp.transpose(B, (0, 2, 1, 3))  # noqa: E731  (j, a, l, b)
-    else:
-        block = pair_block_fn(kernel, theta)
-
-        def chunk(Xc):
-            B = jax.vmap(jax.vmap(block, in_axes=(None, 0)), in_axes=(0, None))(Xc, X2)
-            return jnp.transpose(B, (2, 3, 0, 1))  # (j, l, a, b)
-
-        to_matrix = lambda B: jnp.transpose(B, (0, 2, 1, 3))  # noqa: E731
-    rows = max(1, min(N1, chunk_pairs // max(N2, 1)))
-    if rows >= N1:
-        return to_matrix(chunk(X1)).reshape(n * N1, n * N2)
-    n_chunks = -(-N1 // rows)
-    pad = n_chunks * rows - N1
-    Xp = jnp.concatenate([X1, jnp.broadcast_to(X1[:1], (pad, X1.shape[1]))]) if pad else X1
-    B = jax.lax.map(jax.checkpoint(chunk), Xp.reshape(n_chunks, rows, X1.shape[1]))  # (C, j, l, r, b)
-    B = jnp.moveaxis(B, 0, 2).reshape(n, n, n_chunks * rows, N2)[:, :, :N1]
-    return to_matrix(B).reshape(n * N1, n * N2)
+    rows = max(1, chunk_pairs // max(N2, 1))
+    B = _chunked(rows_fn, (X1,), N1, rows, out_axis=2)  # (n, n, N1, N2)
+    return jnp.transpose(B, (0, 2, 1, 3)).reshape(n * N1, n * N2)
 
 
 def torque_maps(kernel, theta, Xs, X):
