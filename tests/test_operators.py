@@ -50,10 +50,14 @@ def test_gram_symmetric_psd(lip3):
     assert np.linalg.eigvalsh(0.5 * (K + K.T)).min() > -1e-10 * np.abs(K).max()
 
 
-def test_gram_chunking_is_exact(lip3):
+def test_gram_chunking_and_symmetric_tiling_agree(lip3):
     n, k, theta, X, _ = lip3
     full = jax.jit(lambda th, X: ops.torque_gram(k, th, X, X))(theta, X)
     chunked = jax.jit(lambda th, X: ops.torque_gram(k, th, X, X, chunk_pairs=50))(theta, X)
+    for tiles, chunk in ((8, 8192), (5, 10), (1, 8192)):  # 12 samples: ragged tiles, chunked tiles
+        sym = np.asarray(jax.jit(lambda th, X: ops.torque_gram(k, th, X, n_tiles=tiles, chunk_pairs=chunk))(theta, X))
+        np.testing.assert_array_equal(sym, sym.T)
+        np.testing.assert_allclose(sym, full, rtol=1e-13, atol=1e-13 * float(np.abs(full).max()))
     np.testing.assert_allclose(np.asarray(full), np.asarray(chunked), rtol=1e-13, atol=1e-13 * float(np.abs(full).max()))
 
 
@@ -148,3 +152,14 @@ def test_predictions_linear_in_alpha(lip3, c1, c2, seed):
 
 
 _inertia_maps3 = jax.jit(lambda th, q, X: ops.inertia_maps(LIPKernel(3), th, q, X))
+
+
+def test_closed_form_posterior_dynamics_equals_operator_route(lip3):
+    n, k, theta, X, alpha = lip3
+    T_hat, V_hat = ops.posterior_energies(k, theta, X, alpha)
+    generic = jax.jit(jax.vmap(ops.dynamics_from_energies(T_hat, V_hat, ops.posterior_inertia(k, theta, X, alpha))))
+    closed = jax.jit(jax.vmap(ops.posterior_dynamics(k, theta, X, alpha)))
+    rng = np.random.default_rng(12)
+    q, qd = jnp.asarray(rng.uniform(-2, 2, (8, n))), jnp.asarray(rng.uniform(-2, 2, (8, n)))
+    for a, b in zip(closed(q, qd), generic(q, qd)):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10 * float(np.abs(b).max()))

@@ -78,6 +78,10 @@ def _as_states(name: str, x, n: int | None):
         a = np.asarray(x, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise PdgpError(f"{name} must be a numeric array, got {type(x).__name__}") from exc
+    if a.ndim == 1 and n is not None and a.shape[0] == n:  # fast path for one state (control loops)
+        if not np.isfinite(a).all():
+            raise PdgpError(f"{name} contains NaN or inf")
+        return a[None, :], True
     single = a.ndim == 1
     if single:
         a = a[None, :]
@@ -360,16 +364,17 @@ class GPInverseDynamics:
         self._L = None
         if self.kernel == "lip":
             T_hat, V_hat = operators.posterior_energies(kern, theta, X, alpha)
-            M_hat = operators.posterior_inertia(kern, theta, X, alpha)
-            dyn = operators.dynamics_from_energies(T_hat, V_hat, M_hat)
+            dyn = operators.posterior_dynamics(kern, theta, X, alpha)
 
             def torque_maps(Xs):
                 return operators.torque_maps(kern, theta, Xs, X)
 
             self._kinetic = jax.jit(jax.vmap(T_hat))
             self._potential = jax.jit(jax.vmap(V_hat))
-            self._inertia = jax.jit(jax.vmap(M_hat))
-            self._dyn = jax.jit(jax.vmap(dyn))
+            # states in small batches: each batch's (term, joint, sample) intermediates stay in
+            # cache, where one vmap over 1000 states would stream ~100 MB arrays through memory
+            self._inertia = jax.jit(lambda q: jax.lax.map(lambda x: dyn(x, jnp.zeros_like(x))[0], q, batch_size=8))
+            self._dyn = jax.jit(lambda q, qd: jax.lax.map(lambda x: dyn(*x), (q, qd), batch_size=8))
 
             def prior_diag(Xs):
                 f = features(Xs)
@@ -467,7 +472,7 @@ class GPInverseDynamics:
         q, single = _as_states("q", q, self.n_joints)
         qd, _ = _as_states("qd", qd, self.n_joints)
         _same_rows(q=q, qd=qd)
-        M, c, g = self._dyn(jnp.asarray(q), jnp.asarray(qd))
+        M, c, g = jax.device_get(self._dyn(q, qd))  # numpy in, one transfer out
         return self._out(M, single), self._out(c, single), self._out(g, single)
 
     def kinetic_energy(self, q, qd) -> np.ndarray:

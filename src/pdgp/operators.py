@@ -293,6 +293,16 @@ def posterior_inertia(kernel, theta, X, alpha):
     return M_hat
 
 
+def posterior_dynamics(kernel, theta, X, alpha):
+    """(q, qd) -> (M̂, ĉ, ĝ) for one state: the kernel's closed form when it has one
+    (``posterior_dynamics``, e.g. LIP), else the operator route on the posterior energies."""
+    if hasattr(kernel, "posterior_dynamics"):
+        pre = kernel.dynamics_constants(theta, features(X), jnp.asarray(alpha).reshape(kernel.n_joints, -1))
+        return lambda q, qd: kernel.posterior_dynamics(theta, q, qd, pre)
+    T_hat, V_hat = posterior_energies(kernel, theta, X, alpha)
+    return dynamics_from_energies(T_hat, V_hat, posterior_inertia(kernel, theta, X, alpha))
+
+
 def dynamics_from_energies(T_hat, V_hat, M_hat):
     """(q, qd) -> (M̂, ĉ, ĝ) from posterior energies: ĝ = ∇V̂, ĉ = G T̂ with q̈ = 0."""
 
