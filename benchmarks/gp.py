@@ -1,0 +1,180 @@
+"""Benchmark of the GP learning core on the default simulated Panda (7 joints).
+
+    python benchmarks/gp.py [--data DIR] [--json OUT] [--repeats 5] [--fit-steps 20]
+
+Measured here (median of ``--repeats`` ≥ 5 runs after compilation unless stated):
+
+* LIP training Gram matrix, N = 250 (1750 × 1750), jit-compiled;
+* one NLL + gradient evaluation (134 hyper-parameters) on the same 250 samples;
+* informative subset selection 250 of 5000 (one run);
+* fit time (one run, compilation included): subset given, ``--fit-steps`` L-BFGS iterations;
+* latency of M̂ + ĉ + ĝ at one state through ``model.dynamics`` (the public call, input checks
+  included) and as three separate public calls ``inertia`` + ``coriolis`` + ``gravity``;
+  batched over 1000 states;
+* peak memory: the process's peak resident set size from ``resource.getrusage(RUSAGE_SELF)
+  .ru_maxrss`` (includes the Python/JAX/XLA runtime), read after the Gram and NLL+gradient
+  benchmarks and again at the end; the baseline after imports is reported too.
+
+The published implementation's numbers (sympy-generated PyTorch, float64, 2 CPU threads: Gram
+1.0 s, NLL+gradient 4 s, peak about 5 GB) are QUOTED from shared/reference/README.md, not measured
+here; the ratios compare against those quoted values.
+
+The Gram and NLL benchmarks use every 20th training sample (250 samples; the cost does not depend
+on which samples) so that they run before subset selection, whose factor (N·n × m·n floats,
+~0.5 GB) would otherwise dominate the memory reading.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+PUBLISHED = {"gram_s": 1.0, "nll_grad_s": 4.0, "peak_memory_gb": 5.0}
+
+
+def _maxrss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+
+
+def _median_time(fn, repeats: int) -> tuple[float, list[float]]:
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return float(np.median(times)), times
+
+
+def _load_train(data_dir: Path):
+    from pdgp.data import load_dataset
+
+    path = data_dir / "train.npz"
+    if not path.exists():
+        from pdgp.robot import load_robot
+        from pdgp.trajectories import simulate_datasets
+
+        print(f"simulating the default Panda data into {data_dir}", file=sys.stderr)
+        simulate_datasets(load_robot("panda"), data_dir, progress=False)
+    return load_dataset(path), (load_dataset(data_dir / "test.npz") if (data_dir / "test.npz").exists() else None)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", default="benchmarks/results/data", help="directory with train.npz (simulated if missing)")
+    ap.add_argument("--json", default=None, help="write the results as JSON here")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--fit-steps", type=int, default=20)
+    ap.add_argument("--skip-subset", action="store_true", help="use evenly spaced samples instead of the informative subset")
+    args = ap.parse_args(argv)
+    if args.repeats < 5:
+        ap.error("--repeats must be at least 5")
+
+    import jax
+    import jax.numpy as jnp
+
+    import pdgp
+    from pdgp import gp, operators
+    from pdgp.kernels import LIPKernel
+
+    baseline_mb = _maxrss_mb()
+    train, test = _load_train(Path(args.data))
+    n = train.n_joints
+    kern = LIPKernel(n)
+    idx_even = np.arange(0, len(train), max(1, len(train) // 250))[:250]
+    X = jnp.asarray(train.inputs()[idx_even])
+    y = jnp.asarray(train.tau[idx_even].T.reshape(-1))
+    params = jnp.concatenate([jnp.asarray(kern.init_params()), jnp.array([np.log(0.1)])])
+    res: dict = {"device": str(jax.devices()[0]), "backend": jax.default_backend(), "platform": platform.platform(),
+                 "cpu_count": os.cpu_count(), "affinity": len(os.sched_getaffinity(0)), "n_joints": n,
+                 "n_train": len(train), "repeats": args.repeats, "jax": jax.__version__, "pdgp": pdgp.__version__}
+
+    gram = jax.jit(lambda th, X: operators.torque_gram(kern, th, X))
+    t = time.perf_counter()
+    jax.block_until_ready(gram(params[:-1], X))
+    res["gram_compile_s"] = time.perf_counter() - t
+    res["gram_s"], res["gram_runs_s"] = _median_time(lambda: jax.block_until_ready(gram(params[:-1], X)), args.repeats)
+
+    def loss(p, X, y):
+        return gp.nll(operators.torque_gram(kern, p[:-1], X), y, jnp.exp(2.0 * p[-1]))
+
+    vg = jax.jit(jax.value_and_grad(loss))
+    t = time.perf_counter()
+    jax.block_until_ready(vg(params, X, y))
+    res["nll_grad_compile_s"] = time.perf_counter() - t
+    res["nll_grad_s"], res["nll_grad_runs_s"] = _median_time(lambda: jax.block_until_ready(vg(params, X, y)), args.repeats)
+    res["peak_memory_gram_nll_mb"] = _maxrss_mb()
+
+    if args.skip_subset:
+        idx = idx_even
+        res["subset_s"] = None
+    else:
+        from pdgp.subset import select_informative
+
+        t = time.perf_counter()
+        idx = select_informative(train, 250)
+        res["subset_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    model = pdgp.GPInverseDynamics("lip", n_steps=args.fit_steps, progress=False).fit(train, subset=idx)
+    res["fit_s"] = time.perf_counter() - t
+    res["fit_steps"] = model.fit_info_["n_steps"]
+    res["fit_train_s"] = model.fit_info_["train_seconds"]
+
+    src = test if test is not None else train
+    q = np.asarray(src.q[:1000])
+    qd = np.asarray(src.qd[:1000])
+    q0, qd0 = q[0], qd[0]
+    model.dynamics(q0, qd0)
+    model.inertia(q0), model.coriolis(q0, qd0), model.gravity(q0)
+    reps = max(200, args.repeats)
+    res["latency_dynamics_us"] = 1e6 * _median_time(lambda: model.dynamics(q0, qd0), reps)[0]
+    res["latency_separate_us"] = 1e6 * _median_time(
+        lambda: (model.inertia(q0), model.coriolis(q0, qd0), model.gravity(q0)), reps)[0]
+    raw = model._dyn
+    qj, qdj = jnp.asarray(q0[None]), jnp.asarray(qd0[None])
+    jax.block_until_ready(raw(qj, qdj))
+    res["latency_compiled_only_us"] = 1e6 * _median_time(lambda: jax.block_until_ready(raw(qj, qdj)), reps)[0]
+    model.dynamics(q, qd)
+    res["batched_1000_s"], _ = _median_time(lambda: model.dynamics(q, qd), args.repeats)
+    res["batched_per_state_us"] = 1e6 * res["batched_1000_s"] / q.shape[0]
+    res["peak_memory_end_mb"] = _maxrss_mb()
+    res["baseline_memory_mb"] = baseline_mb
+    res["published_quoted"] = PUBLISHED
+    res["speedup_gram_vs_published"] = PUBLISHED["gram_s"] / res["gram_s"]
+    res["speedup_nll_grad_vs_published"] = PUBLISHED["nll_grad_s"] / res["nll_grad_s"]
+
+    rows = [
+        ("LIP Gram N=250 (1750×1750)", f"{res['gram_s']:.3f} s", f"1.0 s (quoted)", f"{res['speedup_gram_vs_published']:.1f}×"),
+        ("NLL + gradient (134 params)", f"{res['nll_grad_s']:.3f} s", "4 s (quoted)", f"{res['speedup_nll_grad_vs_published']:.1f}×"),
+        ("subset 250 of 5000 (1 run)", "-" if res["subset_s"] is None else f"{res['subset_s']:.1f} s", "", ""),
+        (f"fit, {res['fit_steps']} L-BFGS steps (1 run)", f"{res['fit_s']:.1f} s", "", ""),
+        ("M̂+ĉ+ĝ one state, dynamics()", f"{res['latency_dynamics_us']:.0f} µs", "target ≤ 100 µs", ""),
+        ("inertia+coriolis+gravity calls", f"{res['latency_separate_us']:.0f} µs", "", ""),
+        ("compiled call only, one state", f"{res['latency_compiled_only_us']:.0f} µs", "", ""),
+        ("dynamics() batched 1000 states", f"{res['batched_1000_s'] * 1e3:.1f} ms", "", ""),
+        ("peak RSS after Gram + NLL", f"{res['peak_memory_gram_nll_mb']:.0f} MB", "≈5 GB (quoted)", ""),
+        ("peak RSS at the end", f"{res['peak_memory_end_mb']:.0f} MB", "", ""),
+    ]
+    print(f"device: {res['device']} ({res['backend']}), {res['affinity']} usable CPU cores; baseline RSS {baseline_mb:.0f} MB")
+    w = max(len(r[0]) for r in rows)
+    print(f"{'benchmark':<{w}}  {'pdgp':>12}  {'published':>16}  ratio")
+    for r in rows:
+        print(f"{r[0]:<{w}}  {r[1]:>12}  {r[2]:>16}  {r[3]}")
+    print("published numbers are quoted from shared/reference/README.md, not measured here")
+    if args.json:
+        out = Path(args.json)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
