@@ -149,9 +149,13 @@ def run_feedback_linearisation(
         if active.size == 0 or tick == n_ticks - 1:
             continue
         a = qdd_ref[active, tick] + kp * e + kd * ed
+        # The model always sees the full batch (finished runs stand in with their reference
+        # state), so a compiled model is traced for one shape only, not once per failure.
+        q_all, qd_all = q_ref[:, tick].copy(), qd_ref[:, tick].copy()
+        q_all[active], qd_all[active] = q, qd
         with np.errstate(all="ignore"):
             try:
-                m, c, g = (np.asarray(x, dtype=float) for x in dynamics(q, qd))
+                m, c, g = (np.asarray(x, dtype=float)[active] for x in dynamics(q_all, qd_all))
                 tau = np.einsum("bij,bj->bi", m, a) + c + g
             except (FloatingPointError, np.linalg.LinAlgError):
                 tau = np.full_like(q, np.nan)
