@@ -9,13 +9,15 @@ Two constraint forms per block X_r = M̂_r(α) − εI:
   eigenvalues replaced by max(|λ|, 1e-3·max|λ|)), making every constraint O(1) near the solution
   and its violation a *relative* error in each LDLᵀ pivot. ``scaling="pivots"`` uses the pivots
   Δ_d/Δ_{d−1} (divided by the block scale) instead, ``scaling="none"`` the raw minors (to show the
-  failure mode). Minors are evaluated by a division-free Laplace expansion so that JAX's first and
-  second derivatives exist everywhere, including at singular blocks.
+  failure mode). Minors are evaluated with jnp.linalg.det; `leading_minors` is a division-free
+  Laplace expansion kept as a reference (tests), too slow to compile under jax.hessian.
 * ``eig``: λ_min(X_r)/s_r ≥ 0 (s_r = max|λ(X_r(α*))|), derivatives through JAX's eigh.
 
 Derivatives: the objective is an exact quadratic (gradient 2Hδ, Hessian 2H); each constraint is a
-function of the block's svec v_r = S_r α only, so JAX gives its Jacobian (n_c × t) and Hessian
-(t × t) with respect to v_r, chained exactly through the linear map. The Hessian of the Lagrangian
+function of the block's svec v_r = S_r α only, so JAX gives its Jacobian (n_c × t) -- and for the
+eig form its Hessian (t × t) -- with respect to v_r, chained exactly through the linear map. The
+minors' Hessians are the closed form of `_minor_derivatives` (JAX's hessian of 7 determinants took
+minutes to compile on the 2-core machine). The Hessian of the Lagrangian
 is therefore exact: Ipopt's Newton steps then converge in tens of iterations, where L-BFGS on a
 1750-variable problem with a dense, badly scaled quadratic needs hundreds.
 
@@ -34,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pdgp.constraints._linalg import smat, svec, svec_maps
+from pdgp.constraints._linalg import smat, svec, svec_maps, svec_to_vec
 from pdgp.constraints.problem import Problem, block_min_eigs, max_violation, objective, objective_raw
 from pdgp.constraints.result import ConstraintResult
 from pdgp.constraints.sdp import DEFAULT_FEAS_TOL, active_count
@@ -69,6 +71,15 @@ def leading_minors(x):
     return jnp.stack([det(tuple(range(d))) for d in range(1, n + 1)])
 
 
+def _leading_minors_det(x):
+    """Leading principal minors through jnp.linalg.det (LU). Its derivatives divide by the
+    matrix (NaN only at an exactly singular leading block, which the Hessian guard zeroes), but
+    its second derivatives compile in seconds; the division-free `leading_minors` takes minutes
+    to compile under jax.hessian for n = 7."""
+    n = x.shape[-1]
+    return jnp.stack([x[0, 0]] + [jnp.linalg.det(x[:d, :d]) for d in range(2, n + 1)])
+
+
 def _smat_jax(v, n):
     rows, cols, scale = (np.asarray(a) for a in _svec_idx(n))
     vals = v / scale
@@ -85,7 +96,7 @@ def _svec_idx(n):
 
 
 @lru_cache(maxsize=16)
-def _constraint_kernels(kind: str, scaling: str, n: int):
+def _constraint_kernels(kind: str, scaling: str, n: int, hessian: bool = True):
     """jit-compiled batched (value, Jacobian, weighted Hessian) of the per-block constraints.
 
     Each takes v (B, t) -- svec of X_r = M̂_r − εI -- and ref (B, n) per-block normalisers.
@@ -95,7 +106,7 @@ def _constraint_kernels(kind: str, scaling: str, n: int):
         x = _smat_jax(v, n)
         if kind == "eig":
             return jnp.linalg.eigvalsh(x)[:1] / ref[0]
-        minors = leading_minors(x)
+        minors = _leading_minors_det(x)
         if scaling == "pivots":
             prev = jnp.concatenate([jnp.ones(1, dtype=v.dtype), minors[:-1]])
             return minors / prev / ref
@@ -106,7 +117,7 @@ def _constraint_kernels(kind: str, scaling: str, n: int):
 
     f = jax.jit(jax.vmap(cons))
     jac = jax.jit(jax.vmap(jax.jacfwd(cons)))
-    hess = jax.jit(jax.vmap(jax.hessian(weighted)))
+    hess = jax.jit(jax.vmap(jax.hessian(weighted))) if hessian else None
     return f, jac, hess
 
 
@@ -129,6 +140,30 @@ def _references(x_star: np.ndarray, kind: str, scaling: str) -> np.ndarray:
     return np.where(ref > 0, ref, 1.0)
 
 
+def _minor_derivatives(x: np.ndarray, d: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Δ_d = det(X[:d, :d]) for blocks x (B, n, n), its gradient (B, n²) and Hessian (B, n², n²)
+    with respect to the row-major entries of X, in closed form:
+
+        ∂Δ/∂X_ij = Δ·Y_ji,   ∂²Δ/∂X_ij∂X_kl = Δ·(Y_ji Y_lk − Y_jk Y_li),   Y = X_d⁻¹,
+
+    (entries outside the leading d×d block have zero derivatives). Exact wherever the leading block
+    is invertible; a singular block gives non-finite values, which the callers zero.
+    """
+    b, n, _ = x.shape
+    xd = x[:, :d, :d]
+    det = np.linalg.det(xd)
+    with np.errstate(all="ignore"):
+        y = np.linalg.inv(xd) if d > 0 else xd
+    grad = np.zeros((b, n, n))
+    grad[:, :d, :d] = det[:, None, None] * np.swapaxes(y, 1, 2)
+    hd = det[:, None, None, None, None] * (
+        np.einsum("bji,blk->bijkl", y, y) - np.einsum("bjk,bli->bijkl", y, y)
+    )
+    hess = np.zeros((b, n, n, n, n))
+    hess[:, :d, :d, :d, :d] = hd
+    return det, grad.reshape(b, n * n), hess.reshape(b, n * n, n * n)
+
+
 class _Nlp:
     """cyipopt callbacks; arrays precomputed once, JAX only for the per-block constraint maths."""
 
@@ -146,7 +181,12 @@ class _Nlp:
         self.grad_star = 2.0 * (problem.gram @ ((kstar - problem.targets) / problem.noise) + kstar)
         x_star = problem.maps @ problem.alpha_star - problem.margin * np.eye(n)
         self.ref = _references(x_star, kind, scaling)
-        self.f, self.jac, self.hess = _constraint_kernels(kind, scaling, n)
+        self.kind, self.scaling = kind, scaling
+        if kind == "eig":
+            self.f, self.jac, self.hess = _constraint_kernels(kind, scaling, n)
+        else:
+            self.f, self.jac, _ = _constraint_kernels(kind, scaling, n, hessian=False)
+        self.tmat = svec_to_vec(n)  # vec(X) = T v
         self.exact_hessian = exact_hessian
         nb, pdim = problem.n_blocks, problem.n_params
         self.jac_rows, self.jac_cols = np.unravel_index(np.arange(nb * self.nc * pdim), (nb * self.nc, pdim))
@@ -178,11 +218,40 @@ class _Nlp:
 
     def hessian(self, x, lagrange, obj_factor):
         mu = np.asarray(lagrange).reshape(-1, self.nc)
-        hv = np.asarray(self.hess(self._v(x), self.ref, mu))  # (B, t, t)
-        hv = np.nan_to_num(hv)
+        if self.kind == "eig":
+            hv = np.asarray(self.hess(self._v(x), self.ref, mu))  # (B, t, t)
+        else:
+            hv = self._minors_weighted_hessian(self._v(x), mu)
+        hv = np.nan_to_num(hv, nan=0.0, posinf=0.0, neginf=0.0)
         tmp = np.einsum("bst,btp->bsp", hv, self.sv, optimize=True)
         full = 2.0 * obj_factor * self.h + self.sv.reshape(-1, self.sv.shape[-1]).T @ tmp.reshape(-1, tmp.shape[-1])
         return full[self.hess_rows, self.hess_cols]
+
+    def _minors_weighted_hessian(self, v: np.ndarray, mu: np.ndarray) -> np.ndarray:
+        """Σ_d μ_d ∇²c_d with respect to the svec v (B, t, t), from `_minor_derivatives`."""
+        n = self.n
+        xm = smat(v, n)
+        hx = np.zeros((v.shape[0], n * n, n * n))
+        if self.scaling == "pivots":
+            prev_val = np.ones(v.shape[0])
+            prev_grad = np.zeros((v.shape[0], n * n))
+            prev_hess = np.zeros((v.shape[0], n * n, n * n))
+            for d in range(1, n + 1):
+                a, ga, ha = _minor_derivatives(xm, d)
+                bq, gb, hb = prev_val, prev_grad, prev_hess
+                with np.errstate(all="ignore"):
+                    # ∇²(a/b) by the quotient rule.
+                    hq = (ha / bq[:, None, None]
+                          - (np.einsum("bi,bj->bij", ga, gb) + np.einsum("bi,bj->bij", gb, ga)) / (bq**2)[:, None, None]
+                          - (a / bq**2)[:, None, None] * hb
+                          + (2 * a / bq**3)[:, None, None] * np.einsum("bi,bj->bij", gb, gb))
+                hx += (mu[:, d - 1] / self.ref[:, d - 1])[:, None, None] * hq
+                prev_val, prev_grad, prev_hess = a, ga, ha
+        else:
+            for d in range(1, n + 1):
+                _, _, hd = _minor_derivatives(xm, d)
+                hx += (mu[:, d - 1] / self.ref[:, d - 1])[:, None, None] * hd
+        return self.tmat.T @ hx @ self.tmat
 
     def intermediate(self, alg_mod, iter_count, *args):
         self.iterations = int(iter_count)
