@@ -12,8 +12,9 @@ Measured here (median of ``--repeats`` ≥ 5 runs after compilation unless state
   included) and as three separate public calls ``inertia`` + ``coriolis`` + ``gravity``;
   batched over 1000 states;
 * peak memory: the process's peak resident set size from ``resource.getrusage(RUSAGE_SELF)
-  .ru_maxrss`` (includes the Python/JAX/XLA runtime), read after the Gram and NLL+gradient
-  benchmarks and again at the end; the baseline after imports is reported too.
+  .ru_maxrss`` (includes the Python/JAX/XLA runtime and XLA's compilation of the programs),
+  read after the Gram and NLL+gradient benchmarks and again at the end; the baseline after
+  imports and the current RSS (/proc/self/status VmRSS) after the Gram and NLL runs too.
 
 The published implementation's numbers (sympy-generated PyTorch, float64, 2 CPU threads: Gram
 1.0 s, NLL+gradient 4 s, peak about 5 GB) are QUOTED from shared/reference/README.md, not measured
@@ -42,6 +43,18 @@ PUBLISHED = {"gram_s": 1.0, "nll_grad_s": 4.0, "peak_memory_gb": 5.0}
 
 def _maxrss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+
+
+def _rss_now_mb() -> float:
+    """Current resident set size (VmRSS) in MB, Linux only (None elsewhere)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return float(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return None
 
 
 def _median_time(fn, repeats: int) -> tuple[float, list[float]]:
@@ -111,6 +124,7 @@ def main(argv=None) -> int:
     res["nll_grad_compile_s"] = time.perf_counter() - t
     res["nll_grad_s"], res["nll_grad_runs_s"] = _median_time(lambda: jax.block_until_ready(vg(params, X, y)), args.repeats)
     res["peak_memory_gram_nll_mb"] = _maxrss_mb()
+    res["rss_after_gram_nll_mb"] = _rss_now_mb()
 
     if args.skip_subset:
         idx = idx_even
@@ -161,6 +175,7 @@ def main(argv=None) -> int:
         ("compiled call only, one state", f"{res['latency_compiled_only_us']:.0f} µs", "", ""),
         ("dynamics() batched 1000 states", f"{res['batched_1000_s'] * 1e3:.1f} ms", "", ""),
         ("peak RSS after Gram + NLL", f"{res['peak_memory_gram_nll_mb']:.0f} MB", "≈5 GB (quoted)", ""),
+        ("RSS after Gram + NLL (current)", f"{res['rss_after_gram_nll_mb'] or float('nan'):.0f} MB", "", ""),
         ("peak RSS at the end", f"{res['peak_memory_end_mb']:.0f} MB", "", ""),
     ]
     print(f"device: {res['device']} ({res['backend']}), {res['affinity']} usable CPU cores; baseline RSS {baseline_mb:.0f} MB")
