@@ -467,13 +467,15 @@ class GPInverseDynamics:
 
     def dynamics(self, q, qd):
         """(M̂ (Q, n, n), ĉ (Q, n), ĝ (Q, n)) in one compiled call; a single state (n,) gives
-        unbatched shapes. Compiled once per batch size."""
+        unbatched shapes. Compiled once per batch size; kept lean for control loops."""
         self._require_fit()
-        q, single = _as_states("q", q, self.n_joints)
-        qd, _ = _as_states("qd", qd, self.n_joints)
-        _same_rows(q=q, qd=qd)
-        M, c, g = jax.device_get(self._dyn(q, qd))  # numpy in, one transfer out
-        return self._out(M, single), self._out(c, single), self._out(g, single)
+        n = self.n_joints
+        q, single = _as_states("q", q, n)
+        qd, _ = _as_states("qd", qd, n)
+        if q.shape[0] != qd.shape[0]:
+            _same_rows(q=q, qd=qd)
+        M, c, g = (np.asarray(x) for x in self._dyn(q, qd))  # numpy in; np.asarray beat device_get
+        return (M[0], c[0], g[0]) if single else (M, c, g)
 
     def kinetic_energy(self, q, qd) -> np.ndarray:
         """T̂(q, q̇) (Q,) (LIP only)."""

@@ -382,7 +382,8 @@ class LIPKernel:
         return {
             # potential: g = Vs s + Vc c + p0, g_q = Vs c − Vc s, g_p = Us s − Uc c, g_qp = Us c + Uc s
             "Vs": ps * f2.s, "Vc": pc * f2.c, "Us": ps * f2.c, "Uc": pc * f2.s, "p0": p0, "alpha": alpha,
-            # kinetic: f = Ps s + Pc c + b0 etc. on the (term, joint, sample) grid
+            # kinetic, per (term i, joint m, sample b): f = Ps s + Pc c + b0, f_q = Ps c − Pc s,
+            # f_p = Qc s − Qs c, f_qp = Qc c + Qs s
             "Ps": bs * f2.s[None], "Pc": bc * f2.c[None], "Qc": bs * f2.c[None], "Qs": bc * f2.s[None],
             "b0": jnp.where(mask, b0, 1.0), "mask": mask,
             "a": a, "aqd": a * f2.qd[None], "aqdd": a * f2.qdd[None], "aal": a * A, "al": A,
@@ -394,10 +395,9 @@ class LIPKernel:
         :meth:`dynamics_constants` ``pre``, in closed form.
 
         The same quantities as the operator route (M̂ = Σ_b Cov(M, τ_b) α_b, ĉ = G T̂ at q̈ = 0,
-        ĝ = ∇V̂), contracted with α term by term: O(n² m) flops and one matrix product for M̂.
-        All kinetic terms are evaluated together on a masked (term, joint, sample) grid — a few
-        dozen fused operations instead of hundreds, which is what decides the latency of one
-        call (a controller calls this every tick)."""
+        ĝ = ∇V̂), contracted with α term by term: O(n² m) flops and two small matrix products
+        per kinetic term (a controller calls this every tick). Term i only involves joints
+        1..i, so it works on i × m arrays (a masked n × n × m grid measured 1.6× slower)."""
         n = self.n_joints
         A = pre["alpha"]
         s, c_ = jnp.sin(q)[:, None], jnp.cos(q)[:, None]
@@ -408,35 +408,37 @@ class LIPKernel:
         rpV = (pre["Us"] * s - pre["Uc"] * c_) * ig
         kapV = (pre["Us"] * c_ + pre["Uc"] * s) * ig - rqV * rpV
         g = jnp.sum(jnp.prod(gV, axis=0) * (rqV * jnp.sum(rpV * A, 0) + kapV * A), axis=1)
-        # kinetic terms on the grid (i, m, b); entries m > i are neutral (f = 1, ρ = κ = 0)
-        S1, C1, v1 = s[None], c_[None], qd[None, :, None]
-        mask = pre["mask"]
-        f = jnp.where(mask, _floor(pre["Ps"] * S1 + pre["Pc"] * C1 + pre["b0"]), 1.0)
-        i2 = jnp.where(mask, 2.0 / f, 0.0)
-        rq = (pre["Ps"] * C1 - pre["Pc"] * S1) * i2
-        rp = (pre["Qc"] * S1 - pre["Qs"] * C1) * i2
-        kap = (pre["Qc"] * C1 + pre["Qs"] * S1) * i2 - 0.5 * rq * rp
-        a, aq2, aqdd, aal, al, v2 = pre["a"], pre["aqd"], pre["aqdd"], pre["aal"], pre["al"], pre["qd2"]
-        h = jnp.prod(f * f, axis=1, keepdims=True)  # (i, 1, b)
-        u = jnp.sum(aq2 * v1, 1, keepdims=True)
-        v = jnp.sum(aqdd * v1, 1, keepdims=True)
-        Sq1 = jnp.sum(rq * v1, 1, keepdims=True)
-        Sp2 = jnp.sum(rp * v2, 1, keepdims=True)
-        Dh, Dph = h * Sq1, h * Sp2
-        kv2 = kap * v2
-        Hq2 = h * (rq * Sp2 + kv2)
-        Hq1 = h * (rp * Sq1 + kap * v1)
-        DDh = h * (Sq1 * Sp2 + jnp.sum(kv2 * v1, 1, keepdims=True))
-        rpa = jnp.sum(rp * al, 1, keepdims=True)  # ρ'·α_b
-        # inertia: M = B + Bᵀ − C, B = Σ_ib (a⊙α_b)(2a⊙(h q̈_b + D'h q̇_b))ᵀ, C = Σ_ib 2h(ρ'·α_b) w wᵀ
-        flat = lambda x: jnp.swapaxes(x, 0, 1).reshape(n, -1)  # noqa: E731  (j, i·b)
-        Bm = flat(aal) @ flat(2.0 * (h * aqdd + Dph * aq2)).T
-        Cm = flat(aq2 * (2.0 * h * rpa)) @ flat(aq2).T
-        M = Bm + Bm.T - Cm
-        # Coriolis and centrifugal: the torque block at q̈ = 0 contracted with α
-        t1 = (2.0 * a * (Dh * v + u * DDh) + u * u * h * kap) * al
-        t2 = 2.0 * (Dh * aqdd + DDh * aq2 - h * rq * v - u * Hq2) * jnp.sum(aal * v1, 1, keepdims=True)
-        t3 = -2.0 * aq2 * u * jnp.sum(Hq1 * al, 1, keepdims=True)
-        t4 = u * u * h * rq * rpa
-        c = jnp.sum(t1 + t2 + t3 + t4, axis=(0, 2))
+        M = jnp.zeros((n, n))
+        c = jnp.zeros(n)
+        for i in range(n):
+            d = i + 1
+            P = {key: pre[key][i, :d] for key in ("Ps", "Pc", "Qc", "Qs", "b0", "a", "aqd", "aqdd", "aal")}
+            al, v2, v1, S1, C1 = A[:d], pre["qd2"][0, :d], qd[:d, None], s[:d], c_[:d]
+            f = _floor(P["Ps"] * S1 + P["Pc"] * C1 + P["b0"])
+            i2 = 2.0 / f
+            rq = (P["Ps"] * C1 - P["Pc"] * S1) * i2  # ρ = 2 f_q / f
+            rp = (P["Qc"] * S1 - P["Qs"] * C1) * i2  # ρ' = 2 f_p / f
+            kap = (P["Qc"] * C1 + P["Qs"] * S1) * i2 - 0.5 * rq * rp
+            a, aq2, aqdd, aal = P["a"], P["aqd"], P["aqdd"], P["aal"]
+            h = jnp.prod(f * f, axis=0)  # (m,)
+            u = jnp.sum(aq2 * v1, 0)
+            v = jnp.sum(aqdd * v1, 0)
+            Sq1 = jnp.sum(rq * v1, 0)
+            Sp2 = jnp.sum(rp * v2, 0)
+            Dh, Dph = h * Sq1, h * Sp2
+            kv2 = kap * v2
+            Hq2 = h * (rq * Sp2 + kv2)  # (H q̇')_j
+            Hq1 = h * (rp * Sq1 + kap * v1)  # (Hᵀ q̇)_l
+            DDh = h * (Sq1 * Sp2 + jnp.sum(kv2 * v1, 0))
+            rpa = jnp.sum(rp * al, 0)  # ρ'·α_b
+            # inertia: B + Bᵀ − C, B = Σ_b (a⊙α_b)(2a⊙(h q̈_b + D'h q̇_b))ᵀ, C = Σ_b 2h(ρ'·α_b) w wᵀ
+            Bm = aal @ (2.0 * (h * aqdd + Dph * aq2)).T
+            Cm = (aq2 * (2.0 * h * rpa)) @ aq2.T
+            M = M.at[:d, :d].add(Bm + Bm.T - Cm)
+            # Coriolis and centrifugal: the torque block at q̈ = 0 contracted with α
+            t1 = (2.0 * a * (Dh * v + u * DDh) + u * u * h * kap) * al
+            t2 = 2.0 * (Dh * aqdd + DDh * aq2 - h * rq * v - u * Hq2) * jnp.sum(aal * v1, 0)
+            t3 = -2.0 * aq2 * u * jnp.sum(Hq1 * al, 0)
+            t4 = u * u * h * rq * rpa
+            c = c.at[:d].add(jnp.sum(t1 + t2 + t3 + t4, axis=1))
         return 0.5 * (M + M.T), c, g
