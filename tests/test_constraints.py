@@ -269,3 +269,19 @@ def test_random_points_are_seeded_and_in_the_box():
     np.testing.assert_array_equal(a, random_points(500, lo, hi, seed=3))
     assert not np.array_equal(a, random_points(500, lo, hi, seed=4))
     assert np.all(a >= lo) and np.all(a <= hi) and a.shape == (500, 2)
+
+
+def test_inexact_alpha_star_is_handled():
+    """A model's α* comes from a jittered Cholesky: the SDP must minimise the true J anyway."""
+    sm, pr = _problem()
+    rng = np.random.default_rng(8)
+    rough = pr.alpha_star + 1e-3 * np.abs(pr.alpha_star).max() * rng.standard_normal(pr.n_params)
+    prob = make_problem(pr.gram, pr.targets, pr.noise, pr.maps, pr.margin, alpha_star=rough)
+    a = solve_sdp(prob)
+    b = solve_ipopt(prob, "minors")
+    assert a.succeeded and b.succeeded
+    assert a.objective_after <= b.objective_after + 1e-9 * abs(b.objective_after)
+    assert b.objective_after == pytest.approx(a.objective_after, rel=1e-5)
+    assert abs(a.certificate.duality_gap) <= 1e-6 * abs(a.objective_after)
+    # And it agrees with the solve from the exact α*.
+    assert a.objective_after == pytest.approx(solve_sdp(pr).objective_after, rel=1e-9)

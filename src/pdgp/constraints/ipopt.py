@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from pdgp.constraints._linalg import smat, svec, svec_maps, svec_to_vec
-from pdgp.constraints.problem import Problem, block_min_eigs, max_violation, objective, objective_raw
+from pdgp.constraints.problem import Problem, block_min_eigs, max_violation, objective
 from pdgp.constraints.result import ConstraintResult
 from pdgp.constraints.sdp import DEFAULT_FEAS_TOL, active_count
 from pdgp.errors import PdgpError
@@ -350,8 +350,9 @@ def solve_ipopt(
         message = f"Ipopt: {ipopt_msg} (local infeasibility, not a certificate)"
     else:
         status, message = "failed", f"Ipopt: {ipopt_msg} (status {code})"
-    after = problem.objective_scale * (objective_raw(problem, problem.alpha_star) + nlp.objective(alpha)) \
-        if np.all(np.isfinite(alpha)) else float("nan")
+    # Reported with the same evaluation as every solver (`objective`): Ipopt's own value goes
+    # through δᵀHδ with H ~ K²/σ², which loses ~1e-7 relative to cancellation.
+    after = objective(problem, alpha) if np.all(np.isfinite(alpha)) else float("nan")
     return ConstraintResult(
         status=status, alpha=alpha, objective_after=after, max_violation=viol,
         min_eig=float(np.min(eig)) if np.all(np.isfinite(eig)) else float("nan"),

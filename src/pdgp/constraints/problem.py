@@ -31,9 +31,9 @@ from pdgp.errors import PdgpError
 #: is typically 1e-2 .. 1 kg·m²).
 DEFAULT_MARGIN = 1e-3
 
-#: Relative eigenvalue cut-off for range(K): directions of H with eigenvalue below this times the
-#: largest are numerically in the null space of K and change no prediction.
-RANGE_RTOL = 1e-12
+#: Numerical rank of K: eigenvalues below RANGE_RTOL·max(P, 10)·λ_max(K) (≈ P·machine-ε, the
+#: accuracy of a computed eigenvalue) are treated as K's null space, where α changes no prediction.
+RANGE_RTOL = 2.2e-16
 
 
 @dataclass(frozen=True)
@@ -184,10 +184,11 @@ def max_violation(problem: Problem, eigs: np.ndarray) -> float:
 
 @dataclass(frozen=True)
 class Whitening:
-    """α = α* + W (z − z*): J(α) − J(α*) = ‖z − z*‖² for α − α* in range(K) (noise-whitened J).
+    """Wᵀ H W = I for H = K D⁻¹ K + K, range(W) = range(K): J(α_c + Wu) = J(α_c) + ‖u‖².
 
-    ``w`` is (P, P') with P' the numerical rank of H = K D⁻¹ K + K; W = V Λ^{-1/2} for the
-    eigen-decomposition H = V Λ Vᵀ restricted to eigenvalues above RANGE_RTOL·λ_max.
+    ``w`` is (P, P') with P' the numerical rank of K (see RANGE_RTOL). The cut is on K's own
+    eigenvalues, not H's: H's are ~s²/σ² and a relative cut on them would drop directions that
+    K resolves perfectly well.
     """
 
     w: np.ndarray
@@ -198,8 +199,8 @@ def whiten(problem: Problem) -> Whitening:
     """Whitening of the objective on range(K): one P×P symmetric eigen-decomposition (cached on
     the problem and its `with_maps` copies).
 
-    For constant noise σ², H = K(K + σ²I)/σ² shares K's eigenvectors, so K is decomposed directly;
-    otherwise H itself is.
+    For constant noise σ², H = K(K + σ²I)/σ² shares K's eigenvectors; otherwise a second, r×r
+    eigen-decomposition whitens the data term on range(K).
     """
     if "whitening" not in problem.cache:
         problem.cache["whitening"] = _whiten(problem)
@@ -208,17 +209,21 @@ def whiten(problem: Problem) -> Whitening:
 
 def _whiten(problem: Problem) -> Whitening:
     k = problem.gram
-    if problem.constant_noise:
-        # numpy's LAPACK, like every other dense call here: alternating numpy's and scipy's
-        # OpenBLAS thread pools on a 2-core machine makes either one several times slower.
-        s, v = np.linalg.eigh(k)
-        s = np.clip(s, 0.0, None)
-        lam = s * (s + problem.noise[0]) / problem.noise[0]
-    else:
-        h = k @ (k / problem.noise[:, None]) + k
-        lam, v = np.linalg.eigh(0.5 * (h + h.T))
-    keep = lam > RANGE_RTOL * max(float(np.max(lam)), 0.0) if lam.size else lam > 0
-    if not np.any(keep):
+    # numpy's LAPACK, like every other dense call here: alternating numpy's and scipy's
+    # OpenBLAS thread pools on a 2-core machine makes either one several times slower.
+    s, u = np.linalg.eigh(k)
+    top = float(np.max(s)) if s.size else 0.0
+    keep = s > RANGE_RTOL * max(k.shape[0], 10) * top
+    if top <= 0 or not np.any(keep):
         return Whitening(np.zeros((k.shape[0], 0)), 0)
-    w = v[:, keep] / np.sqrt(lam[keep])[None, :]
-    return Whitening(w, int(np.count_nonzero(keep)))
+    s, u = s[keep], u[:, keep]
+    if problem.constant_noise:
+        # H = K (K + σ²I)/σ² on range(K): eigenvalues s (s + σ²)/σ², K's eigenvectors.
+        w = u / np.sqrt(s * (s + problem.noise[0]) / problem.noise[0])[None, :]
+    else:
+        # H = U S^½ C S^½ Uᵀ with C = I + S^½ Uᵀ D⁻¹ U S^½ (≥ I, well conditioned) = Q Γ Qᵀ.
+        us = u * np.sqrt(s)[None, :]
+        c = us.T @ (us / problem.noise[:, None]) + np.eye(s.size)
+        gam, q = np.linalg.eigh(0.5 * (c + c.T))
+        w = (u / np.sqrt(s)[None, :]) @ (q / np.sqrt(gam)[None, :])
+    return Whitening(w, int(s.size))

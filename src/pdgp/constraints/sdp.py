@@ -125,7 +125,13 @@ def solve_sdp(
     wh = whiten(problem)
     t_whiten = time.perf_counter() - t_w
     t_sub = 0.0
-    h_all = svec(problem.maps @ alpha_star - eps * np.eye(n))  # (N_c, t)
+    # The given α* may be the model's (jittered) coefficients rather than the exact minimiser of J:
+    # with g* = ∇J(α*)/2, J(α* + Wu) = J(α*) − ‖Wᵀg*‖² + ‖u + Wᵀg*‖², so the projection is centred
+    # at α_c = α* − W Wᵀ g*, the exact minimiser on range(K).
+    u_c = -(wh.w.T @ _half_gradient(problem))
+    alpha_c = alpha_star + wh.w @ u_c
+    offset = float(u_c @ u_c)  # J(α*) − J(α_c), noise-whitened
+    h_all = svec(problem.maps @ alpha_c - eps * np.eye(n))  # (N_c, t)
     bw_cache: dict[int, np.ndarray] = {}
 
     def whitened(rows: np.ndarray) -> np.ndarray:
@@ -171,7 +177,7 @@ def solve_sdp(
             break
         lam = sub["lam"]
         u = 0.5 * (bs.T @ lam)
-        alpha = alpha_star + wh.w @ u
+        alpha = alpha_c + wh.w @ u
         eig = block_min_eigs(problem, alpha)
         outside = np.ones(problem.n_blocks, dtype=bool)
         outside[rows] = False
@@ -205,7 +211,8 @@ def solve_sdp(
     cert = None
     if lam.size:
         rows = np.array(active[: lam.size // t], dtype=np.intp)
-        cert = _optimality_certificate(lam, whitened(rows), h_all[rows].reshape(-1), n, inc, base, scale, viol, u)
+        cert = _optimality_certificate(lam, whitened(rows), h_all[rows].reshape(-1), n, inc, base - offset,
+                                       scale, viol, u, offset)
     if status == "converged" and viol > feas_tol:
         status = "failed"
         message = f"verified max violation {viol:.3e} exceeds feas_tol {feas_tol:.1e}"
@@ -295,8 +302,18 @@ def _clarabel_primal(bs, h, n, tol) -> dict:
     return {"status": "failed", "iterations": int(sol.iterations), "detail": f"clarabel {status}"}
 
 
-def _optimality_certificate(lam, bs, h, n, inc, base, scale, viol, u) -> Certificate:
-    """Duality gap of the returned α against the (PSD-clipped) multipliers, reported scaling."""
+def _half_gradient(problem: Problem) -> np.ndarray:
+    """g* = ½∇J(α*) = H α* − K D⁻¹ y (zero when α* is the exact minimiser)."""
+    k = problem.gram
+    kstar = k @ problem.alpha_star
+    return k @ ((kstar - problem.targets) / problem.noise) + kstar
+
+
+def _optimality_certificate(lam, bs, h, n, inc, base_c, scale, viol, u, offset) -> Certificate:
+    """Duality gap of the returned α against the (PSD-clipped) multipliers, reported scaling.
+
+    ``base_c`` is J at the exact unconstrained minimiser α_c, ``inc`` = J(α) − J(α*) and
+    ``offset`` = J(α*) − J(α_c); the dual objective is J(α_c) + g(Λ)."""
     t = n * (n + 1) // 2
     lam_m = smat(lam.reshape(-1, t), n)
     w, v = np.linalg.eigh(lam_m)
@@ -305,9 +322,9 @@ def _optimality_certificate(lam, bs, h, n, inc, base, scale, viol, u) -> Certifi
     step = bs.T @ lam_c
     dual_inc = -0.25 * float(step @ step) - float(h @ lam_c)
     stat = float(np.linalg.norm(u - 0.5 * step)) / max(float(np.linalg.norm(u)), 1e-300)
-    primal = scale * (base + inc)
-    dual = scale * (base + dual_inc)
-    return Certificate("optimality", primal, dual, scale * (inc - dual_inc), viol, dual_res, stat)
+    primal = scale * (base_c + offset + inc)
+    dual = scale * (base_c + dual_inc)
+    return Certificate("optimality", primal, dual, scale * (offset + inc - dual_inc), viol, dual_res, stat)
 
 
 def _infeasible_result(problem, ray, bs, h, rows, iters, rounds, t0, common, sub) -> ConstraintResult:
