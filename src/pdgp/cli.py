@@ -47,6 +47,16 @@ def _subset(text: str):
     return "all" if text == "all" else _positive_int(text)
 
 
+def _constraints_spec(text: str) -> str:
+    """none | train | adaptive | random:N with N a positive integer; checked before any fitting."""
+    if text in ("none", "train", "adaptive"):
+        return text
+    if text.startswith("random:"):
+        _positive_int(text.split(":", 1)[1])
+        return text
+    raise argparse.ArgumentTypeError(f"expected none, train, adaptive or random:N, got {text!r}")
+
+
 def _print_json(obj) -> None:
     print(json.dumps(obj, indent=2, sort_keys=False))
 
@@ -88,10 +98,30 @@ def cmd_simulate(args) -> int:
 def cmd_import(args) -> int:
     from pdgp.data import import_csv, save_dataset
 
+    _check_output_file(args.out, "--out")
     dataset = import_csv(args.csv, rate=args.rate, cutoff_hz=args.cutoff, n_joints=args.n_joints)
     save_dataset(args.out, dataset)
     print(f"wrote {args.out}: {len(dataset)} samples, {dataset.n_joints} joints, {dataset.n_trajectories} trajectories")
     return 0
+
+
+def _check_output_file(path, flag: str) -> None:
+    """Fail before any work if an output file cannot be written where asked."""
+    import os
+    from pathlib import Path
+
+    from pdgp.errors import PdgpError
+
+    if path is None:
+        return
+    path = Path(path)
+    if path.is_dir():
+        raise PdgpError(f"{flag} {path} is a directory, expected a file name")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise PdgpError(f"{flag} {path}: directory {parent} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise PdgpError(f"{flag} {path}: directory {parent} is not writable")
 
 
 def _write_json_atomic(path, obj) -> None:
@@ -113,15 +143,18 @@ def cmd_fit(args) -> int:
     from pdgp.data import load_dataset
     from pdgp.model import GPInverseDynamics
 
+    from pdgp.errors import PdgpError
+
+    _check_output_file(args.out, "--out")
+    if args.constraints != "none" and args.model != "lip":
+        raise PdgpError("--constraints needs --model lip (the RBF inertia is not symmetric)")
     data = load_dataset(args.data)
+    if isinstance(args.subset, int) and args.subset > len(data):
+        raise PdgpError(f"--subset {args.subset} is larger than the dataset ({len(data)} samples)")
     opts = {} if args.steps is None else {"n_steps": args.steps}
     model = GPInverseDynamics(kernel=args.model, seed=args.seed, **opts).fit(data, subset=args.subset)
     status = 0
     if args.constraints != "none":
-        if args.model != "lip":
-            from pdgp.errors import PdgpError
-
-            raise PdgpError("--constraints needs --model lip (the RBF inertia is not symmetric)")
         copts = {} if args.margin is None else {"margin": args.margin}
         model, result = constrain(model, points=args.constraints, solver=args.solver, seed=args.seed, **copts)
         info = result.to_dict()
@@ -140,6 +173,7 @@ def cmd_evaluate(args) -> int:
     from pdgp.evaluation import evaluate
     from pdgp.model import load_model
 
+    _check_output_file(args.json, "--json")
     model = load_model(args.model)
     result = evaluate(model, load_dataset(args.data, n_joints=model.n_joints))
     if args.json:
@@ -165,6 +199,7 @@ def cmd_control(args) -> int:
     from pdgp.data import load_dataset
     from pdgp.robot import load_robot
 
+    _check_output_file(args.json, "--json")
     robot = load_robot("panda")
     data = load_dataset(args.data, n_joints=robot.n_joints)
     if args.model == "true":
@@ -234,7 +269,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--subset", type=_subset, default=250, help="number of informative samples, or 'all'")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=_positive_int, default=None, help="hyper-parameter optimisation steps")
-    p.add_argument("--constraints", default="none", help="none | train | random:N | adaptive")
+    p.add_argument("--constraints", type=_constraints_spec, default="none", help="none | train | random:N | adaptive")
     p.add_argument("--solver", choices=["sdp", "ipopt-minors", "ipopt-eig"], default="sdp")
     p.add_argument("--margin", type=_nonnegative_float, default=None, help="require M ⪰ margin·I")
     p.add_argument("--out", required=True, help="model file to write")

@@ -1,0 +1,187 @@
+"""Malformed inputs to every sub-command: exit code 2, one line on stderr, no traceback, and no
+partial output left behind."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pdgp.cli import main
+from pdgp.data import Dataset, save_dataset
+
+
+def _dataset(n=60, joints=7, seed=0, rate=100.0):
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(-1, 1, (n, joints))
+    qd = rng.uniform(-1, 1, (n, joints))
+    qdd = rng.uniform(-1, 1, (n, joints))
+    tau = rng.standard_normal((n, joints))
+    t = np.arange(n) / rate
+    return Dataset(q=q, qd=qd, qdd=qdd, tau=tau, tau_true=tau.copy(), t=t, traj=np.zeros(n, dtype=np.int64))
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("fuzz")
+    good = d / "good.npz"
+    save_dataset(good, _dataset())
+    three = d / "three_joints.npz"
+    save_dataset(three, _dataset(joints=3))
+    slow = d / "slow_rate.npz"
+    save_dataset(slow, _dataset(rate=50.0))
+    (d / "garbage.npz").write_bytes(os.urandom(2000))
+    (d / "empty.npz").write_bytes(b"")
+    raw = good.read_bytes()
+    (d / "truncated.npz").write_bytes(raw[: len(raw) // 2])
+    np.savez(d / "missing_tau.npz", q=np.zeros((5, 7)), qd=np.zeros((5, 7)), qdd=np.zeros((5, 7)))
+    arrays = {k: getattr(_dataset(), k) for k in ("q", "qd", "qdd", "tau", "tau_true", "t", "traj")}
+    arrays["q"] = arrays["q"].copy()
+    arrays["q"][3, 2] = np.nan
+    np.savez(d / "nan.npz", **arrays)
+    arrays2 = {k: getattr(_dataset(), k) for k in ("q", "qd", "qdd", "tau", "tau_true", "t", "traj")}
+    arrays2["qd"] = arrays2["qd"][:-1]
+    np.savez(d / "mismatched.npz", **arrays2)
+    np.savez(d / "object.npz", q=np.array([object()] * 3, dtype=object))
+    (d / "plain.txt").write_text("not a model\n")
+    (d / "empty.csv").write_text("")
+    (d / "header_only.csv").write_text("t,q1,tau1\n")
+    (d / "non_numeric.csv").write_text("t,q1,tau1\n0,a,b\n0.01,1,2\n")
+    (d / "ragged.csv").write_text("t,q1,tau1\n0,1,2\n0.01,1\n")
+    (d / "no_tau.csv").write_text("t,q1\n" + "".join(f"{k / 100},{k}\n" for k in range(50)))
+    (d / "backwards.csv").write_text("t,q1,qd1,qdd1,tau1\n" + "".join(f"{1 - k / 100},{k},0,0,1\n" for k in range(50)))
+    (d / "a_dir").mkdir()
+    (d / "a_file").write_text("x")
+    return d
+
+
+def _cases(d: Path):
+    good, out_model = str(d / "good.npz"), str(d / "out" / "m.npz")
+    out_json = str(d / "out" / "r.json")
+    f = lambda name: str(d / name)  # noqa: E731
+    return [
+        # robot
+        ["robot", "--name", "ur5"],
+        ["robot", "stray"],
+        # simulate
+        ["simulate", "--out", f("a_file")],
+        ["simulate", "--out", f("a_file") + "/sub"],
+        ["simulate", "--out", f("out/sim"), "--noise", "-1"],
+        ["simulate", "--out", f("out/sim"), "--noise", "nan"],
+        ["simulate", "--out", f("out/sim"), "--n-test", "0"],
+        ["simulate", "--out", f("out/sim"), "--n-control", "many"],
+        ["simulate", "--out", f("out/sim"), "--seed", "1.5"],
+        ["simulate"],
+        # import
+        ["import", "--csv", f("nope.csv"), "--out", f("out/i.npz")],
+        ["import", "--csv", f("empty.csv"), "--out", f("out/i.npz")],
+        ["import", "--csv", f("header_only.csv"), "--out", f("out/i.npz")],
+        ["import", "--csv", f("non_numeric.csv"), "--out", f("out/i.npz")],
+        ["import", "--csv", f("ragged.csv"), "--out", f("out/i.npz")],
+        ["import", "--csv", f("no_tau.csv"), "--out", f("out/i.npz")],
+        ["import", "--csv", f("backwards.csv"), "--out", f("out/i.npz")],
+        ["import", "--csv", f("garbage.npz"), "--out", f("out/i.npz")],
+        # fit
+        ["fit", "--data", f("nope.npz"), "--out", out_model],
+        ["fit", "--data", f("garbage.npz"), "--out", out_model],
+        ["fit", "--data", f("empty.npz"), "--out", out_model],
+        ["fit", "--data", f("truncated.npz"), "--out", out_model],
+        ["fit", "--data", f("missing_tau.npz"), "--out", out_model],
+        ["fit", "--data", f("nan.npz"), "--out", out_model],
+        ["fit", "--data", f("mismatched.npz"), "--out", out_model],
+        ["fit", "--data", f("object.npz"), "--out", out_model],
+        ["fit", "--data", good, "--model", "mlp", "--out", out_model],
+        ["fit", "--data", good, "--subset", "0", "--out", out_model],
+        ["fit", "--data", good, "--subset", "lots", "--out", out_model],
+        ["fit", "--data", good, "--subset", "1000", "--out", out_model],
+        ["fit", "--data", good, "--constraints", "random:0", "--steps", "1", "--out", out_model],
+        ["fit", "--data", good, "--constraints", "random:-4", "--steps", "1", "--out", out_model],
+        ["fit", "--data", good, "--constraints", "sometimes", "--steps", "1", "--out", out_model],
+        ["fit", "--data", good, "--solver", "cplex", "--out", out_model],
+        ["fit", "--data", good, "--margin", "-1", "--out", out_model],
+        ["fit", "--data", good, "--steps", "0", "--out", out_model],
+        ["fit", "--data", good, "--model", "rbf", "--constraints", "train", "--steps", "1", "--out", out_model],
+        # evaluate
+        ["evaluate", "--model", f("nope.npz"), "--data", good],
+        ["evaluate", "--model", f("garbage.npz"), "--data", good],
+        ["evaluate", "--model", f("truncated.npz"), "--data", good],
+        ["evaluate", "--model", good, "--data", good],
+        ["evaluate", "--model", f("plain.txt"), "--data", good],
+        ["evaluate", "--model", f("model.npz"), "--data", f("three_joints.npz"), "--json", out_json],
+        ["evaluate", "--model", f("model.npz"), "--data", f("nan.npz"), "--json", out_json],
+        ["evaluate", "--model", f("model.npz"), "--data", good, "--json", f("a_dir")],
+        ["evaluate", "--model", f("newer.npz"), "--data", good],
+        # verify
+        ["verify", "--model", f("nope.npz")],
+        ["verify", "--model", f("model.npz"), "--probe", "0"],
+        ["verify", "--model", good],
+        # control
+        ["control", "--model", f("nope.npz"), "--data", good],
+        ["control", "--model", "true", "--data", f("nope.npz")],
+        ["control", "--model", "true", "--data", f("slow_rate.npz"), "--json", out_json],
+        ["control", "--model", "true", "--data", f("three_joints.npz"), "--json", out_json],
+        ["control", "--model", f("garbage.npz"), "--data", good],
+        # reproduce
+        ["reproduce", "--out", f("a_file")],
+        ["reproduce", "--out", f("out/rep"), "--jobs", "0"],
+        # no command, unknown command
+        [],
+        ["dance"],
+    ]
+
+
+@pytest.fixture(scope="module")
+def fuzz_dir(files):
+    """A small real model, and one whose header claims a newer format version."""
+    from pdgp.model import GPInverseDynamics
+
+    model = GPInverseDynamics(kernel="lip", n_steps=0, progress=False).fit(_dataset(n=20), subset="all")
+    model.save(files / "model.npz")
+    _write_newer_version(files / "model.npz", files / "newer.npz")
+    return files
+
+
+def _write_newer_version(src: Path, dst: Path):
+    import json
+
+    with np.load(src, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    header = json.loads(arrays["header"].tobytes().decode("utf-8"))
+    header["format_version"] = int(header["format_version"]) + 100
+    arrays["header"] = np.frombuffer(json.dumps(header).encode("utf-8"), dtype=np.uint8)
+    np.savez(dst, **arrays)
+
+
+def test_at_least_thirty_distinct_cases(tmp_path):
+    assert len(_cases(tmp_path)) >= 30
+
+
+def _listing(root: Path):
+    return sorted(str(p.relative_to(root)) for p in root.rglob("*"))
+
+
+@pytest.mark.parametrize("index", range(len(_cases(Path("/x")))))
+def test_malformed_input_gives_one_clean_line(fuzz_dir, capfd, index):
+    argv = _cases(fuzz_dir)[index]
+    before = _listing(fuzz_dir)
+    code = main(argv)
+    captured = capfd.readouterr()
+    lines = [line for line in captured.err.splitlines() if line.strip()]
+    assert code == 2, (argv, code, captured.err)
+    assert len(lines) == 1, (argv, captured.err)
+    assert "Traceback" not in captured.err and "Traceback" not in captured.out
+    assert "error" in lines[0]
+    assert _listing(fuzz_dir) == before, (argv, set(_listing(fuzz_dir)) - set(before))
+
+
+def test_real_process_stderr_is_one_line(fuzz_dir):
+    """Through a real process too: no banner from PyBullet or JAX sneaks onto stderr."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "pdgp.cli", "fit", "--data", str(fuzz_dir / "nan.npz"), "--out", str(fuzz_dir / "x.npz")],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 2
+    assert len([x for x in proc.stderr.splitlines() if x.strip()]) == 1, proc.stderr
+    assert not (fuzz_dir / "x.npz").exists()
