@@ -64,11 +64,14 @@ def solve_dual_qp(
     *,
     tol: float = 1e-11,
     max_iter: int = 100,
+    factor: np.ndarray | None = None,
 ) -> IpmResult:
     """Solve min ¼λᵀGλ + hᵀλ over products of n×n PSD cones (svec coordinates).
 
     The data are rescaled so that h and the diagonal of G are O(1) before iterating; `tol` applies
-    to the rescaled residuals (relative complementarity and feasibility).
+    to the rescaled residuals (relative complementarity and feasibility). When G = B Bᵀ is given
+    as ``factor`` B (m, p) with p < m (more active blocks than whitened unknowns), every Newton
+    system is solved by Woodbury through a p×p Cholesky instead of an m×m one.
     """
     t = n * (n + 1) // 2
     m = h.shape[0]
@@ -77,6 +80,8 @@ def solve_dual_qp(
     g_s = float(np.mean(np.diag(g))) or 1.0
     gn = g / g_s
     hn = h / h_s
+    low_rank = factor is not None and factor.shape[1] < m
+    bn = factor / np.sqrt(g_s) if low_rank else None
     kappa = h_s / g_s  # λ = κ λ', s = h_s s'
     eye = np.broadcast_to(np.eye(n), (nb, n, n))
     lam_m = eye.copy()
@@ -104,24 +109,46 @@ def solve_dual_qp(
             break
         g_t = np.swapaxes(g_nt, -1, -2)
         w_inv = g_nt @ g_t
-        f = sym_kron(w_inv, w_inv)
-        mat = 0.5 * gn
-        for b in range(nb):
-            sl = slice(b * t, (b + 1) * t)
-            mat[sl, sl] += f[b]
-        try:
-            chol = scipy.linalg.cho_factor(mat, lower=True, check_finite=False)
-        except np.linalg.LinAlgError:
-            mat[np.diag_indices(m)] += 1e-14 * np.max(np.diag(mat))
+        f = None if low_rank else sym_kron(w_inv, w_inv)
+        if low_rank:
+            # (F + ½BBᵀ)⁻¹ = F⁻¹ − F⁻¹B (2I + BᵀF⁻¹B)⁻¹ BᵀF⁻¹ with F⁻¹ = blockdiag(W ⊛ W),
+            # W = Λ g D⁻² gᵀ Λ (the inverse of g gᵀ).
+            lg_w = lam_m @ g_nt / d_nt[:, None, :]
+            w_m = lg_w @ np.swapaxes(lg_w, -1, -2)
+            f_inv = sym_kron(w_m, w_m)
+            fib = np.einsum("bst,btp->bsp", f_inv, bn.reshape(nb, t, -1)).reshape(m, -1)
+            cap = bn.T @ fib
+            cap[np.diag_indices_from(cap)] += 2.0
             try:
-                chol = scipy.linalg.cho_factor(mat, lower=True, check_finite=False)
+                chol = scipy.linalg.cho_factor(cap, lower=True, check_finite=False)
             except np.linalg.LinAlgError:
                 status = "stalled"
                 break
 
+            def solve_schur(r):
+                fr = np.einsum("bst,bt->bs", f_inv, r.reshape(nb, t)).reshape(m)
+                return fr - fib @ scipy.linalg.cho_solve(chol, bn.T @ fr, check_finite=False)
+        else:
+            mat = 0.5 * gn
+            for b in range(nb):
+                sl = slice(b * t, (b + 1) * t)
+                mat[sl, sl] += f[b]
+            try:
+                chol = scipy.linalg.cho_factor(mat, lower=True, check_finite=False)
+            except np.linalg.LinAlgError:
+                mat[np.diag_indices(m)] += 1e-14 * np.max(np.diag(mat))
+                try:
+                    chol = scipy.linalg.cho_factor(mat, lower=True, check_finite=False)
+                except np.linalg.LinAlgError:
+                    status = "stalled"
+                    break
+
+            def solve_schur(r):
+                return scipy.linalg.cho_solve(chol, r, check_finite=False)
+
         def direction(rc_m):
             rc = svec(rc_m).reshape(m)
-            dlam = scipy.linalg.cho_solve(chol, rc - rp, check_finite=False)
+            dlam = solve_schur(rc - rp)
             ds = rp + 0.5 * (gn @ dlam)
             return dlam, ds
 

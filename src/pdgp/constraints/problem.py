@@ -25,10 +25,13 @@ from pdgp.constraints._linalg import min_eigs
 from pdgp.errors import PdgpError
 
 #: Default margin ε in M̂ ⪰ εI, in the units of the inertia matrix (kg·m² for revolute joints).
-#: 1e-3 kg·m² is about the rotor/link inertia of a small wrist joint: large enough that "positive
-#: definite" survives round-off and the gaps between constraint points, small enough that it never
-#: binds on a physically plausible estimate of a manipulator's inertia (whose smallest eigenvalue
-#: is typically 1e-2 .. 1 kg·m²).
+#: The simulated Panda's true M(q) has its smallest eigenvalue between 4.5e-3 and 6e-3 kg·m² on the
+#: training configurations (largest ~3 kg·m²), so 1e-3 kg·m² asks for about a fifth of the true
+#: minimum: enough that "positive definite" survives round-off and the gaps between constraint
+#: points, below what a physically plausible estimate has anyway. Caveat (measured): an LIP model
+#: whose M̂ is nearly singular in some direction *for every α* (λ_min ~1e-9 at α*, seen with
+#: briefly trained hyper-parameters) can only be lifted to ε at a cost growing like ε²; use a
+#: smaller margin (or 0) there, and read objective_after before trusting the constrained model.
 DEFAULT_MARGIN = 1e-3
 
 #: Numerical rank of K: eigenvalues below RANGE_RTOL·max(P, 10)·λ_max(K) (≈ P·machine-ε, the

@@ -64,6 +64,7 @@ def solve_sdp(
     ipm_tol: float = 1e-9,
     ipm_max_iter: int = 100,
     time_limit: float | None = None,
+    gap_tol: float = 1e-6,
 ) -> ConstraintResult:
     """Global optimum of the convex constrained problem, with a duality certificate.
 
@@ -79,6 +80,7 @@ def solve_sdp(
         ipm_max_iter: interior-point iteration cap per sub-problem.
         time_limit: wall-clock budget in seconds (None: unlimited); exceeding it reports
             "iteration_limit".
+        gap_tol: largest accepted |duality gap| / max(1, |objective|) for "converged".
     """
     if backend not in ("ipm", "clarabel"):
         from pdgp.errors import PdgpError
@@ -216,6 +218,10 @@ def solve_sdp(
     if status == "converged" and viol > feas_tol:
         status = "failed"
         message = f"verified max violation {viol:.3e} exceeds feas_tol {feas_tol:.1e}"
+    if status == "converged" and (cert is None or abs(cert.duality_gap) > gap_tol * max(1.0, abs(cert.primal_objective))):
+        status = "failed"
+        message = (f"duality gap {cert.duality_gap if cert else float('nan'):.3e} exceeds gap_tol {gap_tol:.1e} "
+                   f"relative to the objective")
     if status == "converged":
         message = (f"global optimum after {rounds} constraint-generation rounds; "
                    f"duality gap {cert.duality_gap:.3e}, max violation {viol:.3e}")
@@ -241,7 +247,7 @@ def _solve_subproblem(g, bs, h, n, backend, tol, max_iter) -> dict:
     """Dual sub-problem by the dense IPM (Clarabel on failure) or by Clarabel alone."""
     detail = ""
     if backend == "ipm":
-        res = solve_dual_qp(g, h, n, tol=tol, max_iter=max_iter)
+        res = solve_dual_qp(g, h, n, tol=tol, max_iter=max_iter, factor=bs)
         if res.status == "converged" or (res.status == "stalled" and _good_enough(g, h, res.lam, n)):
             return {"status": "ok", "lam": res.lam, "iterations": res.iterations, "solver": "ipm"}
         detail = f"ipm {res.status} after {res.iterations} iterations; "
