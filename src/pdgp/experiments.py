@@ -56,6 +56,54 @@ class ReproduceConfig:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
 
 
+# The documented shape of results.json: key → type, for every level a user reads.
+RESULTS_SCHEMA = {
+    "config": dict,
+    "control_config": dict,
+    "versions": dict,
+    "timings": dict,
+    "data": dict,
+    "models": {
+        "*": {
+            "nmse_percent": list, "nmse_percent_mean": list, "nmse_percent_per_trajectory": list,
+            "min_eig": {"min": float, "median": float, "fraction_nonpositive": float},
+            "asymmetry_max": float, "n_samples": int, "n_trajectories": int,
+        }
+    },
+    "control": {
+        "*": {"succeeded": int, "total": int, "failure_times": list, "abs_error_median": float,
+              "abs_error_p95": float, "per_trajectory": list}
+    },
+    "constraints": {
+        "*": {"status": str, "succeeded": bool, "solver": str, "objective_before": float,
+              "objective_after": float, "max_violation": float, "n_active": int, "iterations": int,
+              "wall_time_s": float}
+    },
+}
+
+
+def validate_results(results: dict, schema: dict = RESULTS_SCHEMA, where: str = "results") -> None:
+    """Raise PdgpError naming the first key of `results` that does not match RESULTS_SCHEMA."""
+    if not isinstance(results, dict):
+        raise PdgpError(f"{where} must be an object")
+    for key, expected in schema.items():
+        items = results.items() if key == "*" else [(key, results.get(key, KeyError))]
+        for name, value in items:
+            path = f"{where}.{name}"
+            if value is KeyError:
+                raise PdgpError(f"{path} is missing")
+            if isinstance(expected, dict):
+                validate_results(value, expected, path)
+            elif expected is float:
+                if not isinstance(value, (int, float)) or isinstance(value, bool):
+                    raise PdgpError(f"{path} must be a number, got {type(value).__name__}")
+            elif expected is int:
+                if not isinstance(value, int) or isinstance(value, bool):
+                    raise PdgpError(f"{path} must be an integer, got {type(value).__name__}")
+            elif not isinstance(value, expected):
+                raise PdgpError(f"{path} must be {expected.__name__}, got {type(value).__name__}")
+
+
 def constrained_name(points: str) -> str:
     """'random:200' → 'lip-c-200', 'train' → 'lip-c-train', 'adaptive' → 'lip-c-adaptive'."""
     return "lip-c-" + (points.split(":", 1)[1] if points.startswith("random:") else points)
@@ -202,6 +250,7 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
         write_report(results, errors_for_plot, out, min_eigs=min_eigs)
     results["timings"] = {k: round(v, 3) for k, v in clock.timings.items()}
     results["timings"]["total"] = round(sum(clock.timings.values()), 3)
+    validate_results(results)
     _write_json_atomic(out / "results.json", results)
     write_report(results, errors_for_plot, out, figures=False)
     return results

@@ -1,0 +1,79 @@
+"""`pdgp reproduce` end to end on a further-reduced protocol: files, schema, determinism."""
+
+import json
+
+import pytest
+
+from pdgp.cli import main
+from pdgp.experiments import ReproduceConfig, reproduce, validate_results
+from pdgp.errors import PdgpError
+
+TINY = dict(
+    n_test=3, n_control=2, control_seconds=2.0, subset=30, train_steps=3,
+    constraint_sets=("train", "random:20"), adaptive_probe=2000,
+    control_models=("true", "lip", "lip-c-train", "lip-c-20"),
+)
+
+
+def _numbers(results):
+    """Everything but wall-clock timings (solver wall times included)."""
+    r = json.loads(json.dumps(results))
+    r.pop("timings")
+    for c in r["constraints"].values():
+        c.pop("wall_time_s", None)
+        c.get("info", {}).pop("whitening_s", None)
+        c.get("info", {}).pop("subproblem_s", None)
+        for k in list(c.get("info", {})):
+            if k.endswith("_s"):
+                c["info"].pop(k)
+    return r
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    cfg = ReproduceConfig.quick_mode(**TINY)
+    a = tmp_path_factory.mktemp("rep_a")
+    b = tmp_path_factory.mktemp("rep_b")
+    ra = reproduce(cfg, a, progress=False, log=lambda *_: None)
+    rb = reproduce(cfg, b, progress=False, log=lambda *_: None)
+    return a, ra, b, rb
+
+
+def test_reproduce_writes_report_and_figures(runs):
+    out, results, _, _ = runs
+    for name in ("results.json", "report.md", "nmse.png", "min_eig.png", "tracking.png"):
+        path = out / name
+        assert path.exists() and path.stat().st_size > 1000, name
+    assert (out / "nmse.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    on_disk = json.loads((out / "results.json").read_text())
+    validate_results(on_disk)
+    assert set(on_disk["models"]) == {"rbf", "lip", "lip-c-train", "lip-c-20"}
+    assert set(on_disk["control"]) == {"true", "lip", "lip-c-train", "lip-c-20"}
+    assert on_disk["control"]["true"]["succeeded"] == on_disk["control"]["true"]["total"] == 2
+    report = (out / "report.md").read_text()
+    assert "| lip-c-20 |" in report and "Software versions" in report
+    assert all(v >= 0 for v in on_disk["timings"].values())
+
+
+def test_same_seed_gives_identical_numbers(runs):
+    _, ra, _, rb = runs
+    assert _numbers(ra) == _numbers(rb)
+
+
+def test_schema_validator_rejects_broken_results(runs):
+    _, results, _, _ = runs
+    broken = json.loads(json.dumps(results))
+    del broken["models"]["lip"]["min_eig"]["median"]
+    with pytest.raises(PdgpError, match="models.lip.min_eig.median"):
+        validate_results(broken)
+    broken = json.loads(json.dumps(results))
+    broken["control"]["true"]["succeeded"] = "all"
+    with pytest.raises(PdgpError, match="control.true.succeeded"):
+        validate_results(broken)
+
+
+def test_reproduce_refuses_a_file_as_output(tmp_path, capfd):
+    target = tmp_path / "file"
+    target.write_text("x")
+    assert main(["reproduce", "--out", str(target)]) == 2
+    assert len(capfd.readouterr().err.strip().splitlines()) == 1
