@@ -59,7 +59,7 @@ def _synthetic():
     return sm.maps_at, base, q_train, sm.lower, sm.upper, "synthetic Panda-shaped (P=1750, n=7)"
 
 
-def run(args) -> list[dict]:
+def run(args, on_rows=None) -> list[dict]:
     maps_at, base, q_train, lower, upper, source = _real_model(args.model) if args.model else _synthetic()
     rows = []
     for spec in CONSTRAINT_SETS:
@@ -106,6 +106,8 @@ def run(args) -> list[dict]:
                 row["speedup_is_lower_bound"] = ref.status != "converged"
                 row["objective_minus_ipopt_minors"] = res.objective_after - ref.objective_after
             rows.append(row)
+        if on_rows is not None:
+            on_rows(rows)  # partial results survive a run stopped during a slow Ipopt solve
     return rows
 
 
@@ -145,17 +147,19 @@ def main(argv=None) -> int:
     p.add_argument("--ipopt-iter", type=int, default=300, help="iteration cap per Ipopt run")
     p.add_argument("--solvers", nargs="+", default=list(SOLVER_ORDER), choices=SOLVER_ORDER)
     args = p.parse_args(argv)
-    rows = run(args)
-    print_table(rows)
-    if args.json:
+    def write(rows):
+        if not args.json:
+            return
         out = Path(args.json)
         out.parent.mkdir(parents=True, exist_ok=True)
         meta = {"cpu_count": os.cpu_count(), "affinity": len(os.sched_getaffinity(0))}
-        for r in rows:
-            r.update(meta)
         tmp = out.with_name(f".{out.name}.tmp")
-        tmp.write_text(json.dumps(_finite(rows), indent=1, allow_nan=False))
+        tmp.write_text(json.dumps(_finite([{**r, **meta} for r in rows]), indent=1, allow_nan=False))
         os.replace(tmp, out)
+
+    rows = run(args, on_rows=write)
+    print_table(rows)
+    write(rows)
     return 0
 
 
