@@ -36,6 +36,8 @@ class ReproduceConfig:
     solver: str = "sdp"
     margin: float | None = None  # None: the solver's documented default
     adaptive_probe: int = 100_000
+    adaptive_rounds: int = 10
+    solver_time_limit: float | None = 300.0  # s per constrained solve; past it the status says so
     control_models: tuple = ("true", "lip", "lip-c-train", "lip-c-200", "lip-c-400", "lip-c-adaptive")
     jobs: int = 1
     quick: bool = False
@@ -47,8 +49,8 @@ class ReproduceConfig:
     @staticmethod
     def quick_mode(**overrides) -> "ReproduceConfig":
         base = ReproduceConfig(
-            n_test=10, n_control=3, control_seconds=10.0, subset=150, train_steps=150,
-            adaptive_probe=100_000, quick=True,
+            n_test=10, n_control=3, control_seconds=10.0, subset=100, train_steps=40,
+            adaptive_probe=20_000, adaptive_rounds=3, solver_time_limit=30.0, quick=True,
         )
         return replace(base, **overrides)
 
@@ -193,7 +195,9 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
         name = constrained_name(points)
         with clock.stage(f"constrain_{name}"):
             log(f"constrained fit {name} ({config.solver})")
-            opts = {"probe": config.adaptive_probe} if points == "adaptive" else {}
+            opts = {"probe": config.adaptive_probe, "adaptive_rounds": config.adaptive_rounds} if points == "adaptive" else {}
+            if config.solver_time_limit is not None and config.solver == "sdp":
+                opts["time_limit"] = config.solver_time_limit
             if config.margin is not None:
                 opts["margin"] = config.margin
             model_c, result = constrain(models["lip"], points=points, solver=config.solver, seed=config.seed, **opts)
