@@ -177,3 +177,46 @@ def test_input_validation_names_the_argument(lip, data):
         GPInverseDynamics(progress=False).fit(broken)
     with pytest.raises(PdgpError, match="repeated"):
         GPInverseDynamics(progress=False).fit(train, subset=np.array([1, 2, 2]))
+
+
+def test_lip_learns_distinct_per_joint_noise_and_round_trips_it(tmp_path):
+    true_std = np.array([0.3, 0.01])
+    train = make_dataset(120, seed=3, noise=true_std)
+    model = GPInverseDynamics("lip", n_steps=40, progress=False).fit(train, subset="all")
+    m = model.X_train_.shape[0]
+    nv = model.noise_variances()
+    assert nv.shape == (2 * m,)
+    np.testing.assert_array_equal(nv[:m], nv[0])  # joint-major blocks
+    np.testing.assert_array_equal(nv[m:], nv[m])
+    std = np.sqrt(nv[[0, m]])
+    np.testing.assert_allclose(model.hyperparameters["noise_std"], std)
+    assert std[0] > 5 * std[1], std  # learned distinctly
+    np.testing.assert_allclose(std, true_std, rtol=0.6)
+    path = tmp_path / "lip.npz"
+    model.save(path)
+    back = load_model(path)
+    np.testing.assert_array_equal(back.noise_variances(), nv)
+    np.testing.assert_array_equal(back.params_, model.params_)
+
+
+def test_format_version_1_lip_file_still_loads(lip, data, tmp_path):
+    import hashlib
+
+    good = tmp_path / "v2.npz"
+    lip.save(good)
+    n = lip.n_joints
+    # a version-1 file: one shared log σ at the end of params
+    p1 = np.concatenate([lip.params_[:-n], [lip.params_[-1]]])
+    h = hashlib.sha256()
+    for a in (lip.X_train_, lip.y_train_, p1, lip.alpha_, lip.alpha_unconstrained_):
+        h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+    old = tmp_path / "v1.npz"
+    _rewrite(good, old, header={"format_version": 1, "data_sha256": h.hexdigest()}, change={"params": p1})
+    back = load_model(old)
+    np.testing.assert_array_equal(back.noise_variances(), np.full(n * lip.X_train_.shape[0], np.exp(2 * p1[-1])))
+    q, qd, qdd = data[1].q[:5], data[1].qd[:5], data[1].qdd[:5]
+    np.testing.assert_array_equal(back.predict(q, qd, qdd), lip.predict(q, qd, qdd))
+    bad = tmp_path / "v0.npz"
+    _rewrite(good, bad, header={"format_version": 0})
+    with pytest.raises(PdgpError, match="unknown model format version"):
+        load_model(bad)

@@ -9,9 +9,12 @@ Two kernels:
 
 * ``"lip"`` — the multi-output LIP kernel (:mod:`pdgp.kernels.lip`): GP priors on kinetic and
   potential energy, torques by the Lagrange operator. Hyper-parameters: θ (133 for 7 joints,
-  initialised at θ₀ = 0, i.e. all weights 1) and one noise std σ, initialised at
-  0.1 · mean std of the training torques. M̂, ĉ, ĝ, T̂, V̂ come from the operator route (M̂ exactly
-  symmetric).
+  same meaning as the reference, weights exp(θ)) and one noise std σ_j PER JOINT (K + D,
+  D = diag(σ_j² repeated over joint j's m samples), joint-major). Initialisation from the data
+  (:func:`lip_init_params`): σ_j² = 1e-2 · var(τ_j) (floored at 1e-8); θ₀ = 0 shifted by a log
+  kinetic scale s_T (log a += s_T/2) and a log potential scale s_V (log p += s_V/n), i.e. k_T·e^{s_T}
+  and k_V·e^{s_V}, both picked by the marginal likelihood on a coarse grid. M̂, ĉ, ĝ,
+  T̂, V̂ come from the operator route (M̂ exactly symmetric).
 * ``"rbf"`` — the paper's baseline: one independent GP per joint, ARD lengthscales on the 3n raw
   inputs, own signal variance and noise (init in :meth:`pdgp.kernels.RBFKernel.init_params`).
   M̂, ĉ, ĝ by inspection (M̂ not symmetric in general); no energies.
@@ -28,7 +31,7 @@ File format (``save`` / :func:`load_model`), version :data:`FORMAT_VERSION`: one
 no pickled objects (read with ``allow_pickle=False``). Arrays:
 
     header            uint8   UTF-8 JSON (below)
-    params            float64 hyper-parameters (LIP: [θ, log σ]; RBF: [log ℓ (n·3n), log λ (n), log σ (n)])
+    params            float64 hyper-parameters (LIP: [θ, log σ_1..σ_n]; RBF: [log ℓ (n·3n), log λ (n), log σ (n)])
     X_train           float64 (m, 3n) training inputs [q, q̇, q̈]
     y_train           float64 (P,) stacked targets, joint-major
     alpha             float64 (P,) coefficients used for prediction
@@ -42,6 +45,8 @@ JSON header: ``format`` = "pdgp-model", ``format_version``, ``kernel``, ``n_join
 alpha_unconstrained bytes), ``constraints`` (dict; {} when unconstrained), ``fit`` (dict with
 optimizer, steps, seconds, ...). A newer format version, a checksum mismatch, a missing array or
 a file that is not a pdgp model raises :class:`~pdgp.errors.PdgpError` naming the problem.
+Version 1 files (LIP with one shared noise, params [θ, log σ]) still load: the shared σ is
+repeated over the n joints (predictions unchanged).
 """
 
 from __future__ import annotations
@@ -64,7 +69,7 @@ from pdgp.kernels.lip import features
 
 FORMAT_NAME = "pdgp-model"
 #: current version of the model file format written by :meth:`GPInverseDynamics.save`
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 KERNELS = ("lip", "rbf")
 _ARRAYS = ("params", "X_train", "y_train", "alpha", "alpha_unconstrained", "q_lower", "q_upper",
            "subset_index", "nll_trace")
@@ -121,6 +126,65 @@ def _check_dataset(dataset):
     if N < 1:
         raise PdgpError("dataset is empty")
     return out
+
+
+# --------------------------------------------------------------------------- LIP initialisation
+#: initial noise variance of joint j as a fraction of the training torque variance var(τ_j)
+LIP_NOISE_INIT_FRACTION = 1e-2
+#: at most this many training samples enter the marginal-likelihood grid of the initial scales
+LIP_INIT_SAMPLES = 100
+
+
+def lip_init_params(kern: LIPKernel, X, Y) -> np.ndarray:
+    """Data-driven initial LIP hyper-parameters [θ₀ (kern.n_params), log σ_j (n)].
+
+    Noise: σ_j² = :data:`LIP_NOISE_INIT_FRACTION` · var(τ_j) (floored at 1e-8), one per joint.
+    Signal scale: θ₀ is the documented default 0 (every weight 1) shifted by two log scales,
+    s_T on the kinetic and s_V on the potential kernel, applied as log a += s_T/2 and
+    log p += s_V/n — k_T is quadratic in the a weights and k_V a product of n factors linear in
+    the p weights, so this multiplies k_T by e^{s_T} and k_V by e^{s_V} while every weight keeps
+    its reference meaning (the b weights stay 1). At θ = 0 the prior torque variance is orders of
+    magnitude above the data's (1e5–1e7 against 1–450 on the Panda), and matching the mean
+    diagonal instead underfits (a few fast samples dominate it), so the scales are chosen by the
+    marginal likelihood itself, with the noise at its initial value: a grid over a common
+    s = s_T = s_V in [−24, 8] (step 2), refined by ±1, then a grid over the offset s_V − s_T
+    in [−12, 12] (step 2): about 30 NLL evaluations (one compile), on at most
+    :data:`LIP_INIT_SAMPLES` evenly spaced samples of the training set to keep this cheap."""
+    n, T = kern.n_joints, kern.n_tri
+    X = np.asarray(X, dtype=np.float64)
+    Y = np.asarray(Y, dtype=np.float64)
+    d = np.maximum(Y.var(axis=0), 1e-12)
+    log_noise = np.log(np.maximum(LIP_NOISE_INIT_FRACTION * d, 1e-8)) / 2.0
+    if X.shape[0] > LIP_INIT_SAMPLES:
+        keep = np.unique(np.linspace(0, X.shape[0] - 1, LIP_INIT_SAMPLES).round().astype(int))
+        X, Y = X[keep], Y[keep]
+    X = jnp.asarray(X)
+    m = X.shape[0]
+    y = jnp.asarray(Y.T.reshape(-1))
+    noise = jnp.repeat(jnp.exp(2.0 * jnp.asarray(log_noise)), m)
+    base = jnp.asarray(kern.init_params(), dtype=jnp.float64)
+    mask_a = jnp.zeros(kern.n_params).at[:T].set(0.5)
+    mask_p = jnp.zeros(kern.n_params).at[4 * T:].set(1.0 / n)
+
+    def theta(s_t, s_v):
+        return base + s_t * mask_a + s_v * mask_p
+
+    f = jax.jit(lambda s_t, s_v: gp.nll(operators.torque_gram(kern, theta(s_t, s_v), X), y, noise))
+
+    def value(s_t, s_v):
+        v = float(f(s_t, s_v))
+        return v if np.isfinite(v) else np.inf
+
+    grid = [(value(s, s), s) for s in np.arange(-24.0, 8.1, 2.0)]
+    v0, s0 = min(grid)
+    v0, s0 = min([(v0, s0)] + [(value(s, s), s) for s in (s0 - 1.0, s0 + 1.0)])
+    best = (v0, s0, s0)
+    for u in np.arange(-12.0, 12.1, 2.0):
+        if u != 0.0:
+            best = min(best, (value(s0, s0 + u), s0, s0 + u))
+    if not np.isfinite(best[0]):
+        best = (np.inf, 0.0, 0.0)
+    return np.concatenate([np.asarray(theta(best[1], best[2])), log_noise])
 
 
 # --------------------------------------------------------------------------- the estimator
@@ -233,13 +297,13 @@ class GPInverseDynamics:
         Xj = jnp.asarray(X)
         Yj = jnp.asarray(Y)
         if self.kernel == "lip":
-            noise0 = max(0.1 * float(np.mean(Y.std(axis=0))), 1e-4)
-            params0 = np.concatenate([kern.init_params(), [np.log(noise0)]])
+            params0 = lip_init_params(kern, X, Y)
 
             def loss(p, sel):
                 Xs = Xj[sel]
-                K = operators.torque_gram(kern, p[:-1], Xs)
-                return gp.nll(K, Yj[sel].T.reshape(-1), jnp.exp(2.0 * p[-1]))
+                K = operators.torque_gram(kern, p[:-n], Xs)
+                noise = jnp.repeat(jnp.exp(2.0 * p[-n:]), sel.shape[0])  # joint-major σ_j² blocks
+                return gp.nll(K, Yj[sel].T.reshape(-1), noise)
         else:
             params0 = kern.init_params(X, Y)
 
@@ -282,7 +346,7 @@ class GPInverseDynamics:
 
     # ------------------------------------------------------------------ GP pieces (interface for constraints)
     def _theta(self):
-        return jnp.asarray(self.params_[:-1]) if self.kernel == "lip" else jnp.asarray(self.params_)
+        return jnp.asarray(self.params_[:-self.n_joints]) if self.kernel == "lip" else jnp.asarray(self.params_)
 
     def _compute_gram(self):
         X = jnp.asarray(self.X_train_)
@@ -306,10 +370,11 @@ class GPInverseDynamics:
         return self.y_train_
 
     def noise_variances(self) -> np.ndarray:
-        """Per-output noise variance (P,): σ² repeated (LIP) or σ_j² per joint block (RBF)."""
+        """Per-output noise variance (P,): σ_j² repeated over joint j's block of m samples
+        (joint-major; both kernels learn one noise per joint)."""
         m = self.X_train_.shape[0]
         if self.kernel == "lip":
-            return np.full(self.n_joints * m, np.exp(2.0 * self.params_[-1]))
+            return np.repeat(np.exp(2.0 * np.asarray(self.params_[-self.n_joints:])), m)
         _, _, log_noise = RBFKernel(self.n_joints).unpack(self.params_)
         return np.repeat(np.exp(2.0 * np.asarray(log_noise)), m)
 
@@ -324,9 +389,9 @@ class GPInverseDynamics:
         self._require_fit()
         n = self.n_joints
         if self.kernel == "lip":
-            W = LIPKernel(n).weights(self.params_[:-1])
+            W = LIPKernel(n).weights(self.params_[:-n])
             return {"a": np.asarray(W.a), "b": np.asarray(W.b), "p": np.asarray(W.p),
-                    "noise_std": float(np.exp(self.params_[-1]))}
+                    "noise_std": np.exp(np.asarray(self.params_[-n:]))}
         log_ls, log_var, log_noise = RBFKernel(n).unpack(self.params_)
         return {"lengthscales": np.exp(np.asarray(log_ls)), "signal_variance": np.exp(np.asarray(log_var)),
                 "noise_std": np.exp(np.asarray(log_noise))}
@@ -572,6 +637,8 @@ def load_model(path) -> GPInverseDynamics:
     version = header.get("format_version")
     if not isinstance(version, int):
         raise PdgpError(f"{path}: model header has no integer format_version")
+    if version < 1:
+        raise PdgpError(f"{path}: unknown model format version {version} (this pdgp reads 1 to {FORMAT_VERSION})")
     if version > FORMAT_VERSION:
         raise PdgpError(f"{path}: model format version {version} is newer than this pdgp supports "
                         f"({FORMAT_VERSION}); upgrade pdgp")
@@ -593,7 +660,7 @@ def load_model(path) -> GPInverseDynamics:
     for name in ("y_train", "alpha", "alpha_unconstrained"):
         if arrays[name].shape != (P,):
             raise PdgpError(f"{path}: {name} must have shape ({P},), got {arrays[name].shape}")
-    n_params = LIPKernel(n).n_params + 1 if kernel == "lip" else RBFKernel(n).n_params
+    n_params = LIPKernel(n).n_params + (1 if version < 2 else n) if kernel == "lip" else RBFKernel(n).n_params
     if arrays["params"].shape != (n_params,):
         raise PdgpError(f"{path}: params must have shape ({n_params},), got {arrays['params'].shape}")
     settings = header.get("settings", {})
@@ -604,6 +671,8 @@ def load_model(path) -> GPInverseDynamics:
     _set_arrays(model, arrays)
     if model._checksum() != header.get("data_sha256"):
         raise PdgpError(f"{path}: data checksum mismatch — the file is corrupt or was modified")
+    if kernel == "lip" and version < 2:  # version 1: one shared noise → repeat it per joint
+        model.params_ = np.concatenate([model.params_[:-1], np.repeat(model.params_[-1:], n)])
     model.constraints_ = header.get("constraints", {}) or {}
     model.fit_info_ = header.get("fit", {}) or {}
     model._gram = None
