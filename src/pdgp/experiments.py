@@ -49,8 +49,8 @@ class ReproduceConfig:
     @staticmethod
     def quick_mode(**overrides) -> "ReproduceConfig":
         base = ReproduceConfig(
-            n_test=10, n_control=3, control_seconds=10.0, subset=100, train_steps=40,
-            adaptive_probe=20_000, adaptive_rounds=3, solver_time_limit=30.0, quick=True,
+            n_test=10, n_control=3, control_seconds=10.0, subset=80, train_steps=20,
+            adaptive_probe=20_000, adaptive_rounds=3, solver_time_limit=15.0, quick=True,
         )
         return replace(base, **overrides)
 

@@ -601,9 +601,10 @@ class GPInverseDynamics:
         arrays = {name: np.asarray(getattr(self, name + "_")) for name in _ARRAYS if name != "params"}
         arrays["params"] = self.params_
         arrays["header"] = np.frombuffer(json.dumps(header).encode("utf-8"), dtype=np.uint8)
-        path = Path(path)
-        with open(path, "wb") as fh:
-            np.savez(fh, **arrays)
+        from pdgp.data import write_atomically
+
+        # Temporary name + rename: an interrupted save never leaves a half-written model.
+        write_atomically(Path(path), lambda fh: np.savez(fh, **arrays))
 
 
 def _set_arrays(model, arrays):
