@@ -200,7 +200,14 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
                 opts["time_limit"] = config.solver_time_limit
             if config.margin is not None:
                 opts["margin"] = config.margin
-            model_c, result = constrain(models["lip"], points=points, solver=config.solver, seed=config.seed, **opts)
+            try:
+                model_c, result = constrain(models["lip"], points=points, solver=config.solver, seed=config.seed, **opts)
+            except PdgpError as exc:
+                # Recorded, and the experiment goes on without this model.
+                constraint_results[name] = {"status": "failed", "succeeded": False, "solver": config.solver,
+                                            "message": str(exc)}
+                log(f"  {name}: failed ({exc})")
+                continue
             constraint_results[name] = result.to_dict()
             models[name] = model_c
             if not result.succeeded:

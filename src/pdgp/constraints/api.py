@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
+import scipy.linalg
 
 from pdgp.constraints.ipopt import solve_ipopt
 from pdgp.constraints.points import AdaptiveReport, random_points, solve_adaptive
@@ -20,12 +23,34 @@ def solve(problem: Problem, solver: str = "sdp", **opts) -> ConstraintResult:
 
     ``opts`` go to the solver; ``initial_active`` (an SDP warm start) is dropped for Ipopt.
     """
-    if solver == "sdp":
-        return solve_sdp(problem, **opts)
-    if solver in ("ipopt-minors", "ipopt-eig"):
+    if solver not in SOLVERS:
+        raise PdgpError(f"solver: expected one of {SOLVERS}, got {solver!r}")
+    t0 = time.perf_counter()
+    try:
+        if solver == "sdp":
+            return solve_sdp(problem, **opts)
         opts.pop("initial_active", None)
         return solve_ipopt(problem, kind=solver.split("-", 1)[1], **opts)
-    raise PdgpError(f"solver: expected one of {SOLVERS}, got {solver!r}")
+    except (np.linalg.LinAlgError, FloatingPointError, scipy.linalg.LinAlgError) as exc:
+        # A numerical breakdown inside a solver is a failed solve, reported as such, not a crash.
+        return _failed_result(problem, solver, f"numerical failure in {solver}: {type(exc).__name__}: {exc}",
+                              time.perf_counter() - t0)
+
+
+def _failed_result(problem: Problem, solver: str, message: str, wall_time: float) -> ConstraintResult:
+    from pdgp.constraints.problem import block_min_eigs, max_violation, objective
+
+    alpha = np.asarray(problem.alpha_star, dtype=float)
+    eigs = block_min_eigs(problem, alpha)
+    obj = objective(problem, alpha)
+    return ConstraintResult(
+        status="failed", alpha=alpha, objective_before=obj, objective_after=obj,
+        objective_scaling=problem.objective_scaling, max_violation=max_violation(problem, eigs),
+        min_eig=float(np.min(eigs)) if eigs.size else float("inf"),
+        min_eig_before=float(np.min(eigs)) if eigs.size else float("inf"),
+        n_active=0, n_constraints=int(problem.n_blocks), iterations=0, wall_time_s=float(wall_time),
+        solver=solver, margin=float(problem.margin), message=message,
+    )
 
 
 def parse_points(points, model_or_box, seed: int = 0):

@@ -228,5 +228,8 @@ def _whiten(problem: Problem) -> Whitening:
         us = u * np.sqrt(s)[None, :]
         c = us.T @ (us / problem.noise[:, None]) + np.eye(s.size)
         gam, q = np.linalg.eigh(0.5 * (c + c.T))
+        # C ⪰ I exactly; with per-joint noise spanning many decades round-off can push computed
+        # eigenvalues below 1 (even below 0), which would turn the whitening into NaN.
+        gam = np.maximum(gam, 1.0)
         w = (u / np.sqrt(s)[None, :]) @ (q / np.sqrt(gam)[None, :])
     return Whitening(w, int(s.size))
