@@ -77,9 +77,9 @@ RESULTS_SCHEMA = {
               "abs_error_p95": float, "per_trajectory": list}
     },
     "constraints": {
-        "*": {"status": str, "succeeded": bool, "solver": str, "objective_before": float,
-              "objective_after": float, "max_violation": float, "n_active": int, "iterations": int,
-              "wall_time_s": float}
+        # A solve that broke down has only these; a solver result adds objective_before/after,
+        # max_violation, min_eig, n_active, iterations, wall_time_s, certificate and info.
+        "*": {"status": str, "succeeded": bool, "solver": str, "message": str}
     },
 }
 
