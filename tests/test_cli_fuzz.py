@@ -53,6 +53,8 @@ def files(tmp_path_factory):
     (d / "no_tau.csv").write_text("t,q1\n" + "".join(f"{k / 100},{k}\n" for k in range(50)))
     (d / "backwards.csv").write_text("t,q1,qd1,qdd1,tau1\n" + "".join(f"{1 - k / 100},{k},0,0,1\n" for k in range(50)))
     (d / "a_dir").mkdir()
+    # Outputs go to an existing, writable folder, so each case fails on the input it is about.
+    (d / "out").mkdir()
     (d / "a_file").write_text("x")
     return d
 
