@@ -125,17 +125,9 @@ def _check_output_file(path, flag: str) -> None:
 
 
 def _write_json_atomic(path, obj) -> None:
-    import os
-    from pathlib import Path
+    from pdgp.data import write_atomically
 
-    path = Path(path)
-    if path.is_dir():
-        from pdgp.errors import PdgpError
-
-        raise PdgpError(f"--json {path} is a directory")
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
+    write_atomically(path, lambda fh: fh.write(json.dumps(obj, indent=1).encode("utf-8")))
 
 
 def cmd_fit(args) -> int:

@@ -144,8 +144,9 @@ class _Clock:
 
 def _trim_control(dataset, seconds: float, rate: float = 100.0):
     """Keep the first `seconds` of every control reference."""
-    keep = dataset.t - np.array([dataset.t[dataset.traj == k][0] for k in dataset.traj]) < seconds - 0.5 / rate
-    return dataset.subset(np.flatnonzero(keep))
+    ids, first = np.unique(dataset.traj, return_index=True)
+    start = dataset.t[first][np.searchsorted(ids, dataset.traj)]
+    return dataset.subset(np.flatnonzero(dataset.t - start < seconds - 0.5 / rate))
 
 
 def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print) -> dict:
@@ -258,7 +259,7 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
                  "control_references": n_refs, "control_seconds": config.control_seconds},
     }
     with clock.stage("report"):
-        write_report(results, errors_for_plot, out, min_eigs=min_eigs)
+        write_report(results, errors_for_plot, out, min_eigs=min_eigs, markdown=False)
     results["timings"] = {k: round(v, 3) for k, v in clock.timings.items()}
     results["timings"]["total"] = round(sum(clock.timings.values()), 3)
     validate_results(results)
@@ -287,6 +288,6 @@ def _control_job(job, progress: bool = False):
 
 
 def _write_json_atomic(path: Path, obj) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
+    from pdgp.data import write_atomically
+
+    write_atomically(path, lambda fh: fh.write(json.dumps(obj, indent=1).encode("utf-8")))

@@ -125,7 +125,8 @@ def markdown_report(results: dict) -> str:
     return "\n".join(lines)
 
 
-def write_report(results: dict, errors: dict, out: Path, figures: bool = True, min_eigs: dict | None = None) -> None:
+def write_report(results: dict, errors: dict, out: Path, figures: bool = True, min_eigs: dict | None = None,
+                 markdown: bool = True) -> None:
     out = Path(out)
     if figures:
         plot_nmse(results["models"], out / "nmse.png")
@@ -133,6 +134,7 @@ def write_report(results: dict, errors: dict, out: Path, figures: bool = True, m
             plot_min_eig({k: v for k, v in min_eigs.items() if k != "rbf"}, out / "min_eig.png")
         if errors:
             plot_tracking(errors, results["control"], out / "tracking.png")
-    tmp = out / ".report.md.tmp"
-    tmp.write_text(markdown_report(results))
-    os.replace(tmp, out / "report.md")
+    if markdown:
+        tmp = out / ".report.md.tmp"
+        tmp.write_text(markdown_report(results))
+        os.replace(tmp, out / "report.md")
