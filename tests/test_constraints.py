@@ -222,6 +222,20 @@ def test_zero_diagonal_map_is_infeasible():
     assert res.status == "infeasible"
 
 
+def test_block_singular_for_every_alpha_is_certified_by_the_pre_check():
+    # The situation of a joint the data never excite: M̂_r has row/column n−1 ≡ 0 for every α.
+    sm, pr = _problem()
+    maps = pr.maps[:6].copy()
+    n = maps.shape[1]
+    maps[2, n - 1, :, :] = 0.0
+    maps[2, :, n - 1, :] = 0.0
+    res = solve_sdp(pr.with_maps(maps))
+    assert res.status == "infeasible" and not res.succeeded
+    assert res.info["detected_by"] == "single-block pre-check" and res.info["rounds"] == 0
+    assert f"joint {n}" in res.message and "constraint point 2" in res.message
+    assert res.certificate.dual_objective == pytest.approx(pr.margin, rel=1e-9)
+
+
 def test_iteration_limits_are_reported(hard):
     res = solve_sdp(hard, max_rounds=1, max_add=1)
     assert res.status == "iteration_limit" and not res.succeeded

@@ -144,6 +144,18 @@ def solve_sdp(
                 bw_cache[r] = b
         return np.concatenate([bw_cache[r] for r in rows], axis=0)
 
+    # A block that no affordable α can lift (M̂_r singular along a fixed direction for every α,
+    # e.g. a joint the data never excite) makes the whole problem infeasible; one eigenvector per
+    # violated block certifies that in a second, where constraint generation needs minutes.
+    pre = _single_block_farkas(problem, wh.w, alpha_c, violated0, base - offset)
+    if pre is not None:
+        r, ray, direction = pre
+        rows = np.array([r], dtype=np.intp)
+        res = _infeasible_result(problem, ray, whitened(rows), h_all[rows].reshape(-1), rows, 0, 0, t0, common,
+                                 {"detail": "single-block pre-check"}, note=direction)
+        if res.status == "infeasible":
+            return res
+
     order = violated0[np.argsort(eig0[violated0])]
     if max_add is not None:
         order = order[:max_add]
@@ -333,7 +345,44 @@ def _optimality_certificate(lam, bs, h, n, inc, base_c, scale, viol, u, offset) 
     return Certificate("optimality", primal, dual, scale * (offset + inc - dual_inc), viol, dual_res, stat)
 
 
-def _infeasible_result(problem, ray, bs, h, rows, iters, rounds, t0, common, sub) -> ConstraintResult:
+def _single_block_farkas(problem: Problem, w: np.ndarray, alpha_c: np.ndarray, rows: np.ndarray, base: float):
+    """(block, svec(vvᵀ), description) for the violated block whose smallest eigenvector v of
+    M̂_r(α_c) certifies infeasibility alone -- vᵀM̂_r(α)v < ε for every α with J(α) − J* below
+    10⁸(1 + |J*|) -- or None. With Λ = vvᵀ: ⟨Λ, εI − M̂_r(α_c)⟩ = ε − λ_min > 0 and the residual is
+    ‖Wᵀ(vᵀA_r v)‖ (see `_infeasible_result` for the radius)."""
+    if rows.size == 0 or w.shape[1] == 0:
+        return None
+    maps = problem.maps[rows]
+    lam, vec = np.linalg.eigh(maps @ alpha_c)
+    # Every eigenvector below the margin is a candidate, not only the smallest: the singular
+    # direction need not be the most violated one.
+    k, n = lam.shape
+    # vᵀA_r v for every eigenvector, 64 blocks at a time (the intermediate is (64, n, n, P)).
+    quad = np.concatenate([np.einsum("rik,rijp,rjk->rkp", vec[s:s + 64], maps[s:s + 64], vec[s:s + 64],
+                                     optimize=True) for s in range(0, k, 64)]).reshape(k * n, -1)
+    v = np.swapaxes(vec, 1, 2).reshape(k * n, n)
+    owner = np.repeat(np.arange(k), n)
+    farkas = problem.margin - lam.reshape(-1)
+    keep = farkas > 0
+    v, owner, farkas, quad = v[keep], owner[keep], farkas[keep], quad[keep]
+    if farkas.size == 0:
+        return None
+    resid = np.linalg.norm(quad @ w, axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        radius2 = np.where(resid > 0, (farkas / resid) ** 2, np.inf)
+    best = int(np.argmax(radius2))
+    if not radius2[best] >= 1e8 * (1.0 + abs(base)):
+        return None
+    vb = v[best]
+    block = int(rows[owner[best]])
+    joint = int(np.argmax(np.abs(vb)))
+    direction = (f"M̂ at constraint point {block} is singular along v (largest component: joint "
+                 f"{joint + 1}, |v_{joint + 1}| = {abs(vb[joint]):.3f}) for every alpha within reach: "
+                 f"v^T M̂ v stays below the margin")
+    return block, svec(np.outer(vb, vb)), direction
+
+
+def _infeasible_result(problem, ray, bs, h, rows, iters, rounds, t0, common, sub, note: str = "") -> ConstraintResult:
     """Verify a Farkas certificate Λ ⪰ 0, B_S*Λ ≈ 0, ⟨Λ, εI − M̂(α*)⟩ > 0 and report infeasible."""
     n = problem.n_joints
     t = n * (n + 1) // 2
@@ -361,6 +410,8 @@ def _infeasible_result(problem, ray, bs, h, rows, iters, rounds, t0, common, sub
            f"relative |sum A*(Lambda)| = {resid:.1e})")
     if not verified:
         msg = f"{sub['detail']}; the infeasibility certificate did not verify ({msg})"
+    elif note:
+        msg = f"{note}; {msg}"
     return ConstraintResult(
         status=status,
         alpha=problem.alpha_star.copy(),
@@ -372,6 +423,6 @@ def _infeasible_result(problem, ray, bs, h, rows, iters, rounds, t0, common, sub
         wall_time_s=time.perf_counter() - t0,
         message=msg,
         certificate=cert,
-        info={"rounds": rounds, "active_set_size": int(rows.size)},
+        info={"rounds": rounds, "active_set_size": int(rows.size), "detected_by": sub.get("detail", "")},
         **common,
     )
