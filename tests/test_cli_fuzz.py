@@ -104,6 +104,8 @@ def _cases(d: Path):
         ["fit", "--data", good, "--solver", "cplex", "--out", out_model],
         ["fit", "--data", good, "--margin", "-1", "--out", out_model],
         ["fit", "--data", good, "--steps", "0", "--out", out_model],
+        ["fit", "--data", good, "--noise-std", "0", "--out", out_model],
+        ["fit", "--data", good, "--noise-std", "nan", "--out", out_model],
         ["fit", "--data", good, "--model", "rbf", "--constraints", "train", "--steps", "1", "--out", out_model],
         # evaluate
         ["evaluate", "--model", f("nope.npz"), "--data", good],

@@ -220,3 +220,27 @@ def test_format_version_1_lip_file_still_loads(lip, data, tmp_path):
     _rewrite(good, bad, header={"format_version": 0})
     with pytest.raises(PdgpError, match="unknown model format version"):
         load_model(bad)
+
+
+@pytest.mark.parametrize("kernel", ["lip", "rbf"])
+def test_fixed_noise_is_held_and_the_kernel_is_still_trained(kernel, data):
+    free = GPInverseDynamics(kernel, n_steps=3, progress=False).fit(data[0], subset=30)
+    fixed = GPInverseDynamics(kernel, n_steps=3, progress=False, noise_std=[0.02, 0.05]).fit(data[0], subset=30)
+    np.testing.assert_allclose(fixed.hyperparameters["noise_std"], [0.02, 0.05], rtol=1e-12)
+    np.testing.assert_allclose(fixed.noise_variances(), np.repeat([0.02**2, 0.05**2], 30))
+    assert fixed.fit_info_["noise_fixed"] and not free.fit_info_["noise_fixed"]
+    assert fixed.nll_trace_[-1] < fixed.nll_trace_[0]
+    assert not np.allclose(free.hyperparameters["noise_std"], [0.02, 0.05])
+    scalar = GPInverseDynamics(kernel, n_steps=0, progress=False, noise_std=0.03).fit(data[0], subset=30)
+    np.testing.assert_allclose(scalar.hyperparameters["noise_std"], [0.03, 0.03], rtol=1e-12)
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, float("nan"), float("inf"), "x", [[0.1]], []])
+def test_noise_std_validated(bad):
+    with pytest.raises(PdgpError, match="noise_std"):
+        GPInverseDynamics("lip", noise_std=bad)
+
+
+def test_noise_std_count_must_match_joints(data):
+    with pytest.raises(PdgpError, match="noise_std"):
+        GPInverseDynamics("lip", n_steps=0, progress=False, noise_std=[0.1, 0.1, 0.1]).fit(data[0], subset=20)

@@ -43,6 +43,13 @@ def _nonnegative_float(text: str) -> float:
     return value
 
 
+def _positive_float(text: str) -> float:
+    value = _nonnegative_float(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text}")
+    return value
+
+
 def _subset(text: str):
     return "all" if text == "all" else _positive_int(text)
 
@@ -144,6 +151,8 @@ def cmd_fit(args) -> int:
     if isinstance(args.subset, int) and args.subset > len(data):
         raise PdgpError(f"--subset {args.subset} is larger than the dataset ({len(data)} samples)")
     opts = {} if args.steps is None else {"n_steps": args.steps}
+    if args.noise_std is not None:
+        opts["noise_std"] = args.noise_std
     model = GPInverseDynamics(kernel=args.model, seed=args.seed, **opts).fit(data, subset=args.subset)
     status = 0
     if args.constraints != "none":
@@ -261,6 +270,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--subset", type=_subset, default=250, help="number of informative samples, or 'all'")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=_positive_int, default=None, help="hyper-parameter optimisation steps")
+    p.add_argument("--noise-std", type=_positive_float, default=None,
+                   help="known torque noise std in N·m, held fixed (default: learned per joint)")
     p.add_argument("--constraints", type=_constraints_spec, default="none", help="none | train | random:N | adaptive")
     p.add_argument("--solver", choices=["sdp", "ipopt-minors", "ipopt-eig"], default="sdp")
     p.add_argument("--margin", type=_nonnegative_float, default=None, help="require M ⪰ margin·I")

@@ -135,10 +135,11 @@ LIP_NOISE_INIT_FRACTION = 1e-2
 LIP_INIT_SAMPLES = 100
 
 
-def lip_init_params(kern: LIPKernel, X, Y) -> np.ndarray:
+def lip_init_params(kern: LIPKernel, X, Y, log_noise=None) -> np.ndarray:
     """Data-driven initial LIP hyper-parameters [θ₀ (kern.n_params), log σ_j (n)].
 
-    Noise: σ_j² = :data:`LIP_NOISE_INIT_FRACTION` · var(τ_j) (floored at 1e-8), one per joint.
+    Noise: σ_j² = :data:`LIP_NOISE_INIT_FRACTION` · var(τ_j) (floored at 1e-8), one per joint,
+    unless ``log_noise`` (n,) gives it (a known, fixed noise).
     Signal scale: θ₀ is the documented default 0 (every weight 1) shifted by two log scales,
     s_T on the kinetic and s_V on the potential kernel, applied as log a += s_T/2 and
     log p += s_V/n — k_T is quadratic in the a weights and k_V a product of n factors linear in
@@ -154,7 +155,9 @@ def lip_init_params(kern: LIPKernel, X, Y) -> np.ndarray:
     X = np.asarray(X, dtype=np.float64)
     Y = np.asarray(Y, dtype=np.float64)
     d = np.maximum(Y.var(axis=0), 1e-12)
-    log_noise = np.log(np.maximum(LIP_NOISE_INIT_FRACTION * d, 1e-8)) / 2.0
+    if log_noise is None:
+        log_noise = np.log(np.maximum(LIP_NOISE_INIT_FRACTION * d, 1e-8)) / 2.0
+    log_noise = np.asarray(log_noise, dtype=np.float64)
     if X.shape[0] > LIP_INIT_SAMPLES:
         keep = np.unique(np.linspace(0, X.shape[0] - 1, LIP_INIT_SAMPLES).round().astype(int))
         X, Y = X[keep], Y[keep]
@@ -202,6 +205,11 @@ class GPInverseDynamics:
     progress : show a tqdm progress bar during training
     subset_kernel : kernel driving the informative subset ("lip" by default, see
         :func:`pdgp.subset.select_informative`)
+    noise_std : None (default: learn one noise std per joint by marginal likelihood), or a known
+        torque-noise standard deviation in N·m — a positive number or one per joint — which is
+        then held fixed and only the kernel's hyper-parameters are trained. A torque sensor's
+        noise is usually known; fixing it stops the likelihood from explaining a weakly excited
+        joint's torque as noise (or interpolating the others), see the README.
 
     Fitted attributes (trailing underscore): ``X_train_``, ``y_train_``, ``params_``,
     ``alpha_``, ``alpha_unconstrained_``, ``subset_index_``, ``nll_trace_``, ``constraints_``,
@@ -210,7 +218,7 @@ class GPInverseDynamics:
 
     def __init__(self, kernel: str = "lip", *, optimizer: str = "lbfgs", n_steps: int | None = None,
                  learning_rate: float = 0.01, batch_size: int = 100, seed: int = 0, progress: bool = True,
-                 subset_kernel: str = "lip"):
+                 subset_kernel: str = "lip", noise_std=None):
         if kernel not in KERNELS:
             raise PdgpError(f"kernel must be one of {KERNELS}, got {kernel!r}")
         if optimizer not in ("lbfgs", "adam"):
@@ -225,6 +233,13 @@ class GPInverseDynamics:
         self.seed = int(seed)
         self.progress = bool(progress)
         self.subset_kernel = subset_kernel
+        if noise_std is not None:
+            arr = np.asarray(noise_std, dtype=np.float64) if not isinstance(noise_std, str) else np.asarray(np.nan)
+            if arr.ndim > 1 or arr.size == 0 or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+                raise PdgpError(f"noise_std must be None, a positive number or a 1-D array of positive numbers, "
+                                f"got {noise_std!r}")
+            noise_std = float(arr) if arr.ndim == 0 else arr.copy()
+        self.noise_std = noise_std
 
     # ------------------------------------------------------------------ basics
     def __repr__(self):
@@ -296,8 +311,16 @@ class GPInverseDynamics:
         kern = LIPKernel(n) if self.kernel == "lip" else RBFKernel(n)
         Xj = jnp.asarray(X)
         Yj = jnp.asarray(Y)
+        fixed_log_noise = None
+        if self.noise_std is not None:
+            sd = np.broadcast_to(np.asarray(self.noise_std, dtype=np.float64), (n,)) \
+                if np.ndim(self.noise_std) == 0 or np.size(self.noise_std) == n else None
+            if sd is None:
+                raise PdgpError(f"noise_std: expected a number or {n} values (one per joint), "
+                                f"got {np.size(self.noise_std)}")
+            fixed_log_noise = np.log(sd)
         if self.kernel == "lip":
-            params0 = lip_init_params(kern, X, Y)
+            params0 = lip_init_params(kern, X, Y, log_noise=fixed_log_noise)
 
             def loss(p, sel):
                 Xs = Xj[sel]
@@ -313,6 +336,14 @@ class GPInverseDynamics:
                 Ks = jax.vmap(lambda j: kern.gram_joint(p, j, Xs, Xs))(jnp.arange(n))
                 return jnp.sum(jax.vmap(gp.nll)(Ks, Yj[sel].T, jnp.exp(2.0 * log_noise)))
 
+        if fixed_log_noise is not None:
+            # Both kernels keep log σ_j as the last n parameters: train the others only.
+            full_loss, fixed = loss, jnp.asarray(fixed_log_noise)
+
+            def loss(p, sel):
+                return full_loss(jnp.concatenate([p, fixed]), sel)
+
+            params0 = np.asarray(params0)[:-n]
         t1 = time.perf_counter()
         if steps > 0:
             res = gp.train(loss, params0, m, method=self.optimizer, max_steps=steps,
@@ -321,6 +352,8 @@ class GPInverseDynamics:
             params, trace, used = res.params, res.trace, res.n_steps
         else:
             params, trace, used = np.asarray(params0), [float(loss(jnp.asarray(params0), jnp.arange(m)))], 0
+        if fixed_log_noise is not None:
+            params = np.concatenate([np.asarray(params), fixed_log_noise])
         t_train = time.perf_counter() - t1
         self.X_train_ = X
         self.y_train_ = y
@@ -336,6 +369,7 @@ class GPInverseDynamics:
         self.alpha_ = self.alpha_unconstrained_.copy()
         self.constraints_ = {}
         self.fit_info_ = {"optimizer": self.optimizer, "n_steps": int(used), "requested_steps": int(steps),
+                          "noise_fixed": fixed_log_noise is not None,
                           "seed": seed, "n_dataset": int(N), "n_subset": int(m),
                           "subset_seconds": t_subset, "train_seconds": t_train,
                           "total_seconds": time.perf_counter() - t0,
