@@ -47,11 +47,17 @@ def test_reproduce_writes_report_and_figures(runs):
     assert (out / "nmse.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     on_disk = json.loads((out / "results.json").read_text())
     validate_results(on_disk)
-    assert set(on_disk["models"]) == {"rbf", "lip", "lip-c-train", "lip-c-20"}
-    assert set(on_disk["control"]) == {"true", "lip", "lip-c-train", "lip-c-20"}
+    assert set(on_disk["constraints"]) == {"lip-c-train", "lip-c-20"}
+    # a constrained model is evaluated and flown exactly when its solve succeeded
+    ok = {k for k, c in on_disk["constraints"].items() if c["succeeded"]}
+    assert set(on_disk["models"]) == {"rbf", "lip"} | ok
+    assert set(on_disk["control"]) == {"true", "lip"} | ok
+    assert {p.stem for p in (out / "models").glob("*.npz")} == {"rbf", "lip"} | ok
     assert on_disk["control"]["true"]["succeeded"] == on_disk["control"]["true"]["total"] == 2
     report = (out / "report.md").read_text()
     assert "| lip-c-20 |" in report and "Software versions" in report
+    for name, c in on_disk["constraints"].items():
+        assert (f"| {name} | not evaluated" in report) != c["succeeded"]
     assert all(v >= 0 for v in on_disk["timings"].values())
 
 

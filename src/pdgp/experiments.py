@@ -210,9 +210,12 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
                 log(f"  {name}: failed ({exc})")
                 continue
             constraint_results[name] = result.to_dict()
-            models[name] = model_c
-            if not result.succeeded:
-                log(f"  {name}: solver status {result.status} — the model is kept and reported as such")
+            if result.succeeded:
+                models[name] = model_c
+            else:
+                # Its α is α* (or an unverified iterate): not a constrained model, so it is neither
+                # evaluated nor flown; the status and the solver's message say why.
+                log(f"  {name}: solver status {result.status} — not evaluated ({result.message[:160]})")
 
     generalisation = {}
     with clock.stage("generalisation"):

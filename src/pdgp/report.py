@@ -101,6 +101,9 @@ def markdown_report(results: dict) -> str:
             f"| {name} | " + " | ".join(_fmt(v) for v in m["nmse_percent"])
             + f" | {_fmt(m['min_eig']['min'])} | {_fmt(m['min_eig']['median'])} | {_fmt(m['min_eig']['fraction_nonpositive'])} | {_fmt(m['asymmetry_max'])} |"
         )
+    for name, c in results.get("constraints", {}).items():
+        if name not in models:
+            lines.append(f"| {name} | not evaluated: constrained solve {c.get('status')} (see below) |")
     lines += ["", "## Constrained fits", "",
               "| model | solver | status | time [s] | objective before | objective after | max violation | active | iterations |",
               "|---|---|---|---|---|---|---|---|---|"]
@@ -109,6 +112,8 @@ def markdown_report(results: dict) -> str:
             f"| {name} | {c.get('solver')} | {c.get('status')} | {_fmt(c.get('wall_time_s'))} | {_fmt(c.get('objective_before'))}"
             f" | {_fmt(c.get('objective_after'))} | {_fmt(c.get('max_violation'))} | {c.get('n_active')} | {c.get('iterations')} |"
         )
+    lines += [f"\n{name}: {c.get('message', '')}" for name, c in results.get("constraints", {}).items()
+              if not c.get("succeeded")]
     lines += ["", "## Control (feedback linearisation, 100 Hz)", "",
               "| model | tracked | failure times [s] | median abs error [rad] | p95 abs error [rad] | saturated ticks |",
               "|---|---|---|---|---|---|"]
