@@ -235,7 +235,7 @@ def test_fixed_noise_is_held_and_the_kernel_is_still_trained(kernel, data):
     np.testing.assert_allclose(scalar.hyperparameters["noise_std"], [0.03, 0.03], rtol=1e-12)
 
 
-@pytest.mark.parametrize("bad", [0.0, -1.0, float("nan"), float("inf"), "x", [[0.1]], []])
+@pytest.mark.parametrize("bad", [0.0, -1.0, float("nan"), float("inf"), "x", "Shared", [[0.1]], []])
 def test_noise_std_validated(bad):
     with pytest.raises(PdgpError, match="noise_std"):
         GPInverseDynamics("lip", noise_std=bad)
@@ -244,3 +244,10 @@ def test_noise_std_validated(bad):
 def test_noise_std_count_must_match_joints(data):
     with pytest.raises(PdgpError, match="noise_std"):
         GPInverseDynamics("lip", n_steps=0, progress=False, noise_std=[0.1, 0.1, 0.1]).fit(data[0], subset=20)
+
+
+def test_shared_noise_is_one_learned_value(data):
+    model = GPInverseDynamics("lip", n_steps=3, progress=False, noise_std="shared").fit(data[0], subset=30)
+    sd = model.hyperparameters["noise_std"]
+    assert sd.shape == (2,) and sd[0] == sd[1]
+    assert model.fit_info_["noise_shared"] and model.nll_trace_[-1] < model.nll_trace_[0]

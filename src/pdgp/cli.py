@@ -50,6 +50,10 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _noise_std(text: str):
+    return "shared" if text == "shared" else _positive_float(text)
+
+
 def _subset(text: str):
     return "all" if text == "all" else _positive_int(text)
 
@@ -270,8 +274,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--subset", type=_subset, default=250, help="number of informative samples, or 'all'")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=_positive_int, default=None, help="hyper-parameter optimisation steps")
-    p.add_argument("--noise-std", type=_positive_float, default=None,
-                   help="known torque noise std in N·m, held fixed (default: learned per joint)")
+    p.add_argument("--noise-std", type=_noise_std, default=None,
+                   help="known torque noise std in N·m, held fixed, or 'shared' (one learned std for "
+                        "all joints); default: one learned std per joint")
     p.add_argument("--constraints", type=_constraints_spec, default="none", help="none | train | random:N | adaptive")
     p.add_argument("--solver", choices=["sdp", "ipopt-minors", "ipopt-eig"], default="sdp")
     p.add_argument("--margin", type=_nonnegative_float, default=None, help="require M ⪰ margin·I")

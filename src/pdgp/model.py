@@ -205,7 +205,8 @@ class GPInverseDynamics:
     progress : show a tqdm progress bar during training
     subset_kernel : kernel driving the informative subset ("lip" by default, see
         :func:`pdgp.subset.select_informative`)
-    noise_std : None (default: learn one noise std per joint by marginal likelihood), or a known
+    noise_std : None (default: learn one noise std per joint by marginal likelihood), "shared"
+        (learn one noise std for all joints), or a known
         torque-noise standard deviation in N·m — a positive number or one per joint — which is
         then held fixed and only the kernel's hyper-parameters are trained. A torque sensor's
         noise is usually known; fixing it stops the likelihood from explaining a weakly excited
@@ -233,10 +234,10 @@ class GPInverseDynamics:
         self.seed = int(seed)
         self.progress = bool(progress)
         self.subset_kernel = subset_kernel
-        if noise_std is not None:
+        if noise_std is not None and not (isinstance(noise_std, str) and noise_std == "shared"):
             arr = np.asarray(noise_std, dtype=np.float64) if not isinstance(noise_std, str) else np.asarray(np.nan)
             if arr.ndim > 1 or arr.size == 0 or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
-                raise PdgpError(f"noise_std must be None, a positive number or a 1-D array of positive numbers, "
+                raise PdgpError(f"noise_std must be None, 'shared', a positive number or a 1-D array of positive numbers, "
                                 f"got {noise_std!r}")
             noise_std = float(arr) if arr.ndim == 0 else arr.copy()
         self.noise_std = noise_std
@@ -312,7 +313,8 @@ class GPInverseDynamics:
         Xj = jnp.asarray(X)
         Yj = jnp.asarray(Y)
         fixed_log_noise = None
-        if self.noise_std is not None:
+        shared = isinstance(self.noise_std, str)
+        if self.noise_std is not None and not shared:
             sd = np.broadcast_to(np.asarray(self.noise_std, dtype=np.float64), (n,)) \
                 if np.ndim(self.noise_std) == 0 or np.size(self.noise_std) == n else None
             if sd is None:
@@ -344,6 +346,14 @@ class GPInverseDynamics:
                 return full_loss(jnp.concatenate([p, fixed]), sel)
 
             params0 = np.asarray(params0)[:-n]
+        elif shared:
+            # One learned σ for every joint, stored per joint as usual.
+            full_loss = loss
+
+            def loss(p, sel):
+                return full_loss(jnp.concatenate([p[:-1], jnp.repeat(p[-1:], n)]), sel)
+
+            params0 = np.concatenate([np.asarray(params0)[:-n], [np.mean(np.asarray(params0)[-n:])]])
         t1 = time.perf_counter()
         if steps > 0:
             res = gp.train(loss, params0, m, method=self.optimizer, max_steps=steps,
@@ -354,6 +364,8 @@ class GPInverseDynamics:
             params, trace, used = np.asarray(params0), [float(loss(jnp.asarray(params0), jnp.arange(m)))], 0
         if fixed_log_noise is not None:
             params = np.concatenate([np.asarray(params), fixed_log_noise])
+        elif shared:
+            params = np.concatenate([np.asarray(params)[:-1], np.repeat(np.asarray(params)[-1:], n)])
         t_train = time.perf_counter() - t1
         self.X_train_ = X
         self.y_train_ = y
@@ -369,7 +381,7 @@ class GPInverseDynamics:
         self.alpha_ = self.alpha_unconstrained_.copy()
         self.constraints_ = {}
         self.fit_info_ = {"optimizer": self.optimizer, "n_steps": int(used), "requested_steps": int(steps),
-                          "noise_fixed": fixed_log_noise is not None,
+                          "noise_fixed": fixed_log_noise is not None, "noise_shared": shared,
                           "seed": seed, "n_dataset": int(N), "n_subset": int(m),
                           "subset_seconds": t_subset, "train_seconds": t_train,
                           "total_seconds": time.perf_counter() - t0,
