@@ -234,9 +234,9 @@ class GPInverseDynamics:
         self.seed = int(seed)
         self.progress = bool(progress)
         self.subset_kernel = subset_kernel
-        if noise_std is not None and not (isinstance(noise_std, str) and noise_std == "shared"):
-            arr = np.asarray(noise_std, dtype=np.float64) if not isinstance(noise_std, str) else np.asarray(np.nan)
-            if arr.ndim > 1 or arr.size == 0 or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+        if not (noise_std is None or (isinstance(noise_std, str) and noise_std == "shared")):
+            arr = None if isinstance(noise_std, str) else np.asarray(noise_std, dtype=np.float64)
+            if arr is None or arr.ndim > 1 or arr.size == 0 or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
                 raise PdgpError(f"noise_std must be None, 'shared', a positive number or a 1-D array of positive numbers, "
                                 f"got {noise_std!r}")
             noise_std = float(arr) if arr.ndim == 0 else arr.copy()
@@ -312,15 +312,13 @@ class GPInverseDynamics:
         kern = LIPKernel(n) if self.kernel == "lip" else RBFKernel(n)
         Xj = jnp.asarray(X)
         Yj = jnp.asarray(Y)
+        shared = isinstance(self.noise_std, str)  # "shared" is the only string __init__ accepts
         fixed_log_noise = None
-        shared = isinstance(self.noise_std, str)
         if self.noise_std is not None and not shared:
-            sd = np.broadcast_to(np.asarray(self.noise_std, dtype=np.float64), (n,)) \
-                if np.ndim(self.noise_std) == 0 or np.size(self.noise_std) == n else None
-            if sd is None:
+            if np.ndim(self.noise_std) != 0 and np.size(self.noise_std) != n:
                 raise PdgpError(f"noise_std: expected a number or {n} values (one per joint), "
                                 f"got {np.size(self.noise_std)}")
-            fixed_log_noise = np.log(sd)
+            fixed_log_noise = np.log(np.broadcast_to(np.asarray(self.noise_std, dtype=np.float64), (n,)))
         if self.kernel == "lip":
             params0 = lip_init_params(kern, X, Y, log_noise=fixed_log_noise)
 
@@ -338,22 +336,27 @@ class GPInverseDynamics:
                 Ks = jax.vmap(lambda j: kern.gram_joint(p, j, Xs, Xs))(jnp.arange(n))
                 return jnp.sum(jax.vmap(gp.nll)(Ks, Yj[sel].T, jnp.exp(2.0 * log_noise)))
 
+        # Both kernels keep log σ_j as the last n parameters. The optimiser sees only the free
+        # ones; `expand` maps them back to the full vector (fixed σ appended, or one shared σ
+        # repeated per joint).
         if fixed_log_noise is not None:
-            # Both kernels keep log σ_j as the last n parameters: train the others only.
-            full_loss, fixed = loss, jnp.asarray(fixed_log_noise)
-
-            def loss(p, sel):
-                return full_loss(jnp.concatenate([p, fixed]), sel)
+            def expand(p, xp=jnp):
+                return xp.concatenate([p, xp.asarray(fixed_log_noise)])
 
             params0 = np.asarray(params0)[:-n]
         elif shared:
-            # One learned σ for every joint, stored per joint as usual.
-            full_loss = loss
-
-            def loss(p, sel):
-                return full_loss(jnp.concatenate([p[:-1], jnp.repeat(p[-1:], n)]), sel)
+            def expand(p, xp=jnp):
+                return xp.concatenate([p[:-1], xp.repeat(p[-1:], n)])
 
             params0 = np.concatenate([np.asarray(params0)[:-n], [np.mean(np.asarray(params0)[-n:])]])
+        else:
+            def expand(p, xp=jnp):
+                return p
+        full_loss = loss
+
+        def loss(p, sel):
+            return full_loss(expand(p), sel)
+
         t1 = time.perf_counter()
         if steps > 0:
             res = gp.train(loss, params0, m, method=self.optimizer, max_steps=steps,
@@ -362,10 +365,7 @@ class GPInverseDynamics:
             params, trace, used = res.params, res.trace, res.n_steps
         else:
             params, trace, used = np.asarray(params0), [float(loss(jnp.asarray(params0), jnp.arange(m)))], 0
-        if fixed_log_noise is not None:
-            params = np.concatenate([np.asarray(params), fixed_log_noise])
-        elif shared:
-            params = np.concatenate([np.asarray(params)[:-1], np.repeat(np.asarray(params)[-1:], n)])
+        params = expand(np.asarray(params), np)
         t_train = time.perf_counter() - t1
         self.X_train_ = X
         self.y_train_ = y

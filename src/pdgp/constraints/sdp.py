@@ -43,6 +43,10 @@ from pdgp.constraints.result import Certificate, ConstraintResult
 #: Default feasibility tolerance on the verified violation max(0, ε − λ_min), in inertia units.
 DEFAULT_FEAS_TOL = 1e-9
 
+#: A Farkas certificate is accepted when it rules out every α with J(α) − J* below this factor
+#: times (1 + |J*|) (noise-whitened units): far beyond any α a user would accept.
+INFEASIBILITY_RADIUS_FACTOR = 1e8
+
 
 def active_count(problem: Problem, alpha: np.ndarray, rtol: float = 1e-6) -> int:
     """Blocks with λ_min(M̂_r) − ε ≤ rtol·max|λ(M̂_r)| (active up to a relative tolerance)."""
@@ -346,10 +350,11 @@ def _optimality_certificate(lam, bs, h, n, inc, base_c, scale, viol, u, offset) 
 
 
 def _single_block_farkas(problem: Problem, w: np.ndarray, alpha_c: np.ndarray, rows: np.ndarray, base: float):
-    """(block, svec(vvᵀ), description) for the violated block whose smallest eigenvector v of
-    M̂_r(α_c) certifies infeasibility alone -- vᵀM̂_r(α)v < ε for every α with J(α) − J* below
-    10⁸(1 + |J*|) -- or None. With Λ = vvᵀ: ⟨Λ, εI − M̂_r(α_c)⟩ = ε − λ_min > 0 and the residual is
-    ‖Wᵀ(vᵀA_r v)‖ (see `_infeasible_result` for the radius)."""
+    """(block, svec(vvᵀ), description) for the violated block with an eigenvector v of M̂_r(α_c)
+    (eigenvalue λ < ε) that certifies infeasibility alone -- vᵀM̂_r(α)v < ε for every α with
+    J(α) − J* below INFEASIBILITY_RADIUS_FACTOR·(1 + |J*|) -- or None. With Λ = vvᵀ:
+    ⟨Λ, εI − M̂_r(α_c)⟩ = ε − λ > 0 and the residual is ‖Wᵀ(vᵀA_r v)‖ (see `_infeasible_result`
+    for the radius)."""
     if rows.size == 0 or w.shape[1] == 0:
         return None
     maps = problem.maps[rows]
@@ -371,7 +376,7 @@ def _single_block_farkas(problem: Problem, w: np.ndarray, alpha_c: np.ndarray, r
     with np.errstate(divide="ignore", invalid="ignore"):
         radius2 = np.where(resid > 0, (farkas / resid) ** 2, np.inf)
     best = int(np.argmax(radius2))
-    if not radius2[best] >= 1e8 * (1.0 + abs(base)):
+    if not radius2[best] >= INFEASIBILITY_RADIUS_FACTOR * (1.0 + abs(base)):
         return None
     vb = v[best]
     block = int(rows[owner[best]])
@@ -397,7 +402,7 @@ def _infeasible_result(problem, ray, bs, h, rows, iters, rounds, t0, common, sub
     # has J(α) − J(α*) = ‖u‖² below radius² (noise-whitened units).
     radius2 = (farkas / resid) ** 2 if resid > 0 else float("inf")
     base = objective_raw(problem, problem.alpha_star)
-    verified = farkas > 0 and radius2 >= 1e8 * (1.0 + abs(base))
+    verified = farkas > 0 and radius2 >= INFEASIBILITY_RADIUS_FACTOR * (1.0 + abs(base))
     eig0 = block_min_eigs(problem, problem.alpha_star)
     cert = Certificate("infeasibility", float("nan"), farkas, float("nan"), max_violation(problem, eig0),
                        float(max(0.0, -np.min(w)) / norm), resid)
