@@ -50,6 +50,23 @@ def test_gram_symmetric_psd(lip3):
     assert np.linalg.eigvalsh(0.5 * (K + K.T)).min() > -1e-10 * np.abs(K).max()
 
 
+@pytest.mark.parametrize("tiles,chunk", [(8, 8192), (5, 10)])
+def test_training_gram_custom_gradient_matches_autodiff(lip3, tiles, chunk):
+    """The hand-written VJP of the symmetric training Gram (ragged tiles, several chunks, one
+    chunk) against JAX's own reverse mode through the plain K(X1, X2) route, and a central
+    finite difference along a random direction."""
+    n, k, theta, X, _ = lip3
+    W = jnp.asarray(np.random.default_rng(5).standard_normal((n * 12, n * 12)))
+    fast = lambda th: jnp.sum(W * ops.torque_gram(k, th, X, n_tiles=tiles, chunk_pairs=chunk))  # noqa: E731
+    ref = lambda th: jnp.sum(W * ops.torque_gram(k, th, X, X))  # noqa: E731
+    g, g_ref = jax.grad(fast)(theta), jax.grad(ref)(theta)
+    np.testing.assert_allclose(g, g_ref, rtol=1e-11, atol=1e-11 * float(jnp.abs(g_ref).max()))
+    d = jnp.asarray(np.random.default_rng(6).standard_normal(theta.shape))
+    h = 1e-6
+    fd = (fast(theta + h * d) - fast(theta - h * d)) / (2 * h)
+    np.testing.assert_allclose(float(g @ d), float(fd), rtol=1e-6)
+
+
 def test_gram_chunking_and_symmetric_tiling_agree(lip3):
     n, k, theta, X, _ = lip3
     full = jax.jit(lambda th, X: ops.torque_gram(k, th, X, X))(theta, X)

@@ -132,32 +132,36 @@ def _chunked(fn, args, n_items: int, chunk: int, out_axis: int):
     return jax.lax.slice_in_dim(out.reshape(shape), 0, n_items, axis=out_axis)
 
 
-def _symmetric_gram(kernel, theta, X, block, chunk_pairs, n_tiles):
-    """K(X, X) from the tiles I ≤ J of a T × T tiling of the sample axis; the tiles below the
-    diagonal are the mirrored ones (K(x_b, x_a) = K(x_a, x_b)ᵀ) and diagonal tiles are
-    symmetrised, so K is exactly symmetric. Assembly is static slicing and concatenation, whose
-    transposes (for the NLL gradient) are cheap — unlike a gather/scatter over pairs."""
-    N = X.shape[0]
-    n = kernel.n_joints
+def _tile_geometry(N: int, n_tiles: int):
+    """Tiling of N samples into T tiles of t (the last padded): (T, t, pad, I, J) with I ≤ J the
+    static tile pairs."""
     T = max(1, min(n_tiles, N))
     t = -(-N // T)
-    pad = T * t - N
+    I, J = np.triu_indices(T)
+    return T, t, T * t - N, I, J
+
+
+def _tile_inputs(X, T, t, pad):
     Xp = jnp.concatenate([X, jnp.broadcast_to(X[:1], (pad, X.shape[1]))]) if pad else X
-    Xt = Xp.reshape(T, t, X.shape[1])
-    I, J = np.triu_indices(T)  # static tile pairs I ≤ J
+    return Xp.reshape(T, t, X.shape[1])
 
-    def tiles_fn(A, B):  # (k, t, 3n) × (k, t, 3n) → (n, n, k, t, t)
-        if block is None:
-            fa, fb = features(A), features(B)
-            fa = type(fa)(*(v[..., None] for v in fa))  # (n, k, t, 1)
-            fb = type(fb)(*(v[:, :, None, :] for v in fb))  # (n, k, 1, t)
-            return kernel.torque_block(theta, fa, fb)
-        Bk = jax.vmap(jax.vmap(jax.vmap(block, in_axes=(None, 0)), in_axes=(0, None)))(A, B)
-        return jnp.transpose(Bk, (3, 4, 0, 1, 2))
 
-    per_chunk = max(1, chunk_pairs // (t * t))
-    tiles = _chunked(tiles_fn, (Xt[I], Xt[J]), I.size, per_chunk, out_axis=2)  # (n, n, k, t, t)
-    swap = lambda B: jnp.transpose(B, (1, 0, 3, 2))  # noqa: E731  block of the mirrored pair
+def _closed_form_tiles(kernel, theta, A, B):
+    """(k, t, 3n) × (k, t, 3n) → (n, n, k, t, t) torque blocks from the kernel's closed form."""
+    fa, fb = features(A), features(B)
+    fa = type(fa)(*(v[..., None] for v in fa))  # (n, k, t, 1)
+    fb = type(fb)(*(v[:, :, None, :] for v in fb))  # (n, k, 1, t)
+    return kernel.torque_block(theta, fa, fb)
+
+
+def _swap(B):
+    """Block of the mirrored pair: K(x_b, x_a) = K(x_a, x_b)ᵀ, on (n, n, …, t, t) tiles."""
+    return jnp.swapaxes(jnp.swapaxes(B, 0, 1), -1, -2)
+
+
+def _assemble_symmetric(tiles, T, I, J, N, n):
+    """(n, n, k, t, t) tiles I ≤ J → the (n·N, n·N) joint-major Gram: tiles below the diagonal
+    are the mirrored ones and diagonal tiles are symmetrised, so K is exactly symmetric."""
     index = {(int(i), int(j)): k for k, (i, j) in enumerate(zip(I, J))}
     rows = []
     for i in range(T):
@@ -165,14 +169,96 @@ def _symmetric_gram(kernel, theta, X, block, chunk_pairs, n_tiles):
         for j in range(T):
             if i == j:
                 B = tiles[:, :, index[(i, i)]]
-                row.append(0.5 * (B + swap(B)))
+                row.append(0.5 * (B + _swap(B)))
             elif i < j:
                 row.append(tiles[:, :, index[(i, j)]])
             else:
-                row.append(swap(tiles[:, :, index[(j, i)]]))
+                row.append(_swap(tiles[:, :, index[(j, i)]]))
         rows.append(jnp.concatenate(row, axis=3))
     G = jnp.concatenate(rows, axis=2)[:, :, :N, :N]  # (j, l, a, b)
     return jnp.transpose(G, (0, 2, 1, 3)).reshape(n * N, n * N)
+
+
+def _tile_cotangents(dK, T, t, pad, I, J, N, n):
+    """Transpose of :func:`_assemble_symmetric`: the cotangent of every tile I ≤ J, (k, n, n, t, t)."""
+    C = jnp.transpose(dK.reshape(n, N, n, N), (0, 2, 1, 3))  # (j, l, a, b)
+    if pad:
+        C = jnp.pad(C, [(0, 0), (0, 0), (0, pad), (0, pad)])  # padded samples are sliced away
+    C = C.reshape(n, n, T, t, T, t)
+    upper = C[:, :, I, :, J, :]  # (k, n, n, t, t): advanced indices move to the front
+    lower = C[:, :, J, :, I, :]
+    weight = np.where(I == J, 0.5, 1.0).reshape(-1, 1, 1, 1, 1)
+    return weight * (upper + jnp.swapaxes(jnp.swapaxes(lower, 1, 2), 3, 4))
+
+
+def _symmetric_gram_autodiff(kernel, theta, X, block, chunk_pairs, n_tiles):
+    N, n = X.shape[0], kernel.n_joints
+    T, t, pad, I, J = _tile_geometry(N, n_tiles)
+    Xt = _tile_inputs(X, T, t, pad)
+
+    def tiles_fn(A, B):  # (k, t, 3n) × (k, t, 3n) → (n, n, k, t, t)
+        Bk = jax.vmap(jax.vmap(jax.vmap(block, in_axes=(None, 0)), in_axes=(0, None)))(A, B)
+        return jnp.transpose(Bk, (3, 4, 0, 1, 2))
+
+    per_chunk = max(1, chunk_pairs // (t * t))
+    tiles = _chunked(tiles_fn, (Xt[I], Xt[J]), I.size, per_chunk, out_axis=2)
+    return _assemble_symmetric(tiles, T, I, J, N, n)
+
+
+def _chunk_stack(a, n_items, chunk, fill=None):
+    """(n_items, …) → (n_chunks, chunk, …), padded with copies of the first item (or zeros)."""
+    n_chunks = -(-n_items // chunk)
+    pad = n_chunks * chunk - n_items
+    if pad:
+        extra = jnp.zeros((pad,) + a.shape[1:], a.dtype) if fill == "zeros" else jnp.broadcast_to(a[:1], (pad,) + a.shape[1:])
+        a = jnp.concatenate([a, extra])
+    return a.reshape((n_chunks, chunk) + a.shape[1:])
+
+
+def _closed_form_gram(kernel, n_tiles, chunk_pairs, theta, X):
+    N, n = X.shape[0], kernel.n_joints
+    T, t, pad, I, J = _tile_geometry(N, n_tiles)
+    Xt = _tile_inputs(X, T, t, pad)
+    per_chunk = max(1, chunk_pairs // (t * t))
+    tiles = _chunked(lambda A, B: _closed_form_tiles(kernel, theta, A, B), (Xt[I], Xt[J]), I.size,
+                     per_chunk, out_axis=2)
+    return _assemble_symmetric(tiles, T, I, J, N, n)
+
+
+_closed_form_gram_vjp = jax.custom_vjp(_closed_form_gram, nondiff_argnums=(0, 1, 2))
+
+
+def _closed_form_gram_fwd(kernel, n_tiles, chunk_pairs, theta, X):
+    return _closed_form_gram(kernel, n_tiles, chunk_pairs, theta, X), (theta, X)
+
+
+def _closed_form_gram_bwd(kernel, n_tiles, chunk_pairs, res, dK):
+    """θ-cotangent Σ_tiles vjp(tile)(cotangent tile), accumulated chunk by chunk in a scan.
+
+    Written out because JAX's own reverse mode through the chunked ``lax.map`` evaluated the
+    linearised forward pass at ~10× the cost of the plain forward (measured: 3.2 s against
+    0.25 s for N = 250); here the forward pass runs plain and each chunk is re-linearised only
+    inside the backward scan. X is data: its cotangent is zero (see :func:`torque_gram`)."""
+    theta, X = res
+    N, n = X.shape[0], kernel.n_joints
+    T, t, pad, I, J = _tile_geometry(N, n_tiles)
+    Xt = _tile_inputs(X, T, t, pad)
+    cot = _tile_cotangents(dK, T, t, pad, I, J, N, n)  # (k, n, n, t, t)
+    per_chunk = min(I.size, max(1, chunk_pairs // (t * t)))
+    A = _chunk_stack(Xt[I], I.size, per_chunk)
+    B = _chunk_stack(Xt[J], I.size, per_chunk)
+    Cc = _chunk_stack(cot, I.size, per_chunk, fill="zeros")
+
+    def step(acc, xs):
+        a, b, c = xs
+        _, pull = jax.vjp(lambda th: _closed_form_tiles(kernel, th, a, b), theta)
+        return acc + pull(jnp.moveaxis(c, 0, 2))[0], None
+
+    grad, _ = jax.lax.scan(step, jnp.zeros_like(theta), (A, B, Cc))
+    return grad, jnp.zeros_like(X)
+
+
+_closed_form_gram_vjp.defvjp(_closed_form_gram_fwd, _closed_form_gram_bwd)
 
 
 def torque_gram(kernel, theta, X1, X2=None, *, chunk_pairs: int = 8192, n_tiles: int = 8):
@@ -180,14 +266,17 @@ def torque_gram(kernel, theta, X1, X2=None, *, chunk_pairs: int = 8192, n_tiles:
 
     With ``X2=None`` this is the training Gram K(X1, X1), computed from the tiles on and above
     the diagonal of an ``n_tiles`` × ``n_tiles`` tiling (about half the pairs) and exactly
-    symmetric (see :func:`_symmetric_gram`). Pairs are processed in chunks of ``chunk_pairs`` (see :func:`_chunked`),
+    symmetric (see :func:`_assemble_symmetric`); its θ-gradient has a custom VJP (see
+    :func:`_closed_form_gram_bwd`) and X is treated as data (no gradient in X). Pairs are processed in chunks of ``chunk_pairs`` (see :func:`_chunked`),
     bounding peak memory — also under reverse-mode differentiation for the NLL gradient."""
     X1 = jnp.asarray(X1)
     n = kernel.n_joints
     fast = _has_fast(kernel)
     block = None if fast else pair_block_fn(kernel, theta)
     if X2 is None:
-        return _symmetric_gram(kernel, theta, X1, block, chunk_pairs, n_tiles)
+        if fast:  # X is data, not differentiated: the custom VJP gives the θ-gradient only
+            return _closed_form_gram_vjp(kernel, n_tiles, chunk_pairs, theta, jax.lax.stop_gradient(X1))
+        return _symmetric_gram_autodiff(kernel, theta, X1, block, chunk_pairs, n_tiles)
     X2 = jnp.asarray(X2)
     N1, N2 = X1.shape[0], X2.shape[0]
 
