@@ -251,3 +251,32 @@ def test_shared_noise_is_one_learned_value(data):
     sd = model.hyperparameters["noise_std"]
     assert sd.shape == (2,) and sd[0] == sd[1]
     assert model.fit_info_["noise_shared"] and model.nll_trace_[-1] < model.nll_trace_[0]
+
+
+def test_dead_kinetic_term_is_detected_and_revived(lip):
+    """A term switched off (a weights e^-200) has a vanishing NLL gradient; the revival step finds
+    it, restarts it from the grid and keeps the restart because the NLL drops."""
+    import jax.numpy as jnp
+
+    from pdgp import gp, operators
+    from pdgp.kernels import LIPKernel
+    from pdgp.model import lip_revive_dead_terms, lip_term_variances
+
+    kern = LIPKernel(2)
+    theta, X = lip.params_[:-2].copy(), lip.X_train_
+    noise_var = np.exp(2.0 * lip.params_[-2:])
+    assert np.all(lip_term_variances(kern, theta, X, noise_var).max(axis=1) > 1e-6)
+    assert lip.fit_info_["revived_terms"] == []
+    killed = theta.copy()
+    killed[[1, 2]] = -200.0  # a[2,1], a[2,2]: term 2, the only one carrying q̇_2
+    assert lip_term_variances(kern, killed, X, noise_var)[1].max() < 1e-6
+
+    def nll(th):
+        K = operators.torque_gram(kern, jnp.asarray(th), jnp.asarray(X))
+        return float(gp.nll(K, jnp.asarray(lip.y_train_), jnp.asarray(lip.noise_variances())))
+
+    revived, log = lip_revive_dead_terms(kern, killed, X, noise_var, nll)
+    assert [entry[0] for entry in log] == [2]
+    assert log[0][2] < log[0][1] == pytest.approx(nll(killed))
+    assert lip_term_variances(kern, revived, X, noise_var)[1].max() > 1e-6
+    np.testing.assert_array_equal(revived[[0] + list(range(3, 6))], killed[[0] + list(range(3, 6))])  # term 1 untouched

@@ -190,6 +190,66 @@ def lip_init_params(kern: LIPKernel, X, Y, log_noise=None) -> np.ndarray:
     return np.concatenate([np.asarray(theta(best[1], best[2])), log_noise])
 
 
+#: a kinetic term whose prior torque variance is below this fraction of σ_j² on every joint is "dead"
+LIP_DEAD_TERM_RATIO = 1e-6
+#: common log a_ik tried for a revived term (its b weights restart at ½, so f(q, q) = 1)
+LIP_REVIVE_GRID = np.arange(-12.0, 2.1, 1.0)
+#: rounds of revival + continued optimisation after the first optimisation
+LIP_REVIVE_ROUNDS = 2
+
+
+def lip_term_variances(kern: LIPKernel, theta, X, noise_var) -> np.ndarray:
+    """(n, n) ratio [term i, joint j] = mean over X of the prior variance that kinetic term i alone
+    puts on τ_j, divided by the noise variance σ_j². Term i is isolated by giving every other
+    a weight and every p weight the value exp(−800) = 0 exactly."""
+    n, T = kern.n_joints, kern.n_tri
+    theta = np.asarray(theta, dtype=np.float64)
+    rows = np.repeat(np.arange(n), np.arange(1, n + 1))  # term of each a weight (i outer)
+    f = features(jnp.asarray(X))
+    out = np.zeros((n, n))
+    for i in range(n):
+        th = theta.copy()
+        th[:T][rows != i] = -800.0
+        th[4 * T:] = -800.0
+        blocks = np.asarray(kern.torque_block(jnp.asarray(th), f, f))  # (n, n, N)
+        out[i] = np.diagonal(blocks, axis1=0, axis2=1).mean(axis=0) / np.asarray(noise_var)
+    return out
+
+
+def lip_revive_dead_terms(kern: LIPKernel, theta, X, noise_var, nll_of_theta):
+    """Restart kinetic terms the marginal-likelihood optimisation switched off.
+
+    A term whose prior variance fell below :data:`LIP_DEAD_TERM_RATIO` σ_j² on every joint has a
+    vanishing gradient (every derivative of the NLL in its weights is proportional to its
+    variance), so no gradient method brings it back even when the data need it. Measured on the
+    simulated Panda: L-BFGS switched off term 7 (the only one carrying q̇_7), inflated σ_7 to
+    0.036 N·m (true 0.01) and left joint 7 at 145 % nMSE; restarting the term lowered the NLL from
+    −847 to −1028 before any further optimisation. Each dead term restarts with b = ½ and a
+    common log a from :data:`LIP_REVIVE_GRID`; the restart is kept only if it lowers
+    ``nll_of_theta`` (kernel θ → NLL on the training subset, noise unchanged).
+    Returns (θ, [(term, NLL before, NLL after), …]) with 1-based term numbers."""
+    n, T = kern.n_joints, kern.n_tri
+    theta = np.asarray(theta, dtype=np.float64).copy()
+    ratio = lip_term_variances(kern, theta, X, noise_var)
+    dead = [i for i in range(n) if ratio[i].max() < LIP_DEAD_TERM_RATIO]
+    rows = np.repeat(np.arange(n), np.arange(1, n + 1))
+    revived = []
+    current = float(nll_of_theta(theta))
+    for i in dead:
+        best = (current, None)
+        for c in LIP_REVIVE_GRID:
+            th = theta.copy()
+            th[:T][rows == i] = c
+            th[T:4 * T].reshape(T, 3)[rows == i] = np.log(0.5)
+            v = float(nll_of_theta(th))
+            if np.isfinite(v) and v < best[0]:
+                best = (v, th)
+        if best[1] is not None:
+            revived.append((i + 1, current, best[0]))
+            theta, current = best[1], best[0]
+    return theta, revived
+
+
 # --------------------------------------------------------------------------- the estimator
 class GPInverseDynamics:
     """GP inverse-dynamics estimator τ = f(q, q̇, q̈) with physically meaningful M̂, ĉ, ĝ.
@@ -358,11 +418,14 @@ class GPInverseDynamics:
             return full_loss(expand(p), sel)
 
         t1 = time.perf_counter()
+        revived = []
         if steps > 0:
             res = gp.train(loss, params0, m, method=self.optimizer, max_steps=steps,
                            learning_rate=self.learning_rate, batch_size=self.batch_size, seed=seed,
                            progress=self.progress, desc=f"fit {self.kernel}")
-            params, trace, used = res.params, res.trace, res.n_steps
+            params, trace, used = res.params, list(res.trace), res.n_steps
+            if self.kernel == "lip":
+                params, trace, used, revived = self._revive(kern, loss, expand, params, trace, used, X, m, steps, seed)
         else:
             params, trace, used = np.asarray(params0), [float(loss(jnp.asarray(params0), jnp.arange(m)))], 0
         params = expand(np.asarray(params), np)
@@ -382,6 +445,7 @@ class GPInverseDynamics:
         self.constraints_ = {}
         self.fit_info_ = {"optimizer": self.optimizer, "n_steps": int(used), "requested_steps": int(steps),
                           "noise_fixed": fixed_log_noise is not None, "noise_shared": shared,
+                          "revived_terms": [list(r) for r in revived],
                           "seed": seed, "n_dataset": int(N), "n_subset": int(m),
                           "subset_seconds": t_subset, "train_seconds": t_train,
                           "total_seconds": time.perf_counter() - t0,
@@ -389,6 +453,28 @@ class GPInverseDynamics:
                           "nll_final": float(trace[-1]) if len(trace) else None}
         self._build()
         return self
+
+    def _revive(self, kern, loss, expand, params, trace, used, X, m, steps, seed):
+        """Rounds of :func:`lip_revive_dead_terms` + continued optimisation (same optimiser, same
+        step budget per round) while a round revives a term; the NLL trace runs on."""
+        n_k = kern.n_params
+        full = jnp.arange(m)
+        nll_k = jax.jit(lambda th, tail: loss(jnp.concatenate([th, tail]), full))
+        revived = []
+        for _ in range(LIP_REVIVE_ROUNDS):
+            p = np.asarray(params, dtype=np.float64)
+            noise_var = np.exp(2.0 * expand(p, np)[-kern.n_joints:])
+            tail = jnp.asarray(p[n_k:])
+            theta, rev = lip_revive_dead_terms(kern, p[:n_k], X, noise_var, lambda th: nll_k(jnp.asarray(th), tail))
+            if not rev:
+                break
+            revived += rev
+            res = gp.train(loss, np.concatenate([theta, p[n_k:]]), m, method=self.optimizer, max_steps=steps,
+                           learning_rate=self.learning_rate, batch_size=self.batch_size, seed=seed,
+                           progress=self.progress, desc=f"fit {self.kernel} (revived)")
+            params, used = res.params, used + res.n_steps
+            trace = trace + list(res.trace)
+        return params, trace, used, revived
 
     # ------------------------------------------------------------------ GP pieces (interface for constraints)
     def _theta(self):
