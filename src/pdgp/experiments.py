@@ -31,7 +31,9 @@ class ReproduceConfig:
     n_control: int = 10
     control_seconds: float = 50.0
     subset: int = 250
-    train_steps: int | None = None  # None: the estimator's documented default
+    # optimiser steps per round; LIP runs another round only after reviving a switched-off
+    # kinetic term (pdgp.model.lip_revive_dead_terms, at most LIP_REVIVE_ROUNDS more rounds)
+    train_steps: int | None = 100
     constraint_sets: tuple = ("train", "random:200", "random:400", "adaptive")
     solver: str = "sdp"
     margin: float | None = None  # None: the solver's documented default

@@ -25,7 +25,10 @@ Training (``fit``): choose the informative subset (:mod:`pdgp.subset`) if ``subs
 smaller than the dataset, then minimise the negative log marginal likelihood on it
 (``optimizer="lbfgs"``, full batch, default ``n_steps=200`` iterations — on a 250-sample subset this
 beat Adam mini-batches in accuracy per second; ``optimizer="adam"`` gives the authors' recipe,
-lr 0.01, mini-batches of 100, ``n_steps`` epochs), then α* = (K + Σ)⁻¹ y.
+lr 0.01, mini-batches of 100, ``n_steps`` epochs), then α* = (K + Σ)⁻¹ y. For LIP, kinetic
+terms the optimisation switched off are restarted and the optimisation continued (at most
+:data:`LIP_REVIVE_ROUNDS` rounds, each with the same step budget; see
+:func:`lip_revive_dead_terms`); ``fit_info_["revived_terms"]`` lists (term, NLL before, NLL after).
 
 File format (``save`` / :func:`load_model`), version :data:`FORMAT_VERSION`: one NPZ archive,
 no pickled objects (read with ``allow_pickle=False``). Arrays:
