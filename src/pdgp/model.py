@@ -201,13 +201,18 @@ LIP_REVIVE_GRID = np.arange(-12.0, 2.1, 1.0)
 LIP_REVIVE_ROUNDS = 2
 
 
+def _kinetic_term_of_a(n: int) -> np.ndarray:
+    """Kinetic term (0-based) of every a weight and of every b row, in θ's i-outer order."""
+    return np.repeat(np.arange(n), np.arange(1, n + 1))
+
+
 def lip_term_variances(kern: LIPKernel, theta, X, noise_var) -> np.ndarray:
     """(n, n) ratio [term i, joint j] = mean over X of the prior variance that kinetic term i alone
     puts on τ_j, divided by the noise variance σ_j². Term i is isolated by giving every other
     a weight and every p weight the value exp(−800) = 0 exactly."""
     n, T = kern.n_joints, kern.n_tri
     theta = np.asarray(theta, dtype=np.float64)
-    rows = np.repeat(np.arange(n), np.arange(1, n + 1))  # term of each a weight (i outer)
+    rows = _kinetic_term_of_a(n)
     f = features(jnp.asarray(X))
     out = np.zeros((n, n))
     for i in range(n):
@@ -235,7 +240,7 @@ def lip_revive_dead_terms(kern: LIPKernel, theta, X, noise_var, nll_of_theta):
     theta = np.asarray(theta, dtype=np.float64).copy()
     ratio = lip_term_variances(kern, theta, X, noise_var)
     dead = [i for i in range(n) if ratio[i].max() < LIP_DEAD_TERM_RATIO]
-    rows = np.repeat(np.arange(n), np.arange(1, n + 1))
+    rows = _kinetic_term_of_a(n)
     revived = []
     current = float(nll_of_theta(theta))
     for i in dead:

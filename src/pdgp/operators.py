@@ -112,6 +112,16 @@ def _blocks_to_matrix(B):
     return jnp.transpose(B, (2, 0, 3, 1)).reshape(n * N1, n * N2)
 
 
+def _chunk_stack(a, n_items, chunk, fill=None):
+    """(n_items, …) → (n_chunks, chunk, …), padded with copies of the first item (or zeros)."""
+    n_chunks = -(-n_items // chunk)
+    pad = n_chunks * chunk - n_items
+    if pad:
+        extra = jnp.zeros((pad,) + a.shape[1:], a.dtype) if fill == "zeros" else jnp.broadcast_to(a[:1], (pad,) + a.shape[1:])
+        a = jnp.concatenate([a, extra])
+    return a.reshape((n_chunks, chunk) + a.shape[1:])
+
+
 def _chunked(fn, args, n_items: int, chunk: int, out_axis: int):
     """fn over the leading axis of every array in ``args`` in chunks of ``chunk`` items
     (``lax.map`` over a checkpointed chunk function, so reverse mode recomputes each chunk's
@@ -119,31 +129,24 @@ def _chunked(fn, args, n_items: int, chunk: int, out_axis: int):
     if n_items <= chunk:
         return fn(*args)
     n_chunks = -(-n_items // chunk)
-    pad = n_chunks * chunk - n_items
-
-    def prep(a):
-        if pad:
-            a = jnp.concatenate([a, jnp.broadcast_to(a[:1], (pad,) + a.shape[1:])])
-        return a.reshape((n_chunks, chunk) + a.shape[1:])
-
-    out = jax.lax.map(lambda xs: jax.checkpoint(fn)(*xs), tuple(prep(a) for a in args))  # (C, …)
+    out = jax.lax.map(lambda xs: jax.checkpoint(fn)(*xs), tuple(_chunk_stack(a, n_items, chunk) for a in args))
     out = jnp.moveaxis(out, 0, out_axis)  # chunk axis next to the item axis
     shape = out.shape[:out_axis] + (n_chunks * chunk,) + out.shape[out_axis + 2 :]
     return jax.lax.slice_in_dim(out.reshape(shape), 0, n_items, axis=out_axis)
 
 
-def _tile_geometry(N: int, n_tiles: int):
-    """Tiling of N samples into T tiles of t (the last padded): (T, t, pad, I, J) with I ≤ J the
-    static tile pairs."""
+def _tiling(X, n_tiles: int, chunk_pairs: int):
+    """Tiling of the N samples of X into T tiles of t (the last padded with copies of X[0]):
+    (T, t, pad, I, J, Xt, per_chunk) with I ≤ J the static tile pairs, Xt (T, t, 3n) the tiled
+    inputs and per_chunk the tile pairs per chunk of at most ``chunk_pairs`` sample pairs."""
+    N = X.shape[0]
     T = max(1, min(n_tiles, N))
     t = -(-N // T)
+    pad = T * t - N
     I, J = np.triu_indices(T)
-    return T, t, T * t - N, I, J
-
-
-def _tile_inputs(X, T, t, pad):
     Xp = jnp.concatenate([X, jnp.broadcast_to(X[:1], (pad, X.shape[1]))]) if pad else X
-    return Xp.reshape(T, t, X.shape[1])
+    per_chunk = min(I.size, max(1, chunk_pairs // (t * t)))
+    return T, t, pad, I, J, Xp.reshape(T, t, X.shape[1]), per_chunk
 
 
 def _closed_form_tiles(kernel, theta, A, B):
@@ -193,33 +196,19 @@ def _tile_cotangents(dK, T, t, pad, I, J, N, n):
 
 def _symmetric_gram_autodiff(kernel, theta, X, block, chunk_pairs, n_tiles):
     N, n = X.shape[0], kernel.n_joints
-    T, t, pad, I, J = _tile_geometry(N, n_tiles)
-    Xt = _tile_inputs(X, T, t, pad)
+    T, t, pad, I, J, Xt, per_chunk = _tiling(X, n_tiles, chunk_pairs)
 
     def tiles_fn(A, B):  # (k, t, 3n) × (k, t, 3n) → (n, n, k, t, t)
         Bk = jax.vmap(jax.vmap(jax.vmap(block, in_axes=(None, 0)), in_axes=(0, None)))(A, B)
         return jnp.transpose(Bk, (3, 4, 0, 1, 2))
 
-    per_chunk = max(1, chunk_pairs // (t * t))
     tiles = _chunked(tiles_fn, (Xt[I], Xt[J]), I.size, per_chunk, out_axis=2)
     return _assemble_symmetric(tiles, T, I, J, N, n)
 
 
-def _chunk_stack(a, n_items, chunk, fill=None):
-    """(n_items, …) → (n_chunks, chunk, …), padded with copies of the first item (or zeros)."""
-    n_chunks = -(-n_items // chunk)
-    pad = n_chunks * chunk - n_items
-    if pad:
-        extra = jnp.zeros((pad,) + a.shape[1:], a.dtype) if fill == "zeros" else jnp.broadcast_to(a[:1], (pad,) + a.shape[1:])
-        a = jnp.concatenate([a, extra])
-    return a.reshape((n_chunks, chunk) + a.shape[1:])
-
-
 def _closed_form_gram(kernel, n_tiles, chunk_pairs, theta, X):
     N, n = X.shape[0], kernel.n_joints
-    T, t, pad, I, J = _tile_geometry(N, n_tiles)
-    Xt = _tile_inputs(X, T, t, pad)
-    per_chunk = max(1, chunk_pairs // (t * t))
+    T, t, pad, I, J, Xt, per_chunk = _tiling(X, n_tiles, chunk_pairs)
     tiles = _chunked(lambda A, B: _closed_form_tiles(kernel, theta, A, B), (Xt[I], Xt[J]), I.size,
                      per_chunk, out_axis=2)
     return _assemble_symmetric(tiles, T, I, J, N, n)
@@ -241,10 +230,8 @@ def _closed_form_gram_bwd(kernel, n_tiles, chunk_pairs, res, dK):
     inside the backward scan. X is data: its cotangent is zero (see :func:`torque_gram`)."""
     theta, X = res
     N, n = X.shape[0], kernel.n_joints
-    T, t, pad, I, J = _tile_geometry(N, n_tiles)
-    Xt = _tile_inputs(X, T, t, pad)
+    T, t, pad, I, J, Xt, per_chunk = _tiling(X, n_tiles, chunk_pairs)
     cot = _tile_cotangents(dK, T, t, pad, I, J, N, n)  # (k, n, n, t, t)
-    per_chunk = min(I.size, max(1, chunk_pairs // (t * t)))
     A = _chunk_stack(Xt[I], I.size, per_chunk)
     B = _chunk_stack(Xt[J], I.size, per_chunk)
     Cc = _chunk_stack(cot, I.size, per_chunk, fill="zeros")
