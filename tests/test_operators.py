@@ -59,11 +59,12 @@ def test_training_gram_custom_gradient_matches_autodiff(lip3, tiles, chunk):
     W = jnp.asarray(np.random.default_rng(5).standard_normal((n * 12, n * 12)))
     fast = lambda th: jnp.sum(W * ops.torque_gram(k, th, X, n_tiles=tiles, chunk_pairs=chunk))  # noqa: E731
     ref = lambda th: jnp.sum(W * ops.torque_gram(k, th, X, X))  # noqa: E731
-    g, g_ref = jax.grad(fast)(theta), jax.grad(ref)(theta)
+    g, g_ref = jax.jit(jax.grad(fast))(theta), jax.jit(jax.grad(ref))(theta)
     np.testing.assert_allclose(g, g_ref, rtol=1e-11, atol=1e-11 * float(jnp.abs(g_ref).max()))
     d = jnp.asarray(np.random.default_rng(6).standard_normal(theta.shape))
     h = 1e-6
-    fd = (fast(theta + h * d) - fast(theta - h * d)) / (2 * h)
+    fast_j = jax.jit(fast)
+    fd = (fast_j(theta + h * d) - fast_j(theta - h * d)) / (2 * h)
     np.testing.assert_allclose(float(g @ d), float(fd), rtol=1e-6)
 
 

@@ -29,11 +29,15 @@ _state = hnp.arrays(np.float64, (3, 2), elements=st.floats(-2.5, 2.5))
 @FAST
 @given(q=_state, qd=_state, qdd=_state)
 def test_torque_decomposes_into_inertia_coriolis_gravity(twolink_model, q, qd, qdd):
-    tau = twolink_model.predict(q, qd, qdd)
-    m = twolink_model.inertia(q)
-    recon = np.einsum("bij,bj->bi", m, qdd) + twolink_model.coriolis(q, qd) + twolink_model.gravity(q)
-    np.testing.assert_allclose(tau, recon, rtol=1e-9, atol=1e-9 * (1 + np.abs(tau).max()))
-    np.testing.assert_allclose(m, np.swapaxes(m, 1, 2), atol=1e-12)
+    # The identity is one of the linear maps, so it is checked to 1e-9 with unit-scale
+    # coefficients; the fitted α (|α|_1 ~ 5e4, large cancelling terms) only loses round-off.
+    unit = twolink_model.with_alpha(np.random.default_rng(0).uniform(-1, 1, twolink_model.alpha_.size), {})
+    for model, slack in ((unit, 0.0), (twolink_model, 1e-13 * np.abs(twolink_model.alpha_).sum())):
+        tau = model.predict(q, qd, qdd)
+        m = model.inertia(q)
+        recon = np.einsum("bij,bj->bi", m, qdd) + model.coriolis(q, qd) + model.gravity(q)
+        np.testing.assert_allclose(tau, recon, rtol=1e-9, atol=(1e-9 + slack) * (1 + np.abs(tau).max()))
+        np.testing.assert_allclose(m, np.swapaxes(m, 1, 2), atol=1e-12 * (1 + np.abs(m).max()))
 
 
 @FAST

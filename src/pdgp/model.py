@@ -55,6 +55,7 @@ repeated over the n joints (predictions unchanged).
 from __future__ import annotations
 
 import copy
+import functools
 import hashlib
 import json
 import time
@@ -213,15 +214,12 @@ def lip_term_variances(kern: LIPKernel, theta, X, noise_var) -> np.ndarray:
     n, T = kern.n_joints, kern.n_tri
     theta = np.asarray(theta, dtype=np.float64)
     rows = _kinetic_term_of_a(n)
-    f = features(jnp.asarray(X))
-    out = np.zeros((n, n))
+    isolated = np.repeat(theta[None], n, axis=0)
     for i in range(n):
-        th = theta.copy()
-        th[:T][rows != i] = -800.0
-        th[4 * T:] = -800.0
-        blocks = np.asarray(kern.torque_block(jnp.asarray(th), f, f))  # (n, n, N)
-        out[i] = np.diagonal(blocks, axis1=0, axis2=1).mean(axis=0) / np.asarray(noise_var)
-    return out
+        isolated[i, :T][rows != i] = -800.0
+        isolated[i, 4 * T:] = -800.0
+    prior = np.asarray(_lip_prior_diag_per_theta(kern, jnp.asarray(isolated), jnp.asarray(X)))  # (n, N, n)
+    return prior.mean(axis=1) / np.asarray(noise_var)[None, :]
 
 
 def lip_revive_dead_terms(kern: LIPKernel, theta, X, noise_var, nll_of_theta):
@@ -256,6 +254,112 @@ def lip_revive_dead_terms(kern: LIPKernel, theta, X, noise_var, nll_of_theta):
             revived.append((i + 1, current, best[0]))
             theta, current = best[1], best[0]
     return theta, revived
+
+
+# --------------------------------------------------------------------------- compiled predictors
+# Pure functions of (kernel, θ, training X, α or its dynamics constants, inputs), compiled once per
+# kernel and shapes; the kernel is a frozen dataclass, hashable by value, so it is a static argument.
+_static_kernel = functools.partial(jax.jit, static_argnums=0)
+
+
+@_static_kernel
+def _lip_dynamics_constants(kern, theta, X, alpha):
+    return kern.dynamics_constants(theta, features(X), alpha.reshape(kern.n_joints, -1))
+
+
+@_static_kernel
+def _lip_kinetic(kern, theta, X, alpha, q, qd):
+    T_hat, _ = operators.posterior_energies(kern, theta, X, alpha)
+    return jax.vmap(T_hat)(q, qd)
+
+
+@_static_kernel
+def _lip_potential(kern, theta, X, alpha, q):
+    _, V_hat = operators.posterior_energies(kern, theta, X, alpha)
+    return jax.vmap(V_hat)(q)
+
+
+# States go in small batches: each batch's (term, joint, sample) intermediates stay in cache,
+# where one vmap over 1000 states would stream ~100 MB arrays through memory.
+@_static_kernel
+def _lip_inertia(kern, theta, pre, q):
+    return jax.lax.map(lambda x: kern.posterior_dynamics(theta, x, jnp.zeros_like(x), pre)[0], q, batch_size=8)
+
+
+@_static_kernel
+def _lip_dyn(kern, theta, pre, q, qd):
+    return jax.lax.map(lambda x: kern.posterior_dynamics(theta, x[0], x[1], pre), (q, qd), batch_size=8)
+
+
+@_static_kernel
+def _lip_torque_maps(kern, theta, X, Xs):
+    return operators.torque_maps(kern, theta, Xs, X)
+
+
+@_static_kernel
+def _lip_predict(kern, theta, X, alpha, Xs):
+    return operators.torque_maps(kern, theta, Xs, X) @ alpha
+
+
+@_static_kernel
+def _lip_prior_diag(kern, theta, Xs):
+    f = features(Xs)
+    return jnp.diagonal(kern.torque_block(theta, f, f), axis1=0, axis2=1)  # (Q, n)
+
+
+@_static_kernel
+def _lip_prior_diag_per_theta(kern, thetas, Xs):
+    return jax.lax.map(lambda th: _lip_prior_diag(kern, th, Xs), thetas)
+
+
+@_static_kernel
+def _lip_inertia_maps(kern, theta, X, q):
+    return operators.inertia_maps(kern, theta, q, X)
+
+
+def _rbf_maps(kern, theta, X, Xs):
+    n = kern.n_joints
+    Ks = jax.vmap(lambda j: kern.gram_joint(theta, j, Xs, X))(jnp.arange(n))  # (n, Q, m)
+    eye = jnp.eye(n)
+    A = eye[None, :, :, None] * jnp.transpose(Ks, (1, 0, 2))[:, :, None, :]  # (Q, j, l, m)
+    return A.reshape(Xs.shape[0], n, n * X.shape[0])
+
+
+def _rbf_torque(kern, theta, X, alpha):
+    return lambda q, qd, qdd: _rbf_maps(kern, theta, X, jnp.concatenate([q, qd, qdd])[None])[0] @ alpha
+
+
+@_static_kernel
+def _rbf_torque_maps(kern, theta, X, Xs):
+    return _rbf_maps(kern, theta, X, Xs)
+
+
+@_static_kernel
+def _rbf_predict(kern, theta, X, alpha, Xs):
+    return _rbf_maps(kern, theta, X, Xs) @ alpha
+
+
+@_static_kernel
+def _rbf_inertia(kern, theta, X, alpha, q):
+    torque = _rbf_torque(kern, theta, X, alpha)
+    return jax.vmap(lambda x: operators.inertia_by_inspection(torque, x))(q)
+
+
+@_static_kernel
+def _rbf_dyn(kern, theta, X, alpha, q, qd):
+    torque = _rbf_torque(kern, theta, X, alpha)
+
+    def one(x, xd):
+        return (operators.inertia_by_inspection(torque, x), operators.coriolis_by_inspection(torque, x, xd),
+                operators.gravity_by_inspection(torque, x))
+
+    return jax.vmap(one)(q, qd)
+
+
+@_static_kernel
+def _rbf_prior_diag(kern, theta, Xs):
+    log_var = kern.unpack(theta)[1]
+    return jnp.broadcast_to(jnp.exp(log_var), (Xs.shape[0], kern.n_joints))
 
 
 # --------------------------------------------------------------------------- the estimator
@@ -559,59 +663,33 @@ class GPInverseDynamics:
 
     # ------------------------------------------------------------------ compiled predictors
     def _build(self):
-        """Compile the prediction functions for the current α; everything that depends only on
-        the training set and α is closed over as constants."""
+        """Bind the compiled predictors to this model's θ, training set and α.
+
+        The predictors are module-level functions compiled once per (kernel, shapes) and take θ,
+        X, α (or the α-dependent constants of the closed-form dynamics) as arguments: a model
+        from `with_alpha` (a constrained fit, an adaptive round) reuses every compiled function
+        instead of recompiling each one around new constants."""
         kern = self._kernel_obj()
-        n = kern.n_joints
         X = jnp.asarray(self.X_train_)
         alpha = jnp.asarray(self.alpha_)
         theta = self._theta()
         self._L = None
         if self.kernel == "lip":
-            T_hat, V_hat = operators.posterior_energies(kern, theta, X, alpha)
-            dyn = operators.posterior_dynamics(kern, theta, X, alpha)
-
-            def torque_maps(Xs):
-                return operators.torque_maps(kern, theta, Xs, X)
-
-            self._kinetic = jax.jit(jax.vmap(T_hat))
-            self._potential = jax.jit(jax.vmap(V_hat))
-            # states in small batches: each batch's (term, joint, sample) intermediates stay in
-            # cache, where one vmap over 1000 states would stream ~100 MB arrays through memory
-            self._inertia = jax.jit(lambda q: jax.lax.map(lambda x: dyn(x, jnp.zeros_like(x))[0], q, batch_size=8))
-            self._dyn = jax.jit(lambda q, qd: jax.lax.map(lambda x: dyn(*x), (q, qd), batch_size=8))
-
-            def prior_diag(Xs):
-                f = features(Xs)
-                B = kern.torque_block(theta, f, f)  # (n, n, Q)
-                return jnp.diagonal(B, axis1=0, axis2=1)  # (Q, n)
+            pre = _lip_dynamics_constants(kern, theta, X, alpha)
+            self._kinetic = functools.partial(_lip_kinetic, kern, theta, X, alpha)
+            self._potential = functools.partial(_lip_potential, kern, theta, X, alpha)
+            self._inertia = functools.partial(_lip_inertia, kern, theta, pre)
+            self._dyn = functools.partial(_lip_dyn, kern, theta, pre)
+            self._torque_maps = functools.partial(_lip_torque_maps, kern, theta, X)
+            self._predict = functools.partial(_lip_predict, kern, theta, X, alpha)
+            self._prior_diag = functools.partial(_lip_prior_diag, kern, theta)
         else:
-            m = X.shape[0]
-
-            def torque_maps(Xs):
-                Ks = jax.vmap(lambda j: kern.gram_joint(theta, j, Xs, X))(jnp.arange(n))  # (n, Q, m)
-                eye = jnp.eye(n)
-                A = eye[None, :, :, None] * jnp.transpose(Ks, (1, 0, 2))[:, :, None, :]  # (Q, j, l, m)
-                return A.reshape(Xs.shape[0], n, n * m)
-
-            def torque(q, qd, qdd):
-                return torque_maps(jnp.concatenate([q, qd, qdd])[None])[0] @ alpha
-
-            def dyn(q, qd):
-                M = operators.inertia_by_inspection(torque, q)
-                return M, operators.coriolis_by_inspection(torque, q, qd), operators.gravity_by_inspection(torque, q)
-
-            self._inertia = jax.jit(jax.vmap(lambda q: operators.inertia_by_inspection(torque, q)))
-            self._dyn = jax.jit(jax.vmap(dyn))
+            self._inertia = functools.partial(_rbf_inertia, kern, theta, X, alpha)
+            self._dyn = functools.partial(_rbf_dyn, kern, theta, X, alpha)
             self._kinetic = self._potential = None
-            log_var = kern.unpack(theta)[1]
-
-            def prior_diag(Xs):
-                return jnp.broadcast_to(jnp.exp(log_var), (Xs.shape[0], n))
-
-        self._torque_maps = jax.jit(torque_maps)
-        self._predict = jax.jit(lambda Xs: torque_maps(Xs) @ alpha)
-        self._prior_diag = jax.jit(prior_diag)
+            self._torque_maps = functools.partial(_rbf_torque_maps, kern, theta, X)
+            self._predict = functools.partial(_rbf_predict, kern, theta, X, alpha)
+            self._prior_diag = functools.partial(_rbf_prior_diag, kern, theta)
 
     def _inputs(self, q, qd, qdd):
         n = self.n_joints
@@ -714,9 +792,8 @@ class GPInverseDynamics:
         q, _ = _as_states("q", q, self.n_joints)
         n = self.n_joints
         if self.kernel == "lip":
-            kern = self._kernel_obj()
-            f = jax.jit(lambda q: operators.inertia_maps(kern, self._theta(), q, jnp.asarray(self.X_train_)))
-            return np.asarray(f(jnp.asarray(q)))
+            return np.asarray(_lip_inertia_maps(self._kernel_obj(), self._theta(), jnp.asarray(self.X_train_),
+                                                jnp.asarray(q)))
         A = self._torque_maps(operators.inspection_inputs(jnp.asarray(q)))
         return np.asarray(operators.inertia_maps_from_torque_maps(A, n))
 
