@@ -244,6 +244,18 @@ def test_iteration_limits_are_reported(hard):
     assert res.max_violation > 0
 
 
+@pytest.mark.parametrize("backend", ["ipm", "clarabel"])
+def test_time_limit_stops_inside_a_sub_problem(hard, backend):
+    """The budget is checked inside the sub-problem solver, not only between rounds."""
+    import time
+
+    t = time.perf_counter()
+    res = solve_sdp(hard, time_limit=1e-9, backend=backend)
+    assert res.status == "iteration_limit" and not res.succeeded
+    assert "time limit" in res.message and "round 1" in res.message
+    assert time.perf_counter() - t < 5.0
+
+
 def test_plain_minors_report_success_on_an_indefinite_matrix_and_we_call_it_failed():
     """The issue's trap: tiny inertias make raw minors ~1e-9, inside Ipopt's tolerance."""
     sm, pr = _problem()

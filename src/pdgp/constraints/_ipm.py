@@ -19,6 +19,7 @@ fallback and the infeasibility oracle.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,8 +48,8 @@ def _nt_scaling(lam_m: np.ndarray, s_m: np.ndarray) -> tuple[np.ndarray, np.ndar
 class IpmResult:
     """λ (m,), the implied slacks s = h + ½Gλ (m,), iterations and a status string.
 
-    status: "converged", "diverged" (λ grows without bound: the LMIs are likely infeasible) or
-    "max_iter"/"stalled".
+    status: "converged", "diverged" (λ grows without bound: the LMIs are likely infeasible),
+    "time_limit" or "max_iter"/"stalled".
     """
 
     lam: np.ndarray
@@ -65,13 +66,15 @@ def solve_dual_qp(
     tol: float = 1e-11,
     max_iter: int = 100,
     factor: np.ndarray | None = None,
+    deadline: float | None = None,
 ) -> IpmResult:
     """Solve min ¼λᵀGλ + hᵀλ over products of n×n PSD cones (svec coordinates).
 
     The data are rescaled so that h and the diagonal of G are O(1) before iterating; `tol` applies
     to the rescaled residuals (relative complementarity and feasibility). When G = B Bᵀ is given
     as ``factor`` B (m, p) with p < m (more active blocks than whitened unknowns), every Newton
-    system is solved by Woodbury through a p×p Cholesky instead of an m×m one.
+    system is solved by Woodbury through a p×p Cholesky instead of an m×m one. ``deadline``
+    (a `time.perf_counter` value) stops the iteration with status "time_limit" once passed.
     """
     t = n * (n + 1) // 2
     m = h.shape[0]
@@ -101,6 +104,9 @@ def solve_dual_qp(
             break
         if np.max(np.abs(lam)) > 1e12:
             status = "diverged"
+            break
+        if deadline is not None and time.perf_counter() > deadline:
+            status = "time_limit"
             break
         try:
             g_nt, d_nt = _nt_scaling(lam_m, s_m)

@@ -184,9 +184,14 @@ def solve_sdp(
         g = bs @ bs.T
         h = (h_all[rows] - shift * eye_svec).reshape(-1)
         t_s = time.perf_counter()
-        sub = _solve_subproblem(g, bs, h, n, backend, ipm_tol, ipm_max_iter)
+        deadline = None if time_limit is None else t0 + time_limit
+        sub = _solve_subproblem(g, bs, h, n, backend, ipm_tol, ipm_max_iter, deadline)
         t_sub += time.perf_counter() - t_s
         total_iters += sub["iterations"]
+        if sub["status"] == "time_limit":
+            status = "iteration_limit"
+            message = f"time limit {time_limit:g} s reached in round {rounds} (sub-problem with {len(active)} blocks)"
+            break
         if sub["status"] == "infeasible":
             return _infeasible_result(problem, sub["ray"], bs, h, rows, total_iters, rounds, t0, common, sub)
         if sub["status"] != "ok":
@@ -259,18 +264,24 @@ def solve_sdp(
     )
 
 
-def _solve_subproblem(g, bs, h, n, backend, tol, max_iter) -> dict:
-    """Dual sub-problem by the dense IPM (Clarabel on failure) or by Clarabel alone."""
+def _solve_subproblem(g, bs, h, n, backend, tol, max_iter, deadline=None) -> dict:
+    """Dual sub-problem by the dense IPM (Clarabel on failure) or by Clarabel alone; status
+    "time_limit" once ``deadline`` (perf_counter) has passed."""
     detail = ""
     if backend == "ipm":
-        res = solve_dual_qp(g, h, n, tol=tol, max_iter=max_iter, factor=bs)
+        res = solve_dual_qp(g, h, n, tol=tol, max_iter=max_iter, factor=bs, deadline=deadline)
         if res.status == "converged" or (res.status == "stalled" and _good_enough(g, h, res.lam, n)):
             return {"status": "ok", "lam": res.lam, "iterations": res.iterations, "solver": "ipm"}
+        if res.status == "time_limit":
+            return {"status": "time_limit", "iterations": res.iterations, "detail": "time limit"}
         detail = f"ipm {res.status} after {res.iterations} iterations; "
         it0 = res.iterations
     else:
         it0 = 0
-    out = _clarabel_primal(bs, h, n, tol)
+    remaining = None if deadline is None else deadline - time.perf_counter()
+    if remaining is not None and remaining <= 0:
+        return {"status": "time_limit", "iterations": it0, "detail": "time limit"}
+    out = _clarabel_primal(bs, h, n, tol, remaining)
     out["iterations"] += it0
     out["detail"] = detail + out.get("detail", "")
     return out
@@ -287,7 +298,7 @@ def _good_enough(g, h, lam, n, rtol=1e-7) -> bool:
     return bool(lam_ok and s_ok and abs(gap) <= rtol * max(obj, 1e-300))
 
 
-def _clarabel_primal(bs, h, n, tol) -> dict:
+def _clarabel_primal(bs, h, n, tol, time_limit=None) -> dict:
     """The sub-problem in primal form with Clarabel: min ‖c‖² s.t. h + Rᵀc ∈ PSD, B_Sᵀ = QR.
 
     Clarabel's cone duals are the multipliers λ (so u = ½B_Sᵀλ = Qc); on primal infeasibility they
@@ -307,6 +318,8 @@ def _clarabel_primal(bs, h, n, tol) -> dict:
     settings.max_iter = 200
     settings.tol_gap_abs = settings.tol_gap_rel = max(tol, 1e-12)
     settings.tol_feas = max(tol, 1e-12)
+    if time_limit is not None:
+        settings.time_limit = float(time_limit)
     # Rescaled unknown c' = c·r_s/h_s keeps every entry O(1): s/h_s = h/h_s + (Rᵀ/r_s) c'.
     solver = clarabel.DefaultSolver(
         sp.identity(r.shape[0], format="csc") * 2.0, np.zeros(r.shape[0]),
@@ -321,6 +334,8 @@ def _clarabel_primal(bs, h, n, tol) -> dict:
     if status in ("PrimalInfeasible", "AlmostPrimalInfeasible"):
         return {"status": "infeasible", "ray": z, "iterations": int(sol.iterations), "solver": "clarabel",
                 "detail": f"clarabel {status}"}
+    if status == "MaxTime":
+        return {"status": "time_limit", "iterations": int(sol.iterations), "detail": "clarabel time limit"}
     return {"status": "failed", "iterations": int(sol.iterations), "detail": f"clarabel {status}"}
 
 
