@@ -157,6 +157,8 @@ def cmd_fit(args) -> int:
     opts = {} if args.steps is None else {"n_steps": args.steps}
     if args.noise_std is not None:
         opts["noise_std"] = args.noise_std
+    if args.noise_floor is not None:
+        opts["noise_floor"] = args.noise_floor
     model = GPInverseDynamics(kernel=args.model, seed=args.seed, **opts).fit(data, subset=args.subset)
     status = 0
     if args.constraints != "none":
@@ -277,6 +279,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise-std", type=_noise_std, default=None,
                    help="known torque noise std in N·m, held fixed, or 'shared' (one learned std for "
                         "all joints); default: one learned std per joint")
+    p.add_argument("--noise-floor", type=_nonnegative_float, default=None,
+                   help="lower bound on a learned noise std in N·m (0: none); default: 1e-4 × the "
+                        "largest per-joint torque std of the subset")
     p.add_argument("--constraints", type=_constraints_spec, default="none", help="none | train | random:N | adaptive")
     p.add_argument("--solver", choices=["sdp", "ipopt-minors", "ipopt-eig"], default="sdp")
     p.add_argument("--margin", type=_nonnegative_float, default=None, help="require M ⪰ margin·I")

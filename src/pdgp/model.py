@@ -135,6 +135,9 @@ def _check_dataset(dataset):
 # --------------------------------------------------------------------------- LIP initialisation
 #: initial noise variance of joint j as a fraction of the training torque variance var(τ_j)
 LIP_NOISE_INIT_FRACTION = 1e-2
+#: a learned noise std never falls below this fraction of the largest per-joint torque std of
+#: the training subset (see ``noise_floor`` in :class:`GPInverseDynamics`)
+NOISE_FLOOR_RATIO = 1e-4
 #: at most this many training samples enter the marginal-likelihood grid of the initial scales
 LIP_INIT_SAMPLES = 100
 
@@ -383,6 +386,15 @@ class GPInverseDynamics:
         then held fixed and only the kernel's hyper-parameters are trained. A torque sensor's
         noise is usually known; fixing it stops the likelihood from explaining a weakly excited
         joint's torque as noise (or interpolating the others), see the README.
+    noise_floor : lower bound on every *learned* noise std, N·m: None (default) for
+        :data:`NOISE_FLOOR_RATIO` × the largest per-joint torque std of the training subset
+        (2e-3 N·m on the default Panda data), a number ≥ 0 (0: plain marginal likelihood). The
+        learned variance is σ_j² = floor² + exp(2 p_j). Why: with 250 samples the likelihood of
+        the 7-joint LIP model keeps falling as σ → 0 (it interpolates; measured σ_2 = 1.2e-7 N·m
+        against a true 0.01), and then K + σ²I has condition ~1e19, beyond float64: α* and every
+        quantity built on it (the constrained problem's whitening, its duality gap) are round-off.
+        The floor bounds the condition near m·n / NOISE_FLOOR_RATIO² ≈ 1e11 and costs nothing in
+        accuracy on the Panda (test nMSE unchanged to 3 digits with σ ≥ 1e-3 N·m).
 
     Fitted attributes (trailing underscore): ``X_train_``, ``y_train_``, ``params_``,
     ``alpha_``, ``alpha_unconstrained_``, ``subset_index_``, ``nll_trace_``, ``constraints_``,
@@ -391,7 +403,7 @@ class GPInverseDynamics:
 
     def __init__(self, kernel: str = "lip", *, optimizer: str = "lbfgs", n_steps: int | None = None,
                  learning_rate: float = 0.01, batch_size: int = 100, seed: int = 0, progress: bool = True,
-                 subset_kernel: str = "lip", noise_std=None):
+                 subset_kernel: str = "lip", noise_std=None, noise_floor=None):
         if kernel not in KERNELS:
             raise PdgpError(f"kernel must be one of {KERNELS}, got {kernel!r}")
         if optimizer not in ("lbfgs", "adam"):
@@ -413,6 +425,12 @@ class GPInverseDynamics:
                                 f"got {noise_std!r}")
             noise_std = float(arr) if arr.ndim == 0 else arr.copy()
         self.noise_std = noise_std
+        if noise_floor is not None:
+            if isinstance(noise_floor, bool) or not isinstance(noise_floor, (int, float, np.floating, np.integer)) \
+                    or not np.isfinite(noise_floor) or noise_floor < 0:
+                raise PdgpError(f"noise_floor must be None or a finite number >= 0, got {noise_floor!r}")
+            noise_floor = float(noise_floor)
+        self.noise_floor = noise_floor
 
     # ------------------------------------------------------------------ basics
     def __repr__(self):
@@ -510,7 +528,16 @@ class GPInverseDynamics:
 
         # Both kernels keep log σ_j as the last n parameters. The optimiser sees only the free
         # ones; `expand` maps them back to the full vector (fixed σ appended, or one shared σ
-        # repeated per joint).
+        # repeated per joint); a learned σ is floored, log σ = ½ log(floor² + exp(2p)).
+        floor = 0.0 if fixed_log_noise is not None else (
+            NOISE_FLOOR_RATIO * float(np.max(Y.std(axis=0))) if self.noise_floor is None else self.noise_floor)
+
+        def floored(log_sd, xp):
+            return 0.5 * xp.log(floor**2 + xp.exp(2.0 * log_sd)) if floor > 0 else log_sd
+
+        def unfloored(log_sd):  # the free parameter of an initial log σ (at least the floor)
+            return 0.5 * np.log(np.maximum(np.exp(2.0 * log_sd) - floor**2, floor**2)) if floor > 0 else log_sd
+
         if fixed_log_noise is not None:
             def expand(p, xp=jnp):
                 return xp.concatenate([p, xp.asarray(fixed_log_noise)])
@@ -518,12 +545,14 @@ class GPInverseDynamics:
             params0 = np.asarray(params0)[:-n]
         elif shared:
             def expand(p, xp=jnp):
-                return xp.concatenate([p[:-1], xp.repeat(p[-1:], n)])
+                return xp.concatenate([p[:-1], xp.repeat(floored(p[-1:], xp), n)])
 
-            params0 = np.concatenate([np.asarray(params0)[:-n], [np.mean(np.asarray(params0)[-n:])]])
+            params0 = np.concatenate([np.asarray(params0)[:-n], unfloored(np.mean(np.asarray(params0)[-n:], keepdims=True))])
         else:
             def expand(p, xp=jnp):
-                return p
+                return xp.concatenate([p[:-n], floored(p[-n:], xp)])
+
+            params0 = np.concatenate([np.asarray(params0)[:-n], unfloored(np.asarray(params0)[-n:])])
         full_loss = loss
 
         def loss(p, sel):
@@ -557,6 +586,7 @@ class GPInverseDynamics:
         self.constraints_ = {}
         self.fit_info_ = {"optimizer": self.optimizer, "n_steps": int(used), "requested_steps": int(steps),
                           "noise_fixed": fixed_log_noise is not None, "noise_shared": shared,
+                          "noise_floor": floor,
                           "revived_terms": [list(r) for r in revived],
                           "seed": seed, "n_dataset": int(N), "n_subset": int(m),
                           "subset_seconds": t_subset, "train_seconds": t_train,

@@ -224,12 +224,12 @@ def _whiten(problem: Problem) -> Whitening:
         # H = K (K + σ²I)/σ² on range(K): eigenvalues s (s + σ²)/σ², K's eigenvectors.
         w = u / np.sqrt(s * (s + problem.noise[0]) / problem.noise[0])[None, :]
     else:
-        # H = U S^½ C S^½ Uᵀ with C = I + S^½ Uᵀ D⁻¹ U S^½ (≥ I, well conditioned) = Q Γ Qᵀ.
-        us = u * np.sqrt(s)[None, :]
-        c = us.T @ (us / problem.noise[:, None]) + np.eye(s.size)
-        gam, q = np.linalg.eigh(0.5 * (c + c.T))
-        # C ⪰ I exactly; with per-joint noise spanning many decades round-off can push computed
-        # eigenvalues below 1 (even below 0), which would turn the whitening into NaN.
-        gam = np.maximum(gam, 1.0)
-        w = (u / np.sqrt(s)[None, :]) @ (q / np.sqrt(gam)[None, :])
+        # With α = U β on range(K), H_β = S Uᵀ D⁻¹ U S + S = FᵀF for F = [D^{-½} U S; S^½], and
+        # F = Q R gives W = U R⁻¹. Factorising F rather than eigen-decomposing FᵀF keeps the
+        # error at ε·cond(F) = ε·cond(H)^½: learned noise variances spanning 1e-14..1e-4 (seen on
+        # the Panda) put cond(H) near 1e19, where the normal-equations route returned a W with
+        # WᵀHW far from I and the SDP's duality gap could not close.
+        f = np.concatenate([(u * s[None, :]) / np.sqrt(problem.noise)[:, None], np.diag(np.sqrt(s))])
+        r = np.linalg.qr(f, mode="r")
+        w = scipy.linalg.solve_triangular(r, u.T, trans="T", lower=False, check_finite=False).T
     return Whitening(w, int(s.size))
