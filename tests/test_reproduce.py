@@ -12,6 +12,7 @@ TINY = dict(
     n_test=3, n_control=2, control_seconds=2.0, subset=30, train_steps=3,
     constraint_sets=("train", "random:20"), adaptive_probe=2000,
     control_models=("true", "lip", "lip-c-train", "lip-c-20"),
+    solver_time_limit=None,  # a wall-clock budget that binds depends on the machine's load
 )
 
 

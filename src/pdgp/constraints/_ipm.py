@@ -72,8 +72,8 @@ def solve_dual_qp(
 
     The data are rescaled so that h and the diagonal of G are O(1) before iterating; `tol` applies
     to the rescaled residuals (relative complementarity and feasibility). When G = B Bᵀ is given
-    as ``factor`` B (m, p) with p < m (more active blocks than whitened unknowns), every Newton
-    system is solved by Woodbury through a p×p Cholesky instead of an m×m one. ``deadline``
+    as ``factor`` B (m, p) with m > 3p (many more active blocks than whitened unknowns), every
+    Newton system is solved by Woodbury through a p×p Cholesky instead of an m×m one. ``deadline``
     (a `time.perf_counter` value) stops the iteration with status "time_limit" once passed.
     """
     t = n * (n + 1) // 2
@@ -83,7 +83,10 @@ def solve_dual_qp(
     g_s = float(np.mean(np.diag(g))) or 1.0
     gn = g / g_s
     hn = h / h_s
-    low_rank = factor is not None and factor.shape[1] < m
+    # Woodbury costs ~2mp² + p³/3 per iteration against m³/3 for the dense Cholesky: it only pays
+    # when the active blocks outnumber the unknowns by far (measured: 65 blocks, m = 1820 > p = 1746,
+    # took 44 s by Woodbury where 44 blocks took 4 s densely).
+    low_rank = factor is not None and m > 3 * factor.shape[1]
     bn = factor / np.sqrt(g_s) if low_rank else None
     kappa = h_s / g_s  # λ = κ λ', s = h_s s'
     eye = np.broadcast_to(np.eye(n), (nb, n, n))

@@ -43,6 +43,18 @@ from pdgp.constraints.result import Certificate, ConstraintResult
 #: Default feasibility tolerance on the verified violation max(0, ε − λ_min), in inertia units.
 DEFAULT_FEAS_TOL = 1e-9
 
+#: Relative duality gap accepted as "converged": the objective is certified within this fraction of
+#: the global optimum. J is evaluated through K with cond(K + D) up to ~1e11 (see the model's
+#: noise floor), so 1e-6 sits at the round-off of the evaluation itself (the Panda's adaptive
+#: solve stopped at 1.8e-6 with max violation 0).
+DEFAULT_GAP_TOL = 1e-5
+
+#: Blocks added per constraint-generation round (the most violated first). Most blocks are
+#: inactive at the optimum (40 of 200 on the Panda), and a sub-problem's cost grows like its size
+#: cubed: adding all 135 blocks violated at α* ran past 300 s in its first sub-problem, adding 10 per
+#: round converged in 5 rounds and 5.8 s.
+DEFAULT_MAX_ADD = 10
+
 #: A Farkas certificate is accepted when it rules out every α with J(α) − J* below this factor
 #: times (1 + |J*|) (noise-whitened units): far beyond any α a user would accept.
 INFEASIBILITY_RADIUS_FACTOR = 1e8
@@ -62,13 +74,13 @@ def solve_sdp(
     *,
     feas_tol: float = DEFAULT_FEAS_TOL,
     max_rounds: int = 50,
-    max_add: int | None = None,
+    max_add: int | None = DEFAULT_MAX_ADD,
     initial_active=None,
     backend: str = "ipm",
     ipm_tol: float = 1e-9,
     ipm_max_iter: int = 100,
     time_limit: float | None = None,
-    gap_tol: float = 1e-6,
+    gap_tol: float = DEFAULT_GAP_TOL,
 ) -> ConstraintResult:
     """Global optimum of the convex constrained problem, with a duality certificate.
 
@@ -76,7 +88,8 @@ def solve_sdp(
         problem: the problem (see `make_problem`).
         feas_tol: verified max violation accepted as feasible.
         max_rounds: constraint-generation rounds before reporting "iteration_limit".
-        max_add: most blocks added per round (the most violated first); None adds all violated.
+        max_add: most blocks added per round (the most violated first, default
+            `DEFAULT_MAX_ADD`); None adds all violated.
         initial_active: block indices to include from the start (a warm start, e.g. the active set
             of a previous solve on a subset of these points).
         backend: "ipm" (dense interior point, Clarabel fallback) or "clarabel".
@@ -84,7 +97,8 @@ def solve_sdp(
         ipm_max_iter: interior-point iteration cap per sub-problem.
         time_limit: wall-clock budget in seconds (None: unlimited); exceeding it reports
             "iteration_limit".
-        gap_tol: largest accepted |duality gap| / max(1, |objective|) for "converged".
+        gap_tol: largest accepted |duality gap| / max(1, |objective|) for "converged"
+            (default `DEFAULT_GAP_TOL`).
     """
     if backend not in ("ipm", "clarabel"):
         from pdgp.errors import PdgpError
