@@ -84,3 +84,19 @@ def test_reproduce_refuses_a_file_as_output(tmp_path, capfd):
     target.write_text("x")
     assert main(["reproduce", "--out", str(target)]) == 2
     assert len(capfd.readouterr().err.strip().splitlines()) == 1
+
+
+def test_report_says_whether_the_adaptive_probe_passed(runs):
+    from pdgp.report import markdown_report
+
+    _, results, _, _ = runs
+    r = json.loads(json.dumps(results))
+    entry = dict(next(iter(r["constraints"].values())))
+    entry["adaptive"] = {"passed": False, "rounds": 10, "n_points": 140, "points_added": 90,
+                         "probe_size": 100000, "final_probe_min_eig": -0.1, "accept": 5e-4}
+    r["constraints"]["lip-c-adaptive"] = entry
+    validate_results(r)
+    text = markdown_report(r)
+    assert "lip-c-adaptive: adaptive placement NOT passed -- 10 rounds, 140 points" in text
+    entry["adaptive"]["passed"] = True
+    assert "adaptive placement passed" in markdown_report(r)

@@ -212,6 +212,10 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
                 log(f"  {name}: failed ({exc})")
                 continue
             constraint_results[name] = result.to_dict()
+            if "adaptive" in model_c.constraints_:
+                # the SDP can converge on the final points while the probe still finds violations
+                constraint_results[name]["adaptive"] = {k: v for k, v in model_c.constraints_["adaptive"].items()
+                                                        if k != "history"}
             if result.succeeded:
                 models[name] = model_c
             else:

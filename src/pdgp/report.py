@@ -114,6 +114,13 @@ def markdown_report(results: dict) -> str:
         )
     lines += [f"\n{name}: {c.get('message', '')}" for name, c in results.get("constraints", {}).items()
               if not c.get("succeeded")]
+    for name, c in results.get("constraints", {}).items():
+        a = c.get("adaptive")
+        if a:
+            verdict = "passed" if a.get("passed") else "NOT passed"
+            lines.append(f"\n{name}: adaptive placement {verdict} -- {a.get('rounds')} rounds, {a.get('n_points')} points "
+                         f"({a.get('points_added')} added), final probe of {a.get('probe_size')} configurations: "
+                         f"min λ_min(M̂) = {_fmt(a.get('final_probe_min_eig'))} (accepted: ≥ {_fmt(a.get('accept'))})")
     lines += ["", "## Control (feedback linearisation, 100 Hz)", "",
               "| model | tracked | failure times [s] | median abs error [rad] | p95 abs error [rad] | saturated ticks |",
               "|---|---|---|---|---|---|"]
