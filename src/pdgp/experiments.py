@@ -40,6 +40,9 @@ class ReproduceConfig:
     adaptive_probe: int = 100_000
     adaptive_rounds: int = 10
     solver_time_limit: float | None = 300.0  # s per constrained solve; past it the status says so
+    # constraint-generation rounds per SDP solve (None: the solver's default); unlike a wall-clock
+    # limit, a round cap stops at the same point on any machine, so results stay reproducible
+    solver_max_rounds: int | None = None
     control_models: tuple = ("true", "lip", "lip-c-train", "lip-c-200", "lip-c-400", "lip-c-adaptive")
     jobs: int = 1
     quick: bool = False
@@ -52,7 +55,7 @@ class ReproduceConfig:
     def quick_mode(**overrides) -> "ReproduceConfig":
         base = ReproduceConfig(
             n_test=10, n_control=3, control_seconds=10.0, subset=80, train_steps=20,
-            adaptive_probe=20_000, adaptive_rounds=3, solver_time_limit=15.0, quick=True,
+            adaptive_probe=20_000, adaptive_rounds=3, solver_time_limit=None, solver_max_rounds=6, quick=True,
         )
         return replace(base, **overrides)
 
@@ -201,6 +204,8 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
             opts = {"probe": config.adaptive_probe, "adaptive_rounds": config.adaptive_rounds} if points == "adaptive" else {}
             if config.solver_time_limit is not None and config.solver == "sdp":
                 opts["time_limit"] = config.solver_time_limit
+            if config.solver_max_rounds is not None and config.solver == "sdp":
+                opts["max_rounds"] = config.solver_max_rounds
             if config.margin is not None:
                 opts["margin"] = config.margin
             try:
