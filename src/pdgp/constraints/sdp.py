@@ -191,6 +191,7 @@ def solve_sdp(
     shift = 0.0
     shift_retries = 0
     eye_svec = svec(np.eye(n))
+    deadline = None if time_limit is None else t0 + time_limit
     while True:
         rounds += 1
         rows = np.array(active, dtype=np.intp)
@@ -198,7 +199,6 @@ def solve_sdp(
         g = bs @ bs.T
         h = (h_all[rows] - shift * eye_svec).reshape(-1)
         t_s = time.perf_counter()
-        deadline = None if time_limit is None else t0 + time_limit
         sub = _solve_subproblem(g, bs, h, n, backend, ipm_tol, ipm_max_iter, deadline)
         t_sub += time.perf_counter() - t_s
         total_iters += sub["iterations"]
@@ -233,7 +233,7 @@ def solve_sdp(
             status = "iteration_limit"
             message = f"constraint generation stopped after {rounds} rounds with {new.size} blocks still violated"
             break
-        if time_limit is not None and time.perf_counter() - t0 > time_limit:
+        if deadline is not None and time.perf_counter() > deadline:
             status = "iteration_limit"
             message = f"time limit {time_limit:g} s reached after {rounds} rounds"
             break
