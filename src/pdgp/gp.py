@@ -165,6 +165,7 @@ def train(
     progress: bool = True,
     tol: float = 1e-7,
     desc: str = "NLL",
+    value_and_grad=None,
 ):
     """Minimise ``loss(params, index)`` over params with optax.
 
@@ -176,6 +177,8 @@ def train(
     ``batch_size`` samples drawn without replacement per epoch from ``np.random.default_rng(seed)``
     (the authors' recipe: Adam, lr 0.01, mini-batches of 100 treated as exact GPs);
     ``max_steps`` counts optimiser steps for L-BFGS and epochs for Adam.
+    ``value_and_grad``: for L-BFGS, an already compiled ``params -> (NLL, gradient)`` of the full
+    index; a caller that trains the same loss several times passes one, so it compiles once.
     """
     from tqdm.auto import tqdm
 
@@ -187,7 +190,7 @@ def train(
         # Python, so only the NLL and its gradient are compiled (once), not an unrolled search.
         import scipy.optimize
 
-        vg = jax.jit(jax.value_and_grad(lambda p: loss(p, full)))
+        vg = value_and_grad if value_and_grad is not None else jax.jit(jax.value_and_grad(lambda p: loss(p, full)))
         bar = tqdm(total=max_steps, desc=f"{desc} (L-BFGS)", disable=not progress, leave=False)
         evals = {"n": 0, "bad": 0, "last": None}
 

@@ -225,7 +225,7 @@ def lip_term_variances(kern: LIPKernel, theta, X, noise_var) -> np.ndarray:
     return prior.mean(axis=1) / np.asarray(noise_var)[None, :]
 
 
-def lip_revive_dead_terms(kern: LIPKernel, theta, X, noise_var, nll_of_theta):
+def lip_revive_dead_terms(kern: LIPKernel, theta, X, noise_var, nll_of_theta, current_nll=None):
     """Restart kinetic terms the marginal-likelihood optimisation switched off.
 
     A term whose prior variance fell below :data:`LIP_DEAD_TERM_RATIO` σ_j² on every joint has a
@@ -235,7 +235,8 @@ def lip_revive_dead_terms(kern: LIPKernel, theta, X, noise_var, nll_of_theta):
     0.036 N·m (true 0.01) and left joint 7 at 145 % nMSE; restarting the term lowered the NLL from
     −847 to −1028 before any further optimisation. Each dead term restarts with b = ½ and a
     common log a from :data:`LIP_REVIVE_GRID`; the restart is kept only if it lowers
-    ``nll_of_theta`` (kernel θ → NLL on the training subset, noise unchanged).
+    ``nll_of_theta`` (kernel θ → NLL on the training subset, noise unchanged); ``current_nll`` is
+    its value at ``theta`` when the caller has it (then ``nll_of_theta`` runs only if a term is dead).
     Returns (θ, [(term, NLL before, NLL after), …]) with 1-based term numbers."""
     n, T = kern.n_joints, kern.n_tri
     theta = np.asarray(theta, dtype=np.float64).copy()
@@ -243,7 +244,9 @@ def lip_revive_dead_terms(kern: LIPKernel, theta, X, noise_var, nll_of_theta):
     dead = [i for i in range(n) if ratio[i].max() < LIP_DEAD_TERM_RATIO]
     rows = _kinetic_term_of_a(n)
     revived = []
-    current = float(nll_of_theta(theta))
+    if not dead:
+        return theta, revived
+    current = float(nll_of_theta(theta)) if current_nll is None else float(current_nll)
     for i in dead:
         best = (current, None)
         for c in LIP_REVIVE_GRID:
@@ -561,12 +564,15 @@ class GPInverseDynamics:
         t1 = time.perf_counter()
         revived = []
         if steps > 0:
+            # compiled once for every round of this fit (the first and any after a revival)
+            vg = jax.jit(jax.value_and_grad(lambda p: loss(p, jnp.arange(m)))) if self.optimizer == "lbfgs" else None
             res = gp.train(loss, params0, m, method=self.optimizer, max_steps=steps,
                            learning_rate=self.learning_rate, batch_size=self.batch_size, seed=seed,
-                           progress=self.progress, desc=f"fit {self.kernel}")
+                           progress=self.progress, desc=f"fit {self.kernel}", value_and_grad=vg)
             params, trace, used = res.params, list(res.trace), res.n_steps
             if self.kernel == "lip":
-                params, trace, used, revived = self._revive(kern, loss, expand, params, trace, used, X, m, steps, seed)
+                params, trace, used, revived = self._revive(kern, loss, expand, params, trace, used, X, m, steps,
+                                                            seed, vg)
         else:
             params, trace, used = np.asarray(params0), [float(loss(jnp.asarray(params0), jnp.arange(m)))], 0
         params = expand(np.asarray(params), np)
@@ -596,24 +602,33 @@ class GPInverseDynamics:
         self._build()
         return self
 
-    def _revive(self, kern, loss, expand, params, trace, used, X, m, steps, seed):
+    def _revive(self, kern, loss, expand, params, trace, used, X, m, steps, seed, vg=None):
         """Rounds of :func:`lip_revive_dead_terms` + continued optimisation (same optimiser, same
         step budget per round) while a round revives a term; the NLL trace runs on."""
         n_k = kern.n_params
         full = jnp.arange(m)
-        nll_k = jax.jit(lambda th, tail: loss(jnp.concatenate([th, tail]), full))
+        compiled = {}
+
+        def nll_k(th, tail):
+            # the forward NLL is compiled only when a dead term needs its restart grid searched
+            if "f" not in compiled:
+                compiled["f"] = jax.jit(lambda th, tail: loss(jnp.concatenate([th, tail]), full))
+            return compiled["f"](th, tail)
+
         revived = []
         for _ in range(LIP_REVIVE_ROUNDS):
             p = np.asarray(params, dtype=np.float64)
             noise_var = np.exp(2.0 * expand(p, np)[-kern.n_joints:])
             tail = jnp.asarray(p[n_k:])
-            theta, rev = lip_revive_dead_terms(kern, p[:n_k], X, noise_var, lambda th: nll_k(jnp.asarray(th), tail))
+            current = float(vg(jnp.asarray(p))[0]) if vg is not None else None
+            theta, rev = lip_revive_dead_terms(kern, p[:n_k], X, noise_var, lambda th: nll_k(jnp.asarray(th), tail),
+                                               current_nll=current)
             if not rev:
                 break
             revived += rev
             res = gp.train(loss, np.concatenate([theta, p[n_k:]]), m, method=self.optimizer, max_steps=steps,
                            learning_rate=self.learning_rate, batch_size=self.batch_size, seed=seed,
-                           progress=self.progress, desc=f"fit {self.kernel} (revived)")
+                           progress=self.progress, desc=f"fit {self.kernel} (revived)", value_and_grad=vg)
             params, used = res.params, used + res.n_steps
             trace = trace + list(res.trace)
         return params, trace, used, revived
