@@ -311,3 +311,17 @@ def test_inexact_alpha_star_is_handled():
     assert abs(a.certificate.duality_gap) <= 1e-6 * abs(a.objective_after)
     # And it agrees with the solve from the exact α*.
     assert a.objective_after == pytest.approx(solve_sdp(pr).objective_after, rel=1e-9)
+
+
+def test_dropping_inactive_blocks_keeps_the_optimum_and_shrinks_the_working_set(hard):
+    keep = solve_sdp(hard, max_add=5, drop_inactive=False)
+    drop = solve_sdp(hard, max_add=5, drop_inactive=True)
+    assert keep.succeeded and drop.succeeded
+    assert drop.objective_after == pytest.approx(keep.objective_after, rel=1e-7)
+    assert drop.max_violation <= 1e-9
+    np.testing.assert_allclose(drop.min_eig, keep.min_eig, atol=1e-7)
+    sizes_keep = [h["active_set_size"] for h in keep.info["history"]]
+    sizes_drop = [h["active_set_size"] for h in drop.info["history"]]
+    assert max(sizes_drop) < max(sizes_keep), (sizes_drop, sizes_keep)
+    # the blocks left at the end include every binding one
+    assert drop.info["active_set_size"] >= drop.n_active

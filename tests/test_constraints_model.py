@@ -119,6 +119,22 @@ def test_adaptive_respects_its_budget():
     assert rep.final_probe_min_eig < base.margin
 
 
+def test_adaptive_spreads_the_points_it_adds():
+    from pdgp.constraints.points import _dedupe, _spread
+
+    lo, hi = np.zeros(2), np.array([1.0, 10.0])
+    # worst first: three in one crowd near (0.1, 1), then one far away, then one near the crowd
+    cands = np.array([[0.10, 1.0], [0.11, 1.1], [0.12, 0.9], [0.90, 9.0], [0.15, 1.2]])
+    np.testing.assert_array_equal(_spread(cands, lo, hi, 2, 0.25), cands[[0, 3]])
+    np.testing.assert_array_equal(_spread(cands, lo, hi, 5, 0.25), cands[[0, 3]])
+    np.testing.assert_array_equal(_spread(cands, lo, hi, 3, 0.0), cands[:3])
+    # the separation is measured in the unit-cube-scaled box: 0.1 apart in y is 0.01 scaled
+    np.testing.assert_array_equal(_spread(np.array([[0.5, 5.0], [0.5, 5.1]]), lo, hi, 2, 0.005), [[0.5, 5.0], [0.5, 5.1]])
+    assert _spread(np.zeros((0, 2)), lo, hi, 3, 0.25).shape == (0, 2)
+    existing = np.array([[0.10, 1.0]])
+    np.testing.assert_array_equal(_dedupe(np.vstack([cands, cands[3:4]]), existing, 1e-9), cands[1:])
+
+
 def test_verify_model_reports_probe_and_constraint_points(model):
     new, res = constrain(model, points="random:50", seed=0)
     rep = verify_model(new, probe=5_000, seed=1)

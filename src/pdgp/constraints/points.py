@@ -3,8 +3,14 @@
 Adaptive placement: constraints only hold at the chosen configurations, so after each solve a
 large seeded random probe of the box (evaluated in chunks, λ_min of M̂(q) only) plus a few steps of
 bounded local minimisation of λ_min from the worst probe points looks for configurations with
-λ_min(M̂) < ε; the worst few are added and the problem re-solved, warm-started from the previous
-active set, until a probe finds nothing below ``accept`` or a budget is spent.
+λ_min(M̂) < ε; up to ``add_per_round`` of them are added and the problem re-solved, warm-started
+from the previous active set, until a probe finds nothing below ``accept`` or a budget is spent.
+
+The points added in a round are spread out: taken worst first, a violation closer than
+``min_separation`` (in the box scaled to the unit cube) to one already taken this round is skipped.
+Why: the worst probe points crowd into the one most violated region, and ten constraints there
+fix one region per round; measured on the Panda model, 10 rounds × 10 crowded points (140 in all)
+left a probe minimum of −0.10.
 """
 
 from __future__ import annotations
@@ -20,6 +26,11 @@ from pdgp.constraints._linalg import min_eigs
 from pdgp.constraints.problem import Problem
 from pdgp.constraints.result import ConstraintResult
 from pdgp.errors import PdgpError
+
+
+#: points added per adaptive round, and their least spacing in the unit-cube-scaled box
+DEFAULT_ADD_PER_ROUND = 40
+DEFAULT_MIN_SEPARATION = 0.25
 
 
 def random_points(n_points: int, lower, upper, seed: int = 0) -> np.ndarray:
@@ -116,8 +127,9 @@ def solve_adaptive(
     n_initial: int = 50,
     probe: int = 100_000,
     chunk: int = 256,
-    add_per_round: int = 10,
+    add_per_round: int = DEFAULT_ADD_PER_ROUND,
     refine: int = 5,
+    min_separation: float = DEFAULT_MIN_SEPARATION,
     max_rounds: int = 10,
     max_points: int = 2000,
     accept: float | None = None,
@@ -135,6 +147,8 @@ def solve_adaptive(
         initial_points: starting points (default: `n_initial` random points).
         probe: probe size per round (≥ 1e5 to claim a pass in the issue's sense).
         add_per_round: most points added per round; refine: local searches per round.
+        min_separation: least distance, in the unit-cube-scaled box, between points added in one
+            round (0: plain worst-first).
         max_rounds, max_points: budget.
         accept: a probe passes when its min eigenvalue is ≥ accept; default ε/2, because the
             constraint holds exactly at the points and λ_min may dip slightly between them.
@@ -168,8 +182,13 @@ def solve_adaptive(
         qs = lo + (hi - lo) * rng.random((int(probe), lo.size))
         inertia = inertia_for(result.alpha) if inertia_for is not None else None
         vals = probe_min_eigs(maps_at, result.alpha, qs, chunk if inertia is None else 4096, inertia)
-        worst = np.argsort(vals)[: max(refine, add_per_round)]
-        cand_q, cand_v = qs[worst], vals[worst]
+        order = np.argsort(vals)
+        worst = order[: max(refine, add_per_round)]
+        # every violation is a candidate, so that a spread-out choice can reach past the crowd
+        viol = order[vals[order] < eps]
+        pool = np.union1d(worst, viol[: max(50 * add_per_round, 1000)])
+        pool = pool[np.argsort(vals[pool])]
+        cand_q, cand_v = qs[pool], vals[pool]
         if refine > 0:
             rq, rv = refine_worst(maps_at, result.alpha, qs[worst[:refine]], lo, hi)
             cand_q = np.concatenate([rq, cand_q])
@@ -185,7 +204,8 @@ def solve_adaptive(
             break
         below = np.argsort(cand_v)
         below = below[cand_v[below] < eps]
-        new = _dedupe(cand_q[below], pts, tol=1e-9 * float(np.max(hi - lo) or 1.0))[:add_per_round]
+        new = _dedupe(cand_q[below], pts, tol=1e-9 * float(np.max(hi - lo) or 1.0))
+        new = _spread(new, lo, hi, add_per_round, min_separation)
         new = new[: max(0, max_points - pts.shape[0])]
         if new.shape[0] == 0:
             break
@@ -195,14 +215,35 @@ def solve_adaptive(
     return result, pts, report
 
 
+def _spread(cands: np.ndarray, lo: np.ndarray, hi: np.ndarray, k: int, min_separation: float) -> np.ndarray:
+    """At most k of `cands` (ordered best first), each at least `min_separation` from those
+    already taken, distances measured in the box scaled to the unit cube."""
+    if cands.shape[0] == 0 or min_separation <= 0:
+        return cands[:k]
+    width = np.where(hi > lo, hi - lo, 1.0)
+    u = (cands - lo) / width
+    taken = [0]
+    for i in range(1, u.shape[0]):
+        if len(taken) >= k:
+            break
+        if np.min(np.linalg.norm(u[taken] - u[i], axis=1)) >= min_separation:
+            taken.append(i)
+    return cands[taken]
+
+
 def _dedupe(cands: np.ndarray, existing: np.ndarray, tol: float) -> np.ndarray:
-    keep = []
-    pool = [p for p in existing]
-    for c in cands:
-        if all(np.max(np.abs(c - p)) > tol for p in pool):
-            keep.append(c)
-            pool.append(c)
-    return np.array(keep).reshape(-1, existing.shape[1])
+    """`cands` less those within `tol` (max-norm) of an existing point or of an earlier candidate."""
+    cands = np.asarray(cands, dtype=float).reshape(-1, existing.shape[1])
+    far = np.ones(cands.shape[0], dtype=bool)
+    for start in range(0, cands.shape[0], 256):
+        block = cands[start:start + 256]
+        if existing.shape[0]:
+            far[start:start + 256] = np.abs(block[:, None, :] - existing[None]).max(axis=2).min(axis=1) > tol
+    keep: list[int] = []
+    for i in np.flatnonzero(far):
+        if not keep or np.abs(cands[keep] - cands[i]).max(axis=1).min() > tol:
+            keep.append(int(i))
+    return cands[keep]
 
 
 def verify_model(model, probe: int = 100_000, seed: int = 0, chunk: int = 4096) -> dict[str, Any]:

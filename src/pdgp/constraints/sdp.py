@@ -44,16 +44,30 @@ from pdgp.constraints.result import Certificate, ConstraintResult
 DEFAULT_FEAS_TOL = 1e-9
 
 #: Relative duality gap accepted as "converged": the objective is certified within this fraction of
-#: the global optimum. J is evaluated through K with cond(K + D) up to ~1e11 (see the model's
-#: noise floor), so 1e-6 sits at the round-off of the evaluation itself (the Panda's adaptive
-#: solve stopped at 1.8e-6 with max violation 0).
-DEFAULT_GAP_TOL = 1e-5
+#: the global optimum (SCS's default accuracy). Two floors sit below it: J is evaluated through K
+#: with cond(K + D) up to ~1e11 (see the model's noise floor; the Panda's adaptive solve stopped at
+#: 1.8e-6 with max violation 0), and a margin-shift retry (an interior point that misses an LMI by
+#: more than feas_tol is re-solved with ε raised by twice the miss) costs shift · Σ tr Λ_r, which the
+#: certificate counts against the original ε: measured 3.7e-5 relative on the quick-mode Panda model
+#: (shift 1.7e-8, Σ tr Λ_r ≈ 4e7), where a 1e-5 tolerance reported an optimal α as failed.
+DEFAULT_GAP_TOL = 1e-4
 
 #: Blocks added per constraint-generation round (the most violated first). Most blocks are
 #: inactive at the optimum (40 of 200 on the Panda), and a sub-problem's cost grows like its size
-#: cubed: adding all 135 blocks violated at α* ran past 300 s in its first sub-problem, adding 10 per
-#: round converged in 5 rounds and 5.8 s.
-DEFAULT_MAX_ADD = 10
+#: cubed: adding all 135 blocks violated at α* ran past 300 s in its first sub-problem. With
+#: inactive blocks dropped between rounds (``drop_inactive``) the working set stays near the true
+#: active set, so 25 per round is affordable: random:400 on the Panda model took 4 rounds and 14 s
+#: against 7 rounds and 17 s with 10 per round (20 s without dropping), measured in one process.
+DEFAULT_MAX_ADD = 25
+
+#: A working-set block is dropped between rounds when tr Λ_r ≤ DROP_RTOL · max_r tr Λ_r.
+DROP_RTOL = 1e-9
+
+
+def _diag_svec(n: int) -> np.ndarray:
+    """Positions of the diagonal entries in an svec of an n×n matrix."""
+    return np.flatnonzero(svec(np.eye(n)) != 0)
+
 
 #: A Farkas certificate is accepted when it rules out every α with J(α) − J* below this factor
 #: times (1 + |J*|) (noise-whitened units): far beyond any α a user would accept.
@@ -81,6 +95,7 @@ def solve_sdp(
     ipm_max_iter: int = 100,
     time_limit: float | None = None,
     gap_tol: float = DEFAULT_GAP_TOL,
+    drop_inactive: bool = True,
 ) -> ConstraintResult:
     """Global optimum of the convex constrained problem, with a duality certificate.
 
@@ -99,6 +114,8 @@ def solve_sdp(
             "iteration_limit".
         gap_tol: largest accepted |duality gap| / max(1, |objective|) for "converged"
             (default `DEFAULT_GAP_TOL`).
+        drop_inactive: between rounds, drop from the working set the blocks whose multiplier
+            trace is below `DROP_RTOL` × the largest (they are re-added if violated again).
     """
     if backend not in ("ipm", "clarabel"):
         from pdgp.errors import PdgpError
@@ -184,6 +201,7 @@ def solve_sdp(
     message = ""
     alpha = alpha_star.copy()
     lam = np.zeros(0)
+    lam_rows = np.zeros(0, dtype=np.intp)
     eig = eig0
     history = []
     # Interior-point sub-solutions may miss an LMI by ~1e-10 relative; if the verified violation
@@ -212,7 +230,7 @@ def solve_sdp(
             status = "failed"
             message = f"sub-problem solver failed in round {rounds}: {sub['detail']}"
             break
-        lam = sub["lam"]
+        lam, lam_rows = sub["lam"], rows
         u = 0.5 * (bs.T @ lam)
         alpha = alpha_c + wh.w @ u
         eig = block_min_eigs(problem, alpha)
@@ -240,6 +258,13 @@ def solve_sdp(
         new = new[np.argsort(eig[new])]
         if max_add is not None:
             new = new[:max_add]
+        if drop_inactive:
+            # Blocks whose multiplier vanished are not binding: dropping them keeps the sub-problem
+            # near the size of the true active set (a sub-problem costs ~ its size cubed). They stay
+            # in the full problem, so a dropped block that becomes violated again is re-added.
+            tr = lam.reshape(-1, t)[:, _diag_svec(n)].sum(axis=1)
+            keep = tr > DROP_RTOL * max(float(tr.max()), 1e-300)
+            active = [r for r, k in zip(active, keep) if k]
         active.extend(int(r) for r in new)
 
     viol = max_violation(problem, eig)
@@ -247,13 +272,39 @@ def solve_sdp(
     after = scale * (base + inc)
     cert = None
     if lam.size:
-        rows = np.array(active[: lam.size // t], dtype=np.intp)
+        rows = lam_rows
         cert = _optimality_certificate(lam, whitened(rows), h_all[rows].reshape(-1), n, inc, base - offset,
                                        scale, viol, u, offset)
+    def gap_ok(c):
+        return c is not None and abs(c.duality_gap) <= gap_tol * max(1.0, abs(c.primal_objective))
+
+    if status == "converged" and backend == "ipm" and not gap_ok(cert):
+        # A stalled interior point (accepted as good enough for the sub-problem) can leave
+        # multipliers too inexact for the certificate; one Clarabel solve of the final set polishes
+        # them, and it is kept only if it is feasible and closes the gap.
+        rows = lam_rows
+        bs = whitened(rows)
+        remaining = None if deadline is None else deadline - time.perf_counter()
+        sub = _clarabel_primal(bs, (h_all[rows] - shift * eye_svec).reshape(-1), n, ipm_tol, remaining) \
+            if remaining is None or remaining > 0 else {"status": "time_limit", "iterations": 0}
+        total_iters += sub["iterations"]
+        if sub["status"] == "ok":
+            u_p = 0.5 * (bs.T @ sub["lam"])
+            alpha_p = alpha_c + wh.w @ u_p
+            eig_p = block_min_eigs(problem, alpha_p)
+            viol_p = max_violation(problem, eig_p)
+            inc_p = objective_increment(problem, alpha_p)
+            cert_p = _optimality_certificate(sub["lam"], bs, h_all[rows].reshape(-1), n, inc_p, base - offset,
+                                             scale, viol_p, u_p, offset)
+            history.append({"round": rounds, "active_set_size": len(active), "polish": "clarabel",
+                            "duality_gap": cert_p.duality_gap})
+            if viol_p <= feas_tol and gap_ok(cert_p):
+                lam, u, alpha, eig, viol, inc, cert = sub["lam"], u_p, alpha_p, eig_p, viol_p, inc_p, cert_p
+                after = scale * (base + inc)
     if status == "converged" and viol > feas_tol:
         status = "failed"
         message = f"verified max violation {viol:.3e} exceeds feas_tol {feas_tol:.1e}"
-    if status == "converged" and (cert is None or abs(cert.duality_gap) > gap_tol * max(1.0, abs(cert.primal_objective))):
+    if status == "converged" and not gap_ok(cert):
         status = "failed"
         message = (f"duality gap {cert.duality_gap if cert else float('nan'):.3e} exceeds gap_tol {gap_tol:.1e} "
                    f"relative to the objective")
