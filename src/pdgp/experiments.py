@@ -55,7 +55,7 @@ class ReproduceConfig:
     def quick_mode(**overrides) -> "ReproduceConfig":
         base = ReproduceConfig(
             n_test=10, n_control=3, control_seconds=10.0, subset=80, train_steps=20,
-            adaptive_probe=20_000, adaptive_rounds=3, solver_time_limit=None, solver_max_rounds=10, quick=True,
+            adaptive_probe=10_000, adaptive_rounds=3, solver_time_limit=None, solver_max_rounds=10, quick=True,
         )
         return replace(base, **overrides)
 
