@@ -325,3 +325,25 @@ def test_dropping_inactive_blocks_keeps_the_optimum_and_shrinks_the_working_set(
     assert max(sizes_drop) < max(sizes_keep), (sizes_drop, sizes_keep)
     # the blocks left at the end include every binding one
     assert drop.info["active_set_size"] >= drop.n_active
+
+
+def test_callback_kernels_are_called_in_padded_chunks():
+    """Inside Ipopt's callbacks the compiled kernels run CALLBACK_CHUNK blocks per call (a single
+    call over 250 blocks hung there); the chunked result equals one unchunked call."""
+    from pdgp.constraints.ipopt import CALLBACK_CHUNK, _chunked, _constraint_kernels, _references
+
+    n, nb = 4, 2 * CALLBACK_CHUNK + 5
+    rng = np.random.default_rng(3)
+    a = rng.standard_normal((nb, n, n))
+    x = a @ a.transpose(0, 2, 1) + 0.1 * np.eye(n)
+    v, ref = svec(x), _references(x, "minors", "reference")
+    f, jac, _ = _constraint_kernels("minors", "reference", n, hessian=False)
+    shapes = []
+
+    def spy(vv, rr):
+        shapes.append(vv.shape)
+        return jac(vv, rr)
+
+    np.testing.assert_allclose(_chunked(spy, v, ref), np.asarray(jac(v, ref)), rtol=1e-12, atol=1e-14)
+    assert set(shapes) == {(CALLBACK_CHUNK, v.shape[1])} and len(shapes) == 3
+    np.testing.assert_allclose(_chunked(f, v, ref), np.asarray(f(v, ref)), rtol=1e-12)

@@ -164,6 +164,26 @@ def _minor_derivatives(x: np.ndarray, d: int) -> tuple[np.ndarray, np.ndarray, n
     return det, grad.reshape(b, n * n), hess.reshape(b, n * n, n * n)
 
 
+#: Blocks per call of the compiled constraint kernels inside Ipopt's callbacks. Measured with
+#: cyipopt-wheels 1.7.0.dev0 and jaxlib 0.10.2: one vmapped call over the Panda's 250 blocks never
+#: returns inside a callback (every XLA worker thread parks on a futex, the process idles forever),
+#: while the same call outside Ipopt takes 2 s and calls of at most 16 blocks work inside it. The
+#: last chunk is padded, so every call has one shape and compiles once.
+CALLBACK_CHUNK = 16
+
+
+def _chunked(fn, v: np.ndarray, *per_block: np.ndarray) -> np.ndarray:
+    """fn(v, *per_block) over the leading (block) axis, CALLBACK_CHUNK blocks per call."""
+    nb = v.shape[0]
+    pad = (-nb) % CALLBACK_CHUNK
+    if pad:
+        v = np.concatenate([v, np.repeat(v[-1:], pad, axis=0)])
+        per_block = tuple(np.concatenate([a, np.repeat(a[-1:], pad, axis=0)]) for a in per_block)
+    parts = [np.asarray(fn(v[i:i + CALLBACK_CHUNK], *(a[i:i + CALLBACK_CHUNK] for a in per_block)))
+             for i in range(0, v.shape[0], CALLBACK_CHUNK)]
+    return np.concatenate(parts)[:nb]
+
+
 class _Nlp:
     """cyipopt callbacks; arrays precomputed once, JAX only for the per-block constraint maths."""
 
@@ -204,13 +224,13 @@ class _Nlp:
         return self.grad_star + 2.0 * (self.h @ (x - self.p.alpha_star))
 
     def constraints(self, x):
-        return np.asarray(self.f(self._v(x), self.ref)).reshape(-1)
+        return _chunked(self.f, self._v(x), self.ref).reshape(-1)
 
     def jacobianstructure(self):
         return self.jac_rows, self.jac_cols
 
     def jacobian(self, x):
-        jv = np.asarray(self.jac(self._v(x), self.ref))  # (B, nc, t)
+        jv = _chunked(self.jac, self._v(x), self.ref)  # (B, nc, t)
         return np.einsum("bct,btp->bcp", jv, self.sv, optimize=True).reshape(-1)
 
     def hessianstructure(self):
@@ -219,7 +239,7 @@ class _Nlp:
     def hessian(self, x, lagrange, obj_factor):
         mu = np.asarray(lagrange).reshape(-1, self.nc)
         if self.kind == "eig":
-            hv = np.asarray(self.hess(self._v(x), self.ref, mu))  # (B, t, t)
+            hv = _chunked(self.hess, self._v(x), self.ref, mu)  # (B, t, t)
         else:
             hv = self._minors_weighted_hessian(self._v(x), mu)
         hv = np.nan_to_num(hv, nan=0.0, posinf=0.0, neginf=0.0)
