@@ -64,11 +64,6 @@ DEFAULT_MAX_ADD = 25
 DROP_RTOL = 1e-9
 
 
-def _diag_svec(n: int) -> np.ndarray:
-    """Positions of the diagonal entries in an svec of an n×n matrix."""
-    return np.flatnonzero(svec(np.eye(n)) != 0)
-
-
 #: A Farkas certificate is accepted when it rules out every α with J(α) − J* below this factor
 #: times (1 + |J*|) (noise-whitened units): far beyond any α a user would accept.
 INFEASIBILITY_RADIUS_FACTOR = 1e8
@@ -210,6 +205,26 @@ def solve_sdp(
     shift_retries = 0
     eye_svec = svec(np.eye(n))
     deadline = None if time_limit is None else t0 + time_limit
+
+    def from_multipliers(lam_, bs_):
+        """α (and its u, block eigenvalues) from sub-problem multipliers on blocks with maps bs_."""
+        u_ = 0.5 * (bs_.T @ lam_)
+        alpha_ = alpha_c + wh.w @ u_
+        return u_, alpha_, block_min_eigs(problem, alpha_)
+
+    def certify(lam_, rows_, u_, alpha_, eig_):
+        """(max violation, J increment, optimality certificate or None) of a candidate α."""
+        viol_ = max_violation(problem, eig_)
+        inc_ = objective_increment(problem, alpha_)
+        cert_ = None
+        if lam_.size:
+            cert_ = _optimality_certificate(lam_, whitened(rows_), h_all[rows_].reshape(-1), n, inc_,
+                                            base - offset, scale, viol_, u_, offset)
+        return viol_, inc_, cert_
+
+    def gap_ok(c):
+        return c is not None and abs(c.duality_gap) <= gap_tol * max(1.0, abs(c.primal_objective))
+
     while True:
         rounds += 1
         rows = np.array(active, dtype=np.intp)
@@ -231,9 +246,7 @@ def solve_sdp(
             message = f"sub-problem solver failed in round {rounds}: {sub['detail']}"
             break
         lam, lam_rows = sub["lam"], rows
-        u = 0.5 * (bs.T @ lam)
-        alpha = alpha_c + wh.w @ u
-        eig = block_min_eigs(problem, alpha)
+        u, alpha, eig = from_multipliers(lam, bs)
         outside = np.ones(problem.n_blocks, dtype=bool)
         outside[rows] = False
         new = np.flatnonzero(outside & (eig < add_below))
@@ -262,45 +275,29 @@ def solve_sdp(
             # Blocks whose multiplier vanished are not binding: dropping them keeps the sub-problem
             # near the size of the true active set (a sub-problem costs ~ its size cubed). They stay
             # in the full problem, so a dropped block that becomes violated again is re-added.
-            tr = lam.reshape(-1, t)[:, _diag_svec(n)].sum(axis=1)
+            tr = lam.reshape(-1, t) @ eye_svec  # tr Λ_r = ⟨svec Λ_r, svec I⟩
             keep = tr > DROP_RTOL * max(float(tr.max()), 1e-300)
             active = [r for r, k in zip(active, keep) if k]
         active.extend(int(r) for r in new)
 
-    viol = max_violation(problem, eig)
-    inc = objective_increment(problem, alpha)
-    after = scale * (base + inc)
-    cert = None
-    if lam.size:
-        rows = lam_rows
-        cert = _optimality_certificate(lam, whitened(rows), h_all[rows].reshape(-1), n, inc, base - offset,
-                                       scale, viol, u, offset)
-    def gap_ok(c):
-        return c is not None and abs(c.duality_gap) <= gap_tol * max(1.0, abs(c.primal_objective))
-
+    viol, inc, cert = certify(lam, lam_rows, u if lam.size else None, alpha, eig)
     if status == "converged" and backend == "ipm" and not gap_ok(cert):
         # A stalled interior point (accepted as good enough for the sub-problem) can leave
         # multipliers too inexact for the certificate; one Clarabel solve of the final set polishes
         # them, and it is kept only if it is feasible and closes the gap.
-        rows = lam_rows
-        bs = whitened(rows)
+        bs = whitened(lam_rows)
         remaining = None if deadline is None else deadline - time.perf_counter()
-        sub = _clarabel_primal(bs, (h_all[rows] - shift * eye_svec).reshape(-1), n, ipm_tol, remaining) \
+        sub = _clarabel_primal(bs, (h_all[lam_rows] - shift * eye_svec).reshape(-1), n, ipm_tol, remaining) \
             if remaining is None or remaining > 0 else {"status": "time_limit", "iterations": 0}
         total_iters += sub["iterations"]
         if sub["status"] == "ok":
-            u_p = 0.5 * (bs.T @ sub["lam"])
-            alpha_p = alpha_c + wh.w @ u_p
-            eig_p = block_min_eigs(problem, alpha_p)
-            viol_p = max_violation(problem, eig_p)
-            inc_p = objective_increment(problem, alpha_p)
-            cert_p = _optimality_certificate(sub["lam"], bs, h_all[rows].reshape(-1), n, inc_p, base - offset,
-                                             scale, viol_p, u_p, offset)
+            u_p, alpha_p, eig_p = from_multipliers(sub["lam"], bs)
+            viol_p, inc_p, cert_p = certify(sub["lam"], lam_rows, u_p, alpha_p, eig_p)
             history.append({"round": rounds, "active_set_size": len(active), "polish": "clarabel",
                             "duality_gap": cert_p.duality_gap})
             if viol_p <= feas_tol and gap_ok(cert_p):
                 lam, u, alpha, eig, viol, inc, cert = sub["lam"], u_p, alpha_p, eig_p, viol_p, inc_p, cert_p
-                after = scale * (base + inc)
+    after = scale * (base + inc)
     if status == "converged" and viol > feas_tol:
         status = "failed"
         message = f"verified max violation {viol:.3e} exceeds feas_tol {feas_tol:.1e}"
