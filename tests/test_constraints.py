@@ -237,7 +237,7 @@ def test_block_singular_for_every_alpha_is_certified_by_the_pre_check():
 
 
 def test_iteration_limits_are_reported(hard):
-    res = solve_sdp(hard, max_rounds=1, max_add=1)
+    res = solve_sdp(hard, max_rounds=1, max_add=1, warm_start=None)
     assert res.status == "iteration_limit" and not res.succeeded
     res = solve_ipopt(hard, "minors", max_iter=2)
     assert res.status == "iteration_limit" and not res.succeeded
@@ -314,8 +314,8 @@ def test_inexact_alpha_star_is_handled():
 
 
 def test_dropping_inactive_blocks_keeps_the_optimum_and_shrinks_the_working_set(hard):
-    keep = solve_sdp(hard, max_add=5, drop_inactive=False)
-    drop = solve_sdp(hard, max_add=5, drop_inactive=True)
+    keep = solve_sdp(hard, max_add=5, drop_inactive=False, warm_start=None)
+    drop = solve_sdp(hard, max_add=5, drop_inactive=True, warm_start=None)
     assert keep.succeeded and drop.succeeded
     assert drop.objective_after == pytest.approx(keep.objective_after, rel=1e-7)
     assert drop.max_violation <= 1e-9
@@ -325,6 +325,19 @@ def test_dropping_inactive_blocks_keeps_the_optimum_and_shrinks_the_working_set(
     assert max(sizes_drop) < max(sizes_keep), (sizes_drop, sizes_keep)
     # the blocks left at the end include every binding one
     assert drop.info["active_set_size"] >= drop.n_active
+
+
+def test_cut_warm_start_keeps_the_optimum_and_needs_fewer_block_rounds(hard):
+    """Eigenvector cuts choose the first working set; the exact rounds still certify the optimum."""
+    cold = solve_sdp(hard, warm_start=None, max_add=5)
+    warm = solve_sdp(hard, max_add=5)
+    assert cold.succeeded and warm.succeeded
+    assert warm.info["warm_start"] == "cuts" and warm.info["cut_iterations"] >= 1
+    assert warm.objective_after == pytest.approx(cold.objective_after, rel=1e-7)
+    assert warm.max_violation <= 1e-9
+    assert abs(warm.certificate.duality_gap) <= 1e-6 * abs(warm.objective_after)
+    np.testing.assert_allclose(warm.alpha, cold.alpha, rtol=0, atol=1e-6 * np.abs(cold.alpha).max())
+    assert warm.info["rounds"] < cold.info["rounds"], (warm.info["history"], cold.info["history"])
 
 
 def test_callback_kernels_are_called_in_padded_chunks():

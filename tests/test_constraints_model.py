@@ -146,3 +146,18 @@ def test_verify_model_reports_probe_and_constraint_points(model):
     assert raw["probe_nonpositive"] > 0 and "constraint_points" not in raw
     with pytest.raises(PdgpError, match="probe"):
         verify_model(model, probe=0)
+
+
+def test_a_model_shares_its_whitening_across_constraint_sets():
+    """The whitening depends only on (K, noise): the second constraint set on the same model reuses
+    it, and the optimum is the one a model without the cache finds."""
+    sm = make_synthetic(n=3, noise=0.2, seed=1)
+    cached = FakeModel(sm)
+    cached._constraint_cache = {}
+    _, first = constrain(cached, points="random:60", seed=3)
+    _, second = constrain(cached, points="random:80", seed=4)
+    _, fresh = constrain(FakeModel(sm), points="random:80", seed=4)
+    assert first.succeeded and second.succeeded and fresh.succeeded
+    assert not first.info["whitening_cached"] and second.info["whitening_cached"]
+    assert not fresh.info["whitening_cached"]
+    np.testing.assert_array_equal(second.alpha, fresh.alpha)

@@ -587,6 +587,7 @@ class GPInverseDynamics:
         K = self._compute_gram()
         alpha, _ = gp.posterior_alpha(K, jnp.asarray(y), jnp.asarray(self.noise_variances()))
         self._gram = np.asarray(K)
+        self._constraint_cache = {}  # what `pdgp.constraints.constrain` derives from (K, noise) alone
         self.alpha_unconstrained_ = np.asarray(alpha)
         self.alpha_ = self.alpha_unconstrained_.copy()
         self.constraints_ = {}
@@ -939,5 +940,6 @@ def load_model(path) -> GPInverseDynamics:
     model.constraints_ = header.get("constraints", {}) or {}
     model.fit_info_ = header.get("fit", {}) or {}
     model._gram = None
+    model._constraint_cache = {}
     model._build()
     return model

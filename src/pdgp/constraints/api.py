@@ -149,6 +149,12 @@ def constrain(
         np.zeros((0, n, n, np.asarray(model.alpha_unconstrained_).size)), margin,
         alpha_star=np.asarray(model.alpha_unconstrained_, dtype=float),
     )
+    # The whitening (one P×P eigen-decomposition, ~1 s on the Panda) depends only on K and the
+    # noise, which a model shares with its `with_alpha` copies: several constraint sets on one
+    # model decompose K once.
+    shared = getattr(model, "_constraint_cache", None)
+    if isinstance(shared, dict):
+        object.__setattr__(base, "cache", shared)
     report: AdaptiveReport | None = None
     asymmetry = 0.0
     if isinstance(spec, str):

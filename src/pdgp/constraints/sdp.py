@@ -14,11 +14,19 @@ the span of the *active* blocks' maps. Eliminating u leaves the small dual over 
 (λ = svec(Λ), m = 28·|S| unknowns for 7 joints) solved by a dense interior-point method (`_ipm`,
 with Clarabel as fallback and infeasibility oracle).
 
-Constraint generation. Start with the blocks α* violates; solve; check *every* block at the new α
+Constraint generation. Start with a working set of blocks; solve; check *every* block at the new α
 by eigen-decomposition; add those violated; repeat until none is. Each sub-problem is a relaxation
 of the full problem, so when its solution is feasible for all N_c blocks it is the global optimum,
 and the multipliers (zero outside S) are a dual certificate for the full problem: the duality gap
 is ⟨Λ, M̂(α) − εI⟩ up to round-off, and is recomputed from the returned α.
+
+Warm start. The first working set comes from eigenvector cuts (`_cut_warm_start`): each
+eigenvector v of a violated M̂_r gives the exact linear inequality vᵀM̂_r(α)v ≥ ε, and projecting
+onto a few hundred of them is a cheap QP. A few such projections find the blocks that bind at the
+optimum, so the exact rounds start from the right set. On the Panda model (random:400, measured in
+one process): 1 exact round on 50 blocks instead of 4 rounds growing from 25 to 67 blocks, and
+5.6 s instead of 13.6 s in total, the same optimum to 1e-9 relative. Without the warm start
+(``warm_start=None``) the first set is the most violated blocks at α*.
 """
 
 from __future__ import annotations
@@ -91,6 +99,7 @@ def solve_sdp(
     time_limit: float | None = None,
     gap_tol: float = DEFAULT_GAP_TOL,
     drop_inactive: bool = True,
+    warm_start: str | None = "cuts",
 ) -> ConstraintResult:
     """Global optimum of the convex constrained problem, with a duality certificate.
 
@@ -111,7 +120,13 @@ def solve_sdp(
             (default `DEFAULT_GAP_TOL`).
         drop_inactive: between rounds, drop from the working set the blocks whose multiplier
             trace is below `DROP_RTOL` × the largest (they are re-added if violated again).
+        warm_start: "cuts" (default: the first working set from eigenvector cuts, see the module
+            docstring) or None (the `max_add` most violated blocks at α*).
     """
+    if warm_start not in ("cuts", None):
+        from pdgp.errors import PdgpError
+
+        raise PdgpError(f"warm_start: expected 'cuts' or None, got {warm_start!r}")
     if backend not in ("ipm", "clarabel"):
         from pdgp.errors import PdgpError
 
@@ -189,6 +204,14 @@ def solve_sdp(
     order = violated0[np.argsort(eig0[violated0])]
     if max_add is not None:
         order = order[:max_add]
+    t_c = time.perf_counter()
+    cut_iters = 0
+    if warm_start == "cuts":
+        cut_rows, cut_iters, _ = _cut_warm_start(problem, wh.w, alpha_c, problem.maps @ alpha_c,
+                                                 deadline=None if time_limit is None else t0 + time_limit)
+        if cut_rows.size:
+            order = cut_rows
+    t_cuts = time.perf_counter() - t_c
     active = list(dict.fromkeys([int(r) for r in (initial_active if initial_active is not None else [])] + [int(r) for r in order]))
     total_iters = 0
     rounds = 0
@@ -321,7 +344,8 @@ def solve_sdp(
         certificate=cert,
         info={"rounds": rounds, "active_set_size": len(active), "rank": wh.rank, "history": history,
               "backend": backend, "margin_shift": shift,
-              "whitening_s": t_whiten, "whitening_cached": cached, "subproblem_s": t_sub},
+              "whitening_s": t_whiten, "whitening_cached": cached, "subproblem_s": t_sub,
+              "warm_start": warm_start, "cut_iterations": cut_iters, "cut_s": t_cuts},
         **common,
     )
 
@@ -508,3 +532,54 @@ def _infeasible_result(problem, ray, bs, h, rows, iters, rounds, t0, common, sub
         info={"rounds": rounds, "active_set_size": int(rows.size), "detected_by": sub.get("detail", "")},
         **common,
     )
+
+
+def _cut_warm_start(problem: Problem, w: np.ndarray, alpha_c: np.ndarray, m_c: np.ndarray, *,
+                    max_iter: int = 20, per_round: int = 100, rtol: float = 1e-2, deadline=None):
+    """Blocks likely active at the optimum, from an outer approximation by eigenvector cuts.
+
+    Every eigenvector v of M̂_r(α) gives a valid linear cut vᵀM̂_r(α)v ≥ ε of the r-th LMI (exact,
+    because M̂ is linear in α). Projecting onto a few hundred cuts is a QP over the nonnegative
+    orthant (the 1×1 case of `solve_dual_qp`), cheap next to a sub-problem over whole 7×7 blocks;
+    repeated from each new α with the violated blocks' eigenvectors below ε (cuts whose multiplier
+    vanished are dropped) it approaches the optimum from outside. It only chooses the initial
+    working set: the exact rounds that follow certify the result, so the tolerances here are loose.
+
+    Returns (block indices with a positive cut multiplier, iterations, the last α).
+    """
+    eps = problem.margin
+    maps = problem.maps
+    rows = np.zeros(0, dtype=np.intp)
+    cuts = np.zeros((0, w.shape[1]))
+    h = np.zeros(0)
+    mu = np.zeros(0)
+    alpha = alpha_c
+    it = 0
+    for it in range(1, max_iter + 1):
+        wv, vv = np.linalg.eigh(maps @ alpha)
+        bad = np.flatnonzero(wv[:, 0] < eps - rtol * eps)
+        if bad.size == 0 or (deadline is not None and time.perf_counter() > deadline):
+            break
+        bad = bad[np.argsort(wv[bad, 0])][:per_round]
+        b_idx, j_idx = np.nonzero(wv[bad] < eps)
+        new_rows = bad[b_idx]
+        vecs = vv[new_rows, :, j_idx]  # (c, n)
+        quad = np.concatenate([np.einsum("ci,cijp,cj->cp", vecs[s:s + 64], maps[new_rows[s:s + 64]], vecs[s:s + 64],
+                                         optimize=True) for s in range(0, new_rows.size, 64)])
+        new_c = quad @ w
+        new_h = np.einsum("ci,cij,cj->c", vecs, m_c[new_rows], vecs) - eps
+        if mu.size:
+            keep = mu > 1e-9 * max(float(mu.max()), 1e-300)
+            rows, cuts, h = rows[keep], cuts[keep], h[keep]
+        rows = np.concatenate([rows, new_rows])
+        cuts = np.concatenate([cuts, new_c])
+        h = np.concatenate([h, new_h])
+        res = solve_dual_qp(cuts @ cuts.T, h, 1, tol=1e-10, max_iter=100, deadline=deadline)
+        if res.status not in ("converged", "stalled"):
+            break
+        mu = np.clip(res.lam, 0.0, None)
+        alpha = alpha_c + w @ (0.5 * (cuts.T @ mu))
+    if mu.size == 0:
+        return np.zeros(0, dtype=np.intp), it, alpha
+    keep = mu > 1e-9 * max(float(mu.max()), 1e-300)
+    return np.unique(rows[keep]), it, alpha
