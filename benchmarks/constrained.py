@@ -14,6 +14,12 @@ Model: ``--model`` loads a fitted LIP model (`pdgp fit ...`); without it a Panda
 problem is used (P = 1750 = 7 × 250, n = 7, feature model from `pdgp.constraints.synthetic`; the
 "train" set is 250 random points) and the JSON says so.
 
+SDP timing: the SDP is solved ``--sdp-repeats`` times (default 5), each on a fresh copy of the
+problem so that the whitening (one P×P eigen-decomposition, shared by a model's constraint sets in
+the pipeline) is timed every time; ``time_s`` is the median, ``whitening_s`` its median share. A
+row "sdp-cold" (the same solver without the eigenvector-cut warm start) is measured the same way
+with ``--sdp-cold``, as the before/after reference for the warm start.
+
 Ipopt caps: on the full problem an Ipopt iteration factorises a dense KKT system of ~4500 rows, so
 each Ipopt run is capped at ``--ipopt-time`` seconds of wall time (default 120) and
 ``--ipopt-iter`` iterations (default 300); a capped run is reported with status "iteration_limit"
@@ -72,21 +78,33 @@ def run(args, on_rows=None) -> list[dict]:
         t_maps = time.perf_counter() - t0
         problem = make_problem(base["gram"], base["targets"], base["noise"], maps, args.margin, base["alpha"])
         results = {}
-        for solver in args.solvers:
-            opts = {}
+        times = {}
+        labels = list(args.solvers) + (["sdp-cold"] if args.sdp_cold else [])
+        for label in labels:
+            solver = "sdp" if label == "sdp-cold" else label
+            opts = {"warm_start": None} if label == "sdp-cold" else {}
             if solver.startswith("ipopt"):
                 opts = {"max_wall_time": args.ipopt_time, "max_iter": args.ipopt_iter}
-            res = solve(problem, solver, **opts)
-            results[solver] = res
-            print(f"  {spec:11s} {solver:13s} {res.status:16s} {res.wall_time_s:9.3f} s  {res.message[:90]}",
+            repeats = args.sdp_repeats if solver == "sdp" else 1
+            runs = []
+            for _ in range(repeats):
+                fresh = problem.with_maps(problem.maps)
+                object.__setattr__(fresh, "cache", {})  # time the whitening in every run
+                res = solve(fresh, solver, **opts)
+                runs.append(res)
+            res = runs[int(np.argsort([r.wall_time_s for r in runs])[len(runs) // 2])]
+            results[label] = res
+            times[label] = [r.wall_time_s for r in runs]
+            print(f"  {spec:11s} {label:13s} {res.status:16s} {np.median(times[label]):9.3f} s  {res.message[:90]}",
                   file=sys.stderr)
-        for solver in args.solvers:
-            res = results[solver]
+        for label in labels:
+            res = results[label]
             row = {
                 "constraints": spec,
-                "solver": solver,
+                "solver": label,
                 "status": res.status,
-                "time_s": res.wall_time_s,
+                "time_s": float(np.median(times[label])),
+                "time_s_runs": times[label],
                 "iterations": res.iterations,
                 "objective": res.objective_after,
                 "objective_before": res.objective_before,
@@ -100,9 +118,14 @@ def run(args, on_rows=None) -> list[dict]:
             }
             if res.certificate is not None and res.certificate.kind == "optimality":
                 row["duality_gap"] = res.certificate.duality_gap
-            if solver == "sdp" and "ipopt-minors" in results:
+            if label.startswith("sdp"):
+                row["whitening_s"] = res.info.get("whitening_s")
+                row["rounds"] = res.info.get("rounds")
+            if label == "sdp" and "sdp-cold" in results:
+                row["speedup_vs_sdp_cold"] = float(np.median(times["sdp-cold"]) / row["time_s"])
+            if label == "sdp" and "ipopt-minors" in results:
                 ref = results["ipopt-minors"]
-                row["speedup_vs_ipopt_minors"] = ref.wall_time_s / res.wall_time_s
+                row["speedup_vs_ipopt_minors"] = ref.wall_time_s / row["time_s"]
                 row["speedup_is_lower_bound"] = ref.status != "converged"
                 row["objective_minus_ipopt_minors"] = res.objective_after - ref.objective_after
             rows.append(row)
@@ -112,7 +135,7 @@ def run(args, on_rows=None) -> list[dict]:
 
 
 def print_table(rows: list[dict]) -> None:
-    head = f"{'constraints':12s} {'solver':13s} {'status':16s} {'time s':>9s} {'iter':>5s} {'objective':>16s} " \
+    head = f"{'constraints':12s} {'solver':13s} {'status':16s} {'time s':>9s} {'whiten s':>8s} {'iter':>5s} {'objective':>16s} " \
            f"{'max viol':>9s} {'active':>6s} {'speed-up':>9s}"
     print(head)
     print("-" * len(head))
@@ -120,9 +143,11 @@ def print_table(rows: list[dict]) -> None:
         sp = ""
         if "speedup_vs_ipopt_minors" in r:
             sp = f"{r['speedup_vs_ipopt_minors']:.0f}x" + ("+" if r["speedup_is_lower_bound"] else "")
-        print(f"{r['constraints']:12s} {r['solver']:13s} {r['status']:16s} {r['time_s']:9.3f} {r['iterations']:5d} "
+        wh = f"{r['whitening_s']:8.3f}" if r.get("whitening_s") is not None else f"{'':8s}"
+        print(f"{r['constraints']:12s} {r['solver']:13s} {r['status']:16s} {r['time_s']:9.3f} {wh} {r['iterations']:5d} "
               f"{r['objective']:16.10g} {r['max_violation']:9.2e} {r['n_active']:6d} {sp:>9s}")
-    print("(+ : lower bound, Ipopt-minors stopped at its cap; objective in paper scaling)")
+    print("(time: median over runs, whitening included; + : lower bound, Ipopt-minors stopped at its cap; "
+          "objective in paper scaling)")
 
 
 def _finite(obj):
@@ -146,7 +171,12 @@ def main(argv=None) -> int:
     p.add_argument("--ipopt-time", type=float, default=120.0, help="wall-time cap per Ipopt run (s)")
     p.add_argument("--ipopt-iter", type=int, default=300, help="iteration cap per Ipopt run")
     p.add_argument("--solvers", nargs="+", default=list(SOLVER_ORDER), choices=SOLVER_ORDER)
+    p.add_argument("--sdp-repeats", type=int, default=5, help="SDP solves per set (the median is reported)")
+    p.add_argument("--sdp-cold", action="store_true", help="also time the SDP without its warm start")
     args = p.parse_args(argv)
+    if args.sdp_repeats < 1:
+        p.error("--sdp-repeats must be >= 1")
+
     def write(rows):
         if not args.json:
             return

@@ -109,6 +109,27 @@ def test_adaptive_places_points_until_the_probe_passes(model):
     assert np.min(probe_min_eigs(model.inertia_maps, new.alpha_, qs)) > 0
 
 
+def test_adaptive_searches_with_small_probes_and_claims_a_pass_only_on_the_full_probe(model):
+    new, res = constrain(model, points="adaptive", solver="sdp", seed=0,
+                         adaptive={"n_initial": 5, "probe": 20_000, "search_probe": 2_000, "max_rounds": 15,
+                                   "add_per_round": 5})
+    rep = new.constraints_["adaptive"]
+    assert res.succeeded and rep["passed"], rep
+    sizes = [h["probe_size"] for h in rep["history"]]
+    assert sizes[-1] == 20_000 and rep["probe_size"] == 20_000
+    assert set(sizes[:-1]) <= {2_000, 20_000} and 2_000 in sizes[:-1], sizes
+    # a round probes in full only when its search found nothing below accept
+    for h in rep["history"][:-1]:
+        if h["probe_size"] == 20_000:
+            assert h["probe_min_eig"] < rep["accept"]
+    # a budget-limited run quotes the full probe of its last round
+    capped, _ = constrain(model, points="adaptive", solver="sdp", seed=0,
+                          adaptive={"n_initial": 2, "probe": 20_000, "search_probe": 2_000, "max_rounds": 2,
+                                    "add_per_round": 2})
+    crep = capped.constraints_["adaptive"]
+    assert [h["probe_size"] for h in crep["history"]][-1] == 20_000 and crep["probe_size"] == 20_000
+
+
 def test_adaptive_respects_its_budget():
     sm = make_synthetic(n=3, noise=0.2, seed=1)
     base = sm.problem(np.zeros((0, 3)))

@@ -15,7 +15,7 @@ from pdgp.constraints.sdp import solve_sdp
 from pdgp.errors import PdgpError
 
 SOLVERS = ("sdp", "ipopt-minors", "ipopt-eig")
-_ADAPTIVE_KEYS = ("probe", "n_initial", "add_per_round", "refine", "max_points", "accept", "chunk", "min_separation")
+_ADAPTIVE_KEYS = ("probe", "search_probe", "n_initial", "add_per_round", "refine", "max_points", "accept", "chunk", "min_separation")
 
 
 def solve(problem: Problem, solver: str = "sdp", **opts) -> ConstraintResult:
@@ -120,7 +120,7 @@ def constrain(
     Args:
         points: "train", "random:N" (uniform in the training range, seeded by `seed`), an array
             (N, n) or "adaptive" (see `pdgp.constraints.points.solve_adaptive`; its options --
-            probe, n_initial, add_per_round, min_separation, refine, max_points, accept, chunk -- may be passed
+            probe, search_probe, n_initial, add_per_round, min_separation, refine, max_points, accept, chunk -- may be passed
             directly or in a dict under the key ``adaptive``; ``adaptive_rounds`` is its
             max_rounds). The probe uses ``model.with_alpha(α, {}).inertia`` when the model has it.
         solver: "sdp" (exact, default), "ipopt-minors" or "ipopt-eig".

@@ -6,6 +6,12 @@ bounded local minimisation of λ_min from the worst probe points looks for confi
 λ_min(M̂) < ε; up to ``add_per_round`` of them are added and the problem re-solved, warm-started
 from the previous active set, until a probe finds nothing below ``accept`` or a budget is spent.
 
+Search and confirmation probes. A round's probe only has to find where to add points, so it
+has ``search_probe`` configurations (default 2·10⁴); the full ``probe`` (10⁵, what a pass claims)
+runs when the search probe finds nothing below ``accept`` and in the last round, and the report
+names the size of the probe it quotes. Measured on the Panda model: a 10⁵ probe took ~20 s of each
+~25-s round once the SDP warm start had made the solves 2-16 s.
+
 The points added in a round are spread out: taken worst first, a violation closer than
 ``min_separation`` (in the box scaled to the unit cube) to one already taken this round is skipped.
 Why: the worst probe points crowd into the one most violated region, and ten constraints there
@@ -31,6 +37,9 @@ from pdgp.errors import PdgpError
 #: points added per adaptive round, and their least spacing in the unit-cube-scaled box
 DEFAULT_ADD_PER_ROUND = 40
 DEFAULT_MIN_SEPARATION = 0.25
+
+#: configurations in each round's search probe (the full probe confirms a pass)
+DEFAULT_SEARCH_PROBE = 20_000
 
 
 def random_points(n_points: int, lower, upper, seed: int = 0) -> np.ndarray:
@@ -126,6 +135,7 @@ def solve_adaptive(
     initial_points: np.ndarray | None = None,
     n_initial: int = 50,
     probe: int = 100_000,
+    search_probe: int = DEFAULT_SEARCH_PROBE,
     chunk: int = 256,
     add_per_round: int = DEFAULT_ADD_PER_ROUND,
     refine: int = 5,
@@ -145,7 +155,9 @@ def solve_adaptive(
         solve: solver, called as solve(problem, active) with the indices of the previous round's
             active points (None in the first round) as a warm start.
         initial_points: starting points (default: `n_initial` random points).
-        probe: probe size per round (≥ 1e5 to claim a pass in the issue's sense).
+        probe: size of the confirming probe (≥ 1e5 to claim a pass in the issue's sense).
+        search_probe: size of each round's search probe (capped at ``probe``); the full probe
+            runs when the search finds nothing below ``accept`` and in the last round.
         add_per_round: most points added per round; refine: local searches per round.
         min_separation: least distance, in the unit-cube-scaled box, between points added in one
             round (0: plain worst-first).
@@ -167,6 +179,7 @@ def solve_adaptive(
     added = 0
     rounds = 0
     final_min = -np.inf
+    probed = 0
     passed = False
     while True:
         rounds += 1
@@ -179,9 +192,18 @@ def solve_adaptive(
         eig_pts = min_eigs(problem.maps @ result.alpha)
         active_prev = np.flatnonzero(eig_pts - eps <= 1e-6 * max(eps, 1e-12) + 1e-9)
         rng = np.random.default_rng(seed + 1000 + rounds)
-        qs = lo + (hi - lo) * rng.random((int(probe), lo.size))
         inertia = inertia_for(result.alpha) if inertia_for is not None else None
-        vals = probe_min_eigs(maps_at, result.alpha, qs, chunk if inertia is None else 4096, inertia)
+        step = chunk if inertia is None else 4096
+        last = rounds >= max_rounds or pts.shape[0] >= max_points
+        size = int(probe) if last else int(min(probe, search_probe))
+        qs = lo + (hi - lo) * rng.random((size, lo.size))
+        vals = probe_min_eigs(maps_at, result.alpha, qs, step, inertia)
+        if size < probe and np.min(vals) >= accept:
+            # the search found nothing: only the full probe may claim a pass
+            size = int(probe)
+            qs = lo + (hi - lo) * rng.random((size, lo.size))
+            vals = probe_min_eigs(maps_at, result.alpha, qs, step, inertia)
+        probed = size
         order = np.argsort(vals)
         worst = order[: max(refine, add_per_round)]
         # every violation is a candidate, so that a spread-out choice can reach past the crowd
@@ -195,7 +217,7 @@ def solve_adaptive(
             cand_v = np.concatenate([rv, cand_v])
         final_min = float(min(np.min(vals), np.min(cand_v)))
         history.append({"round": rounds, "n_points": int(pts.shape[0]), "status": result.status,
-                        "probe_min_eig": final_min, "solve_time_s": result.wall_time_s,
+                        "probe_size": probed, "probe_min_eig": final_min, "solve_time_s": result.wall_time_s,
                         "round_time_s": time.perf_counter() - t0})
         if final_min >= accept:
             passed = True
@@ -211,7 +233,7 @@ def solve_adaptive(
             break
         pts = np.concatenate([pts, new])
         added += new.shape[0]
-    report = AdaptiveReport(passed, rounds, added, int(pts.shape[0]), int(probe), final_min, accept, history)
+    report = AdaptiveReport(passed, rounds, added, int(pts.shape[0]), int(probed), final_min, accept, history)
     return result, pts, report
 
 
