@@ -130,6 +130,21 @@ def test_adaptive_searches_with_small_probes_and_claims_a_pass_only_on_the_full_
     assert [h["probe_size"] for h in crep["history"]][-1] == 20_000 and crep["probe_size"] == 20_000
 
 
+def test_refine_worst_descends_inside_the_box_by_either_route(model):
+    from pdgp.constraints.points import refine_worst
+
+    lo, hi = model.training_range()
+    starts = random_points(4, lo, hi, seed=5)
+    before = probe_min_eigs(model.inertia_maps, model.alpha_, starts)
+    q_maps, v_maps = refine_worst(model.inertia_maps, model.alpha_, starts, lo, hi)
+    q_inert, v_inert = refine_worst(None, model.alpha_, starts, lo, hi, inertia=model.inertia)
+    for q, v in ((q_maps, v_maps), (q_inert, v_inert)):
+        assert q.shape == starts.shape and np.all(q >= lo) and np.all(q <= hi)
+        assert np.all(v <= before + 1e-12) and np.any(v < before - 1e-6)
+        np.testing.assert_allclose(v, probe_min_eigs(model.inertia_maps, model.alpha_, q), atol=1e-12)
+    np.testing.assert_allclose(v_inert, v_maps, rtol=1e-6, atol=1e-9)
+
+
 def test_adaptive_respects_its_budget():
     sm = make_synthetic(n=3, noise=0.2, seed=1)
     base = sm.problem(np.zeros((0, 3)))

@@ -38,7 +38,9 @@ class ReproduceConfig:
     solver: str = "sdp"
     margin: float | None = None  # None: the solver's documented default
     adaptive_probe: int = 100_000
-    adaptive_rounds: int = 6  # 40 spread-out points per round; 10 rounds took 624 s on the Panda (probe −0.034)
+    # 40 spread-out points per round; with the SDP warm start, 2e4 search probes and batched
+    # refinement, 16 rounds took 514 s on the Panda model before the refinement fix (22 s a round of it)
+    adaptive_rounds: int = 12
     solver_time_limit: float | None = 300.0  # s per constrained solve; past it the status says so
     # constraint-generation rounds per SDP solve (None: the solver's default); unlike a wall-clock
     # limit, a round cap stops at the same point on any machine, so results stay reproducible

@@ -82,25 +82,44 @@ def probe_min_eigs(
 
 
 def refine_worst(
-    maps_at: Callable[[np.ndarray], np.ndarray],
+    maps_at: Callable[[np.ndarray], np.ndarray] | None,
     alpha: np.ndarray,
     starts: np.ndarray,
     lower: np.ndarray,
     upper: np.ndarray,
     max_iter: int = 10,
+    inertia: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Local minimisation of λ_min(M̂(q)) over the box from each start (L-BFGS-B, numeric
-    gradient); returns the refined points and their λ_min."""
-    bounds = list(zip(lower, upper))
+    """Local minimisation of λ_min(M̂(q)) over the box from each start (L-BFGS-B); returns the
+    refined points and their λ_min.
+
+    The gradient is a forward difference evaluated as ONE batch of n + 1 configurations (by
+    ``inertia``, q -> M̂(q) for this α, when given, else by the maps): one model call per step
+    instead of n + 1 single-point calls, which took 22 s per round on the Panda model.
+    """
+    lo, hi = np.asarray(lower, float), np.asarray(upper, float)
+    n = lo.size
+    steps = 1e-6 * np.maximum(hi - lo, 1.0)
+
+    def lam_min(qs):
+        mats = np.asarray(inertia(qs)) if inertia is not None else np.asarray(maps_at(qs)) @ alpha
+        return min_eigs(mats)
+
+    def fun_and_grad(q):
+        # step towards the box's inside so that every evaluation stays in [lower, upper]
+        h = np.where(q + steps <= hi, steps, -steps)
+        vals = lam_min(np.vstack([q, q + np.diag(h)]))
+        return float(vals[0]), (vals[1:] - vals[0]) / h
+
+    bounds = list(zip(lo, hi))
     pts, vals = [], []
-    for q0 in starts:
-        res = scipy.optimize.minimize(
-            lambda q: float(min_eigs(np.asarray(maps_at(q[None, :])) @ alpha)[0]),
-            q0, method="L-BFGS-B", bounds=bounds, options={"maxiter": max_iter},
-        )
-        pts.append(np.clip(res.x, lower, upper))
-        vals.append(float(res.fun))
-    return np.array(pts), np.array(vals)
+    for q0 in np.atleast_2d(starts):
+        res = scipy.optimize.minimize(fun_and_grad, np.clip(q0, lo, hi), jac=True, method="L-BFGS-B",
+                                      bounds=bounds, options={"maxiter": max_iter})
+        q = np.clip(res.x, lo, hi)
+        pts.append(q)
+        vals.append(float(lam_min(q[None, :])[0]))
+    return np.array(pts).reshape(-1, n), np.array(vals)
 
 
 @dataclass(frozen=True)
@@ -212,7 +231,7 @@ def solve_adaptive(
         pool = pool[np.argsort(vals[pool])]
         cand_q, cand_v = qs[pool], vals[pool]
         if refine > 0:
-            rq, rv = refine_worst(maps_at, result.alpha, qs[worst[:refine]], lo, hi)
+            rq, rv = refine_worst(maps_at, result.alpha, qs[worst[:refine]], lo, hi, inertia=inertia)
             cand_q = np.concatenate([rq, cand_q])
             cand_v = np.concatenate([rv, cand_v])
         final_min = float(min(np.min(vals), np.min(cand_v)))
