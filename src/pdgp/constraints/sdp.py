@@ -458,21 +458,19 @@ def _single_block_farkas(problem: Problem, w: np.ndarray, alpha_c: np.ndarray, r
     for the radius)."""
     if rows.size == 0 or w.shape[1] == 0:
         return None
-    maps = problem.maps[rows]
-    lam, vec = np.linalg.eigh(maps @ alpha_c)
+    lam, vec = np.linalg.eigh(problem.maps[rows] @ alpha_c)
     # Every eigenvector below the margin is a candidate, not only the smallest: the singular
     # direction need not be the most violated one.
-    k, n = lam.shape
-    # vᵀA_r v for every eigenvector, 64 blocks at a time (the intermediate is (64, n, n, P)).
-    quad = np.concatenate([np.einsum("rik,rijp,rjk->rkp", vec[s:s + 64], maps[s:s + 64], vec[s:s + 64],
-                                     optimize=True) for s in range(0, k, 64)]).reshape(k * n, -1)
-    v = np.swapaxes(vec, 1, 2).reshape(k * n, n)
-    owner = np.repeat(np.arange(k), n)
-    farkas = problem.margin - lam.reshape(-1)
-    keep = farkas > 0
-    v, owner, farkas, quad = v[keep], owner[keep], farkas[keep], quad[keep]
-    if farkas.size == 0:
+    b_idx, j_idx = np.nonzero(lam < problem.margin)
+    if b_idx.size == 0:
         return None
+    owner = b_idx
+    v = vec[b_idx, :, j_idx]  # (c, n)
+    farkas = problem.margin - lam[b_idx, j_idx]
+    # vᵀA_r v for the candidates only, 64 at a time (the gathered maps are (64, n, n, P)).
+    blocks = rows[b_idx]
+    quad = np.concatenate([np.einsum("ci,cijp,cj->cp", v[s:s + 64], problem.maps[blocks[s:s + 64]], v[s:s + 64],
+                                     optimize=True) for s in range(0, v.shape[0], 64)])
     resid = np.linalg.norm(quad @ w, axis=1)
     with np.errstate(divide="ignore", invalid="ignore"):
         radius2 = np.where(resid > 0, (farkas / resid) ** 2, np.inf)
