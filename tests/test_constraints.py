@@ -23,7 +23,7 @@ from pdgp.constraints import (
     solve_ipopt,
     solve_sdp,
 )
-from pdgp.constraints._linalg import smat, svec, sym_kron
+from pdgp.constraints._linalg import smat, svec, svec_congruence, sym_kron
 from pdgp.constraints.problem import objective_increment, whiten
 from pdgp.constraints.synthetic import make_synthetic
 from pdgp.errors import PdgpError
@@ -80,6 +80,33 @@ def test_svec_matches_clarabel_psd_triangle_cone():
     w, v = np.linalg.eigh(c)
     np.testing.assert_allclose(x, np.outer(v[:, 0], v[:, 0]), atol=1e-6)
     assert float(q @ np.asarray(sol.x)) == pytest.approx(w[0], abs=1e-7)
+
+
+def test_svec_congruence_is_the_reduced_svec():
+    rng = np.random.default_rng(4)
+    for n, k in [(7, 1), (7, 3), (4, 4), (1, 1)]:
+        x = rng.standard_normal((3, n, n))
+        x = x + np.swapaxes(x, 1, 2)
+        v = np.stack([np.linalg.qr(rng.standard_normal((n, k)))[0] for _ in range(3)])
+        t = svec_congruence(v)
+        assert t.shape == (3, k * (k + 1) // 2, n * (n + 1) // 2)
+        np.testing.assert_allclose(np.einsum("bkt,bt->bk", t, svec(x)), svec(np.swapaxes(v, 1, 2) @ x @ v),
+                                   atol=1e-13)
+
+
+def test_subspace_reduction_reaches_the_whole_block_optimum(hard):
+    whole = solve_sdp(hard, subspace_dim=None)
+    for k in (1, 2):
+        sub = solve_sdp(hard, subspace_dim=k)
+        assert sub.succeeded and whole.succeeded
+        assert sub.objective_after == pytest.approx(whole.objective_after, rel=1e-7)
+        assert sub.max_violation <= 1e-9
+        assert abs(sub.certificate.duality_gap) <= 1e-6 * abs(sub.objective_after)
+        np.testing.assert_allclose(sub.alpha, whole.alpha, rtol=0, atol=1e-6 * np.abs(whole.alpha).max())
+        assert k <= sub.info["subspace_dim"] <= hard.n_joints
+        dims = [h["subspace_dim"] for h in sub.info["history"] if "subspace_dim" in h]
+        assert dims[0] == k and dims == sorted(dims)
+    assert whole.info["subspace_dim"] == hard.n_joints
 
 
 def test_svec_roundtrip_and_inner_product():

@@ -105,3 +105,20 @@ def max_psd_step(x: np.ndarray, dx: np.ndarray) -> float:
     isq = v / np.sqrt(w)[:, None, :]
     worst = float(np.min(np.linalg.eigvalsh(np.swapaxes(isq, -1, -2) @ dx @ isq)[:, 0]))
     return np.inf if worst >= 0.0 else -1.0 / worst
+
+
+def svec_congruence(v: np.ndarray) -> np.ndarray:
+    """T (B, k(k+1)/2, n(n+1)/2) with T[b] @ svec(X) = svec(V_bᵀ X V_b) for symmetric X, V_b (n, k).
+
+    With X = smat(x), (VᵀXV)_ab = Σ_{i≤j} x_ij/s_ij (V_ia V_jb + [i≠j] V_ja V_ib), s the svec scale.
+    """
+    n, k = v.shape[-2], v.shape[-1]
+    rn, cn, sn = svec_indices(n)
+    rk, ck, sk = svec_indices(k)
+    via = v[:, rn][:, :, rk]
+    vjb = v[:, cn][:, :, ck]
+    vja = v[:, cn][:, :, rk]
+    vib = v[:, rn][:, :, ck]
+    off = (rn != cn).astype(float)[None, :, None]
+    t = (sk[None, None, :] / sn[None, :, None]) * (via * vjb + off * vja * vib)
+    return np.swapaxes(t, 1, 2)
