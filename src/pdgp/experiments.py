@@ -38,8 +38,8 @@ class ReproduceConfig:
     solver: str = "sdp"
     margin: float | None = None  # None: the solver's documented default
     adaptive_probe: int = 100_000
-    # 40 spread-out points per round; with the SDP warm start, 2e4 search probes and batched
-    # refinement, 16 rounds took 514 s on the Panda model before the refinement fix (22 s a round of it)
+    # 40 spread-out points per round; 12 rounds took 139 s in the full run (probe min −0.023, 0.12 %
+    # of test samples non-PD), where 6 rounds took 271 s before the SDP warm start and batched refinement
     adaptive_rounds: int = 12
     solver_time_limit: float | None = 300.0  # s per constrained solve; past it the status says so
     # constraint-generation rounds per SDP solve (None: the solver's default); unlike a wall-clock
