@@ -46,6 +46,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from pdgp.constraints._ipm import solve_dual_qp
 from pdgp.constraints._linalg import smat, svec, svec_congruence, svec_maps
@@ -190,243 +191,250 @@ def solve_sdp(
     cached = "whitening" in problem.cache
     wh = whiten(problem)
     t_whiten = time.perf_counter() - t_w
-    t_sub = 0.0
-    # The given α* may be the model's (jittered) coefficients rather than the exact minimiser of J:
-    # with g* = ∇J(α*)/2, J(α* + Wu) = J(α*) − ‖Wᵀg*‖² + ‖u + Wᵀg*‖², so the projection is centred
-    # at α_c = α* − W Wᵀ g*, the exact minimiser on range(K).
-    u_c = -(wh.w.T @ _half_gradient(problem))
-    alpha_c = alpha_star + wh.w @ u_c
-    offset = float(u_c @ u_c)  # J(α*) − J(α_c), noise-whitened
-    m_c = problem.maps @ alpha_c  # M̂_r(α_c), (N_c, n, n)
-    bases: dict[int, np.ndarray] = {}  # block -> V_r (n, k), orthonormal
-    full_cache: dict[int, np.ndarray] = {}  # block -> whitened map of svec(M̂_r) (t_n, P')
+    # What follows is many small dense calls -- batched 7×7 eigen-decompositions, sub-problems of
+    # a few hundred unknowns -- alternating between numpy's and scipy's OpenBLAS pools; with two
+    # threads each the pools contend. One BLAS thread made the random:400 solve on the Panda model
+    # 1.9 s instead of 2.9 s (sub-problems 0.30 s instead of 0.95 s); the whitening above, one large
+    # eigen-decomposition, keeps every core.
+    with threadpool_limits(limits=1, user_api="blas"):
+        t_sub = 0.0
+        # The given α* may be the model's (jittered) coefficients rather than the exact minimiser of J:
+        # with g* = ∇J(α*)/2, J(α* + Wu) = J(α*) − ‖Wᵀg*‖² + ‖u + Wᵀg*‖², so the projection is centred
+        # at α_c = α* − W Wᵀ g*, the exact minimiser on range(K).
+        u_c = -(wh.w.T @ _half_gradient(problem))
+        alpha_c = alpha_star + wh.w @ u_c
+        offset = float(u_c @ u_c)  # J(α*) − J(α_c), noise-whitened
+        m_c = problem.maps @ alpha_c  # M̂_r(α_c), (N_c, n, n)
+        bases: dict[int, np.ndarray] = {}  # block -> V_r (n, k), orthonormal
+        full_cache: dict[int, np.ndarray] = {}  # block -> whitened map of svec(M̂_r) (t_n, P')
 
-    def reduced(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Whitened maps (B·t_k, P') and h = svec(V_rᵀ(M̂_r(α_c) − εI)V_r) (B·t_k,) of the rows."""
-        missing = [r for r in rows if r not in full_cache]
-        if missing:
-            for r, bw_r in zip(missing, svec_maps(problem.maps[missing]) @ wh.w):
-                full_cache[r] = bw_r
-        v = np.stack([bases[r] for r in rows])
-        full = np.stack([full_cache[r] for r in rows])
-        if v.shape[2] == n:
-            bw, h = full, svec(m_c[rows] - eps * np.eye(n))
-        else:
-            # svec(VᵀXV) = T(V) svec(X): the reduced map is T(V_r) times the block's whitened map.
-            bw = np.einsum("bkt,btp->bkp", svec_congruence(v), full)
-            h = svec(np.swapaxes(v, 1, 2) @ m_c[rows] @ v - eps * np.eye(v.shape[2]))
-        return bw.reshape(-1, bw.shape[2]), h.reshape(-1)
+        def reduced(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            """Whitened maps (B·t_k, P') and h = svec(V_rᵀ(M̂_r(α_c) − εI)V_r) (B·t_k,) of the rows."""
+            missing = [r for r in rows if r not in full_cache]
+            if missing:
+                for r, bw_r in zip(missing, svec_maps(problem.maps[missing]) @ wh.w):
+                    full_cache[r] = bw_r
+            v = np.stack([bases[r] for r in rows])
+            full = np.stack([full_cache[r] for r in rows])
+            if v.shape[2] == n:
+                bw, h = full, svec(m_c[rows] - eps * np.eye(n))
+            else:
+                # svec(VᵀXV) = T(V) svec(X): the reduced map is T(V_r) times the block's whitened map.
+                bw = np.einsum("bkt,btp->bkp", svec_congruence(v), full)
+                h = svec(np.swapaxes(v, 1, 2) @ m_c[rows] @ v - eps * np.eye(v.shape[2]))
+            return bw.reshape(-1, bw.shape[2]), h.reshape(-1)
 
-    def lowest(mats: np.ndarray, k: int) -> np.ndarray:
-        """The k lowest eigenvectors of each block (B, n, n) -> (B, n, k)."""
-        return np.linalg.eigh(mats)[1][:, :, :k]
+        def lowest(mats: np.ndarray, k: int) -> np.ndarray:
+            """The k lowest eigenvectors of each block (B, n, n) -> (B, n, k)."""
+            return np.linalg.eigh(mats)[1][:, :, :k]
 
-    def grow(basis: np.ndarray, mat: np.ndarray, direction: np.ndarray | None) -> np.ndarray:
-        """One more orthonormal column: `direction`'s part outside span(basis), else the lowest
-        eigenvector of mat compressed to the complement."""
-        if direction is not None:
-            extra = direction - basis @ (basis.T @ direction)
-            norm = float(np.linalg.norm(extra))
-            if norm > 1e-8:
-                return np.concatenate([basis, (extra / norm)[:, None]], axis=1)
-        q_full = np.linalg.qr(basis, mode="complete")[0]
-        perp = q_full[:, basis.shape[1]:]
-        y = np.linalg.eigh(perp.T @ mat @ perp)[1][:, :1]
-        return np.concatenate([basis, perp @ y], axis=1)
+        def grow(basis: np.ndarray, mat: np.ndarray, direction: np.ndarray | None) -> np.ndarray:
+            """One more orthonormal column: `direction`'s part outside span(basis), else the lowest
+            eigenvector of mat compressed to the complement."""
+            if direction is not None:
+                extra = direction - basis @ (basis.T @ direction)
+                norm = float(np.linalg.norm(extra))
+                if norm > 1e-8:
+                    return np.concatenate([basis, (extra / norm)[:, None]], axis=1)
+            q_full = np.linalg.qr(basis, mode="complete")[0]
+            perp = q_full[:, basis.shape[1]:]
+            y = np.linalg.eigh(perp.T @ mat @ perp)[1][:, :1]
+            return np.concatenate([basis, perp @ y], axis=1)
 
-    # A block that no affordable α can lift (M̂_r singular along a fixed direction for every α,
-    # e.g. a joint the data never excite) makes the whole problem infeasible; one eigenvector per
-    # violated block certifies that in a second, where constraint generation needs minutes.
-    pre = _single_block_farkas(problem, wh.w, alpha_c, violated0, base - offset)
-    if pre is not None:
-        r, ray, direction = pre
-        rows = np.array([r], dtype=np.intp)
-        bases[r] = np.eye(n)
-        bs1, h1 = reduced(rows)
-        res = _infeasible_result(problem, ray, bs1, h1, rows, 0, 0, t0, common,
-                                 {"detail": "single-block pre-check"}, note=direction)
-        if res.status == "infeasible":
-            return res
-        bases.clear()
+        # A block that no affordable α can lift (M̂_r singular along a fixed direction for every α,
+        # e.g. a joint the data never excite) makes the whole problem infeasible; one eigenvector per
+        # violated block certifies that in a second, where constraint generation needs minutes.
+        pre = _single_block_farkas(problem, wh.w, alpha_c, violated0, base - offset)
+        if pre is not None:
+            r, ray, direction = pre
+            rows = np.array([r], dtype=np.intp)
+            bases[r] = np.eye(n)
+            bs1, h1 = reduced(rows)
+            res = _infeasible_result(problem, ray, bs1, h1, rows, 0, 0, t0, common,
+                                     {"detail": "single-block pre-check"}, note=direction)
+            if res.status == "infeasible":
+                return res
+            bases.clear()
 
-    order = violated0[np.argsort(eig0[violated0])]
-    if max_add is not None:
-        order = order[:max_add]
-    t_c = time.perf_counter()
-    cut_iters = 0
-    alpha_w = alpha_c
-    if warm_start == "cuts":
-        cut_rows, cut_iters, alpha_w = _cut_warm_start(problem, wh.w, alpha_c, m_c,
-                                                       deadline=None if deadline is None else deadline)
-        if cut_rows.size:
-            order = cut_rows
-    t_cuts = time.perf_counter() - t_c
-    active = list(dict.fromkeys([int(r) for r in (initial_active if initial_active is not None else [])] + [int(r) for r in order]))
-    if active:
-        # Subspaces from the warm start's α: near the optimum, so its lowest eigenvectors are
-        # close to the directions the LMIs bind along.
-        for r, v in zip(active, lowest(problem.maps[active] @ alpha_w, k_dim)):
-            bases[r] = v
-    total_iters = 0
-    rounds = 0
-    status = "failed"
-    message = ""
-    alpha = alpha_star.copy()
-    lam = np.zeros(0)
-    lam_bs = np.zeros((0, wh.w.shape[1]))
-    lam_h = np.zeros(0)
-    lam_k = k_dim
-    eig = eig0
-    history = []
-    # Interior-point sub-solutions may miss an LMI by ~1e-10 relative; if the verified violation
-    # exceeds feas_tol the same set is re-solved with the margin raised by twice the miss.
-    shift = 0.0
-    shift_retries = 0
-
-    def from_multipliers(lam_, bs_):
-        """α (and its u, block eigenvalues) from sub-problem multipliers on blocks with maps bs_."""
-        u_ = 0.5 * (bs_.T @ lam_)
-        alpha_ = alpha_c + wh.w @ u_
-        return u_, alpha_, block_min_eigs(problem, alpha_)
-
-    def certify(lam_, bs_, h_, k_, u_, alpha_, eig_):
-        """(max violation, J increment, optimality certificate or None) of a candidate α."""
-        viol_ = max_violation(problem, eig_)
-        inc_ = objective_increment(problem, alpha_)
-        cert_ = None
-        if lam_.size:
-            cert_ = _optimality_certificate(lam_, bs_, h_, k_, inc_, base - offset, scale, viol_, u_, offset)
-        return viol_, inc_, cert_
-
-    def gap_ok(c):
-        return c is not None and abs(c.duality_gap) <= gap_tol * max(1.0, abs(c.primal_objective))
-
-    while True:
-        rounds += 1
-        rows = np.array(active, dtype=np.intp)
-        t_k = k_dim * (k_dim + 1) // 2
-        eye_k = svec(np.eye(k_dim))
-        bs, h0 = reduced(rows)  # (m, P'), m = t_k·|S|
-        g = bs @ bs.T
-        h = h0 - shift * np.tile(eye_k, rows.size)
-        t_s = time.perf_counter()
-        sub = _solve_subproblem(g, bs, h, k_dim, backend, ipm_tol, ipm_max_iter, deadline)
-        t_sub += time.perf_counter() - t_s
-        total_iters += sub["iterations"]
-        if sub["status"] == "time_limit":
-            status = "iteration_limit"
-            message = f"time limit {time_limit:g} s reached in round {rounds} (sub-problem with {len(active)} blocks)"
-            break
-        if sub["status"] == "infeasible":
-            return _infeasible_result(problem, sub["ray"], bs, h0, rows, total_iters, rounds, t0, common, sub,
-                                      block=k_dim)
-        if sub["status"] != "ok":
-            status = "failed"
-            message = f"sub-problem solver failed in round {rounds}: {sub['detail']}"
-            break
-        lam, lam_bs, lam_h, lam_k = sub["lam"], bs, h0, k_dim
-        u, alpha, eig = from_multipliers(lam, bs)
-        outside = np.ones(problem.n_blocks, dtype=bool)
-        outside[rows] = False
-        new = np.flatnonzero(outside & (eig < add_below))
-        # A working-set block violated beyond feas_tol along a direction its subspace misses
-        # (the reduced LMI holds, the full one does not) needs a larger subspace, not a shift.
-        escaped: dict[int, np.ndarray] = {}
-        if k_dim < n:
-            inside = rows[eig[rows] < eps - feas_tol]
-            if inside.size:
-                w_in, v_in = np.linalg.eigh(problem.maps[inside] @ alpha)
-                v_b = np.stack([bases[r] for r in inside])
-                red_min = np.linalg.eigvalsh(np.swapaxes(v_b, 1, 2) @ (problem.maps[inside] @ alpha) @ v_b)[:, 0]
-                for r, wr, vr, rm in zip(inside, w_in[:, 0], v_in[:, :, 0], red_min):
-                    if rm - wr > 0.5 * (eps - wr):
-                        escaped[int(r)] = vr
-        history.append({"round": rounds, "active_set_size": len(active), "subspace_dim": k_dim,
-                        "ipm_iterations": sub["iterations"], "newly_violated": int(new.size),
-                        "escaped": len(escaped)})
-        if new.size == 0 and not escaped:
-            miss = max_violation(problem, eig)
-            if miss > feas_tol and shift_retries < 3:
-                shift += 2.0 * miss
-                shift_retries += 1
-                continue
-            status = "converged"
-            break
-        if rounds >= max_rounds:
-            status = "iteration_limit"
-            message = (f"constraint generation stopped after {rounds} rounds with {new.size + len(escaped)} "
-                       f"blocks still violated")
-            break
-        if deadline is not None and time.perf_counter() > deadline:
-            status = "iteration_limit"
-            message = f"time limit {time_limit:g} s reached after {rounds} rounds"
-            break
-        new = new[np.argsort(eig[new])]
+        order = violated0[np.argsort(eig0[violated0])]
         if max_add is not None:
-            new = new[:max_add]
-        if drop_inactive:
-            # Blocks whose multiplier vanished are not binding: dropping them keeps the sub-problem
-            # near the size of the true active set (a sub-problem costs ~ its size cubed). They stay
-            # in the full problem, so a dropped block that becomes violated again is re-added.
-            tr = lam.reshape(-1, t_k) @ eye_k  # tr Λ_r = tr Λ̃_r = ⟨svec Λ̃_r, svec I⟩
-            keep = tr > DROP_RTOL * max(float(tr.max()), 1e-300)
-            active = [r for r, k in zip(active, keep) if k or r in escaped]
-        if escaped:
-            k_dim += 1
-            mats = problem.maps[active] @ alpha
-            for r, mat in zip(active, mats):
-                bases[r] = grow(bases[r], mat, escaped.get(r))
-        if new.size:
-            for r, v in zip(new, lowest(problem.maps[new] @ alpha, k_dim)):
-                bases[int(r)] = v
-        active.extend(int(r) for r in new)
+            order = order[:max_add]
+        t_c = time.perf_counter()
+        cut_iters = 0
+        alpha_w = alpha_c
+        if warm_start == "cuts":
+            cut_rows, cut_iters, alpha_w = _cut_warm_start(problem, wh.w, alpha_c, m_c,
+                                                           deadline=None if deadline is None else deadline)
+            if cut_rows.size:
+                order = cut_rows
+        t_cuts = time.perf_counter() - t_c
+        active = list(dict.fromkeys([int(r) for r in (initial_active if initial_active is not None else [])] + [int(r) for r in order]))
+        if active:
+            # Subspaces from the warm start's α: near the optimum, so its lowest eigenvectors are
+            # close to the directions the LMIs bind along.
+            for r, v in zip(active, lowest(problem.maps[active] @ alpha_w, k_dim)):
+                bases[r] = v
+        total_iters = 0
+        rounds = 0
+        status = "failed"
+        message = ""
+        alpha = alpha_star.copy()
+        lam = np.zeros(0)
+        lam_bs = np.zeros((0, wh.w.shape[1]))
+        lam_h = np.zeros(0)
+        lam_k = k_dim
+        eig = eig0
+        history = []
+        # Interior-point sub-solutions may miss an LMI by ~1e-10 relative; if the verified violation
+        # exceeds feas_tol the same set is re-solved with the margin raised by twice the miss.
+        shift = 0.0
+        shift_retries = 0
 
-    viol, inc, cert = certify(lam, lam_bs, lam_h, lam_k, u if lam.size else None, alpha, eig)
-    if status == "converged" and backend == "ipm" and not gap_ok(cert):
-        # A stalled interior point (accepted as good enough for the sub-problem) can leave
-        # multipliers too inexact for the certificate; one Clarabel solve of the final set polishes
-        # them, and it is kept only if it is feasible and closes the gap.
-        t_k = lam_k * (lam_k + 1) // 2
-        remaining = None if deadline is None else deadline - time.perf_counter()
-        sub = _clarabel_primal(lam_bs, lam_h - shift * np.tile(svec(np.eye(lam_k)), lam_h.size // t_k), lam_k,
-                               ipm_tol, remaining) \
-            if remaining is None or remaining > 0 else {"status": "time_limit", "iterations": 0}
-        total_iters += sub["iterations"]
-        if sub["status"] == "ok":
-            u_p, alpha_p, eig_p = from_multipliers(sub["lam"], lam_bs)
-            viol_p, inc_p, cert_p = certify(sub["lam"], lam_bs, lam_h, lam_k, u_p, alpha_p, eig_p)
-            history.append({"round": rounds, "active_set_size": len(active), "polish": "clarabel",
-                            "duality_gap": cert_p.duality_gap})
-            if viol_p <= feas_tol and gap_ok(cert_p):
-                lam, u, alpha, eig, viol, inc, cert = sub["lam"], u_p, alpha_p, eig_p, viol_p, inc_p, cert_p
-    after = scale * (base + inc)
-    if status == "converged" and viol > feas_tol:
-        status = "failed"
-        message = f"verified max violation {viol:.3e} exceeds feas_tol {feas_tol:.1e}"
-    if status == "converged" and not gap_ok(cert):
-        status = "failed"
-        message = (f"duality gap {cert.duality_gap if cert else float('nan'):.3e} exceeds gap_tol {gap_tol:.1e} "
-                   f"relative to the objective")
-    if status == "converged":
-        message = (f"global optimum after {rounds} constraint-generation rounds; "
-                   f"duality gap {cert.duality_gap:.3e}, max violation {viol:.3e}")
-    return ConstraintResult(
-        status=status,
-        alpha=alpha,
-        objective_after=after,
-        max_violation=viol,
-        min_eig=float(np.min(eig)),
-        n_active=active_count(problem, alpha),
-        iterations=total_iters,
-        wall_time_s=time.perf_counter() - t0,
-        message=message,
-        certificate=cert,
-        info={"rounds": rounds, "active_set_size": len(active), "subspace_dim": k_dim, "rank": wh.rank,
-              "history": history, "backend": backend, "margin_shift": shift,
-              "whitening_s": t_whiten, "whitening_cached": cached, "subproblem_s": t_sub,
-              "warm_start": warm_start, "cut_iterations": cut_iters, "cut_s": t_cuts},
-        **common,
-    )
+        def from_multipliers(lam_, bs_):
+            """α (and its u, block eigenvalues) from sub-problem multipliers on blocks with maps bs_."""
+            u_ = 0.5 * (bs_.T @ lam_)
+            alpha_ = alpha_c + wh.w @ u_
+            return u_, alpha_, block_min_eigs(problem, alpha_)
+
+        def certify(lam_, bs_, h_, k_, u_, alpha_, eig_):
+            """(max violation, J increment, optimality certificate or None) of a candidate α."""
+            viol_ = max_violation(problem, eig_)
+            inc_ = objective_increment(problem, alpha_)
+            cert_ = None
+            if lam_.size:
+                cert_ = _optimality_certificate(lam_, bs_, h_, k_, inc_, base - offset, scale, viol_, u_, offset)
+            return viol_, inc_, cert_
+
+        def gap_ok(c):
+            return c is not None and abs(c.duality_gap) <= gap_tol * max(1.0, abs(c.primal_objective))
+
+        while True:
+            rounds += 1
+            rows = np.array(active, dtype=np.intp)
+            t_k = k_dim * (k_dim + 1) // 2
+            eye_k = svec(np.eye(k_dim))
+            bs, h0 = reduced(rows)  # (m, P'), m = t_k·|S|
+            g = bs @ bs.T
+            h = h0 - shift * np.tile(eye_k, rows.size)
+            t_s = time.perf_counter()
+            sub = _solve_subproblem(g, bs, h, k_dim, backend, ipm_tol, ipm_max_iter, deadline)
+            t_sub += time.perf_counter() - t_s
+            total_iters += sub["iterations"]
+            if sub["status"] == "time_limit":
+                status = "iteration_limit"
+                message = f"time limit {time_limit:g} s reached in round {rounds} (sub-problem with {len(active)} blocks)"
+                break
+            if sub["status"] == "infeasible":
+                return _infeasible_result(problem, sub["ray"], bs, h0, rows, total_iters, rounds, t0, common, sub,
+                                          block=k_dim)
+            if sub["status"] != "ok":
+                status = "failed"
+                message = f"sub-problem solver failed in round {rounds}: {sub['detail']}"
+                break
+            lam, lam_bs, lam_h, lam_k = sub["lam"], bs, h0, k_dim
+            u, alpha, eig = from_multipliers(lam, bs)
+            outside = np.ones(problem.n_blocks, dtype=bool)
+            outside[rows] = False
+            new = np.flatnonzero(outside & (eig < add_below))
+            # A working-set block violated beyond feas_tol along a direction its subspace misses
+            # (the reduced LMI holds, the full one does not) needs a larger subspace, not a shift;
+            # once a shift has been tried, any such violation counts as escaped.
+            escaped: dict[int, np.ndarray] = {}
+            if k_dim < n:
+                inside = rows[eig[rows] < eps - feas_tol]
+                if inside.size:
+                    w_in, v_in = np.linalg.eigh(problem.maps[inside] @ alpha)
+                    v_b = np.stack([bases[r] for r in inside])
+                    red_min = np.linalg.eigvalsh(np.swapaxes(v_b, 1, 2) @ (problem.maps[inside] @ alpha) @ v_b)[:, 0]
+                    for r, wr, vr, rm in zip(inside, w_in[:, 0], v_in[:, :, 0], red_min):
+                        if rm - wr > 0.5 * (eps - wr) or shift_retries > 0:
+                            escaped[int(r)] = vr
+            history.append({"round": rounds, "active_set_size": len(active), "subspace_dim": k_dim,
+                            "ipm_iterations": sub["iterations"], "newly_violated": int(new.size),
+                            "escaped": len(escaped)})
+            if new.size == 0 and not escaped:
+                miss = max_violation(problem, eig)
+                if miss > feas_tol and shift_retries < 3:
+                    shift += 2.0 * miss
+                    shift_retries += 1
+                    continue
+                status = "converged"
+                break
+            if rounds >= max_rounds:
+                status = "iteration_limit"
+                message = (f"constraint generation stopped after {rounds} rounds with {new.size + len(escaped)} "
+                           f"blocks still violated")
+                break
+            if deadline is not None and time.perf_counter() > deadline:
+                status = "iteration_limit"
+                message = f"time limit {time_limit:g} s reached after {rounds} rounds"
+                break
+            new = new[np.argsort(eig[new])]
+            if max_add is not None:
+                new = new[:max_add]
+            if drop_inactive:
+                # Blocks whose multiplier vanished are not binding: dropping them keeps the sub-problem
+                # near the size of the true active set (a sub-problem costs ~ its size cubed). They stay
+                # in the full problem, so a dropped block that becomes violated again is re-added.
+                tr = lam.reshape(-1, t_k) @ eye_k  # tr Λ_r = tr Λ̃_r = ⟨svec Λ̃_r, svec I⟩
+                keep = tr > DROP_RTOL * max(float(tr.max()), 1e-300)
+                active = [r for r, k in zip(active, keep) if k or r in escaped]
+            if escaped:
+                k_dim += 1
+                mats = problem.maps[active] @ alpha
+                for r, mat in zip(active, mats):
+                    bases[r] = grow(bases[r], mat, escaped.get(r))
+            if new.size:
+                for r, v in zip(new, lowest(problem.maps[new] @ alpha, k_dim)):
+                    bases[int(r)] = v
+            active.extend(int(r) for r in new)
+
+        viol, inc, cert = certify(lam, lam_bs, lam_h, lam_k, u if lam.size else None, alpha, eig)
+        if status == "converged" and backend == "ipm" and not gap_ok(cert):
+            # A stalled interior point (accepted as good enough for the sub-problem) can leave
+            # multipliers too inexact for the certificate; one Clarabel solve of the final set polishes
+            # them, and it is kept only if it is feasible and closes the gap.
+            t_k = lam_k * (lam_k + 1) // 2
+            remaining = None if deadline is None else deadline - time.perf_counter()
+            sub = _clarabel_primal(lam_bs, lam_h - shift * np.tile(svec(np.eye(lam_k)), lam_h.size // t_k), lam_k,
+                                   ipm_tol, remaining) \
+                if remaining is None or remaining > 0 else {"status": "time_limit", "iterations": 0}
+            total_iters += sub["iterations"]
+            if sub["status"] == "ok":
+                u_p, alpha_p, eig_p = from_multipliers(sub["lam"], lam_bs)
+                viol_p, inc_p, cert_p = certify(sub["lam"], lam_bs, lam_h, lam_k, u_p, alpha_p, eig_p)
+                history.append({"round": rounds, "active_set_size": len(active), "polish": "clarabel",
+                                "duality_gap": cert_p.duality_gap})
+                if viol_p <= feas_tol and gap_ok(cert_p):
+                    lam, u, alpha, eig, viol, inc, cert = sub["lam"], u_p, alpha_p, eig_p, viol_p, inc_p, cert_p
+        after = scale * (base + inc)
+        if status == "converged" and viol > feas_tol:
+            status = "failed"
+            message = f"verified max violation {viol:.3e} exceeds feas_tol {feas_tol:.1e}"
+        if status == "converged" and not gap_ok(cert):
+            status = "failed"
+            message = (f"duality gap {cert.duality_gap if cert else float('nan'):.3e} exceeds gap_tol {gap_tol:.1e} "
+                       f"relative to the objective")
+        if status == "converged":
+            message = (f"global optimum after {rounds} constraint-generation rounds; "
+                       f"duality gap {cert.duality_gap:.3e}, max violation {viol:.3e}")
+        return ConstraintResult(
+            status=status,
+            alpha=alpha,
+            objective_after=after,
+            max_violation=viol,
+            min_eig=float(np.min(eig)),
+            n_active=active_count(problem, alpha),
+            iterations=total_iters,
+            wall_time_s=time.perf_counter() - t0,
+            message=message,
+            certificate=cert,
+            info={"rounds": rounds, "active_set_size": len(active), "subspace_dim": k_dim, "rank": wh.rank,
+                  "history": history, "backend": backend, "margin_shift": shift,
+                  "whitening_s": t_whiten, "whitening_cached": cached, "subproblem_s": t_sub,
+                  "warm_start": warm_start, "cut_iterations": cut_iters, "cut_s": t_cuts},
+            **common,
+        )
 
 
 def _solve_subproblem(g, bs, h, n, backend, tol, max_iter, deadline=None) -> dict:
