@@ -264,7 +264,7 @@ def solve_sdp(
         alpha_w = alpha_c
         if warm_start == "cuts":
             cut_rows, cut_iters, alpha_w = _cut_warm_start(problem, wh.w, alpha_c, m_c,
-                                                           deadline=None if deadline is None else deadline)
+                                                           deadline=deadline)
             if cut_rows.size:
                 order = cut_rows
         t_cuts = time.perf_counter() - t_c
