@@ -38,7 +38,7 @@ class ReproduceConfig:
     solver: str = "sdp"
     margin: float | None = None  # None: the solver's documented default
     adaptive_probe: int = 100_000
-    # 40 spread-out points per round; 12 rounds took 139 s in the full run (probe min −0.023, 0.12 %
+    # 40 spread-out points per round; 12 rounds took 102 s in the full run (probe min −0.023, 0.14 %
     # of test samples non-PD), where 6 rounds took 271 s before the SDP warm start and batched refinement
     adaptive_rounds: int = 12
     solver_time_limit: float | None = 300.0  # s per constrained solve; past it the status says so
