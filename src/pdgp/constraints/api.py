@@ -115,7 +115,9 @@ def constrain(
     The model must provide gram() (P, P), targets() (P,), noise_variances() (P,),
     alpha_unconstrained_ (P,), X_train_ (m, 3n) with q in the first n columns, n_joints,
     training_range() -> (lower, upper), inertia_maps(q (Q, n)) -> (Q, n, n, P) and
-    with_alpha(alpha, constraints_info: dict) -> new model.
+    with_alpha(alpha, constraints_info: dict) -> new model. A dict attribute ``_constraint_cache``,
+    when present (a fitted `GPInverseDynamics` has one, shared with its `with_alpha` copies), keeps
+    what depends only on (K, noise) -- the whitening -- between calls.
 
     Args:
         points: "train", "random:N" (uniform in the training range, seeded by `seed`), an array

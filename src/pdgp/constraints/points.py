@@ -9,8 +9,8 @@ from the previous active set, until a probe finds nothing below ``accept`` or a 
 Search and confirmation probes. A round's probe only has to find where to add points, so it
 has ``search_probe`` configurations (default 2·10⁴); the full ``probe`` (10⁵, what a pass claims)
 runs when the search probe finds nothing below ``accept`` and in the last round, and the report
-names the size of the probe it quotes. Measured on the Panda model: a 10⁵ probe took ~20 s of each
-~25-s round once the SDP warm start had made the solves 2-16 s.
+names the size of the probe it quotes. A probe's cost is proportional to its size (2·10⁴
+configurations: 1.6 s on the Panda model).
 
 The points added in a round are spread out: taken worst first, a violation closer than
 ``min_separation`` (in the box scaled to the unit cube) to one already taken this round is skipped.
@@ -116,9 +116,8 @@ def refine_worst(
     for q0 in np.atleast_2d(starts):
         res = scipy.optimize.minimize(fun_and_grad, np.clip(q0, lo, hi), jac=True, method="L-BFGS-B",
                                       bounds=bounds, options={"maxiter": max_iter})
-        q = np.clip(res.x, lo, hi)
-        pts.append(q)
-        vals.append(float(lam_min(q[None, :])[0]))
+        pts.append(res.x)  # L-BFGS-B keeps its iterates inside the bounds
+        vals.append(float(res.fun))
     return np.array(pts).reshape(-1, n), np.array(vals)
 
 

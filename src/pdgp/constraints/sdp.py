@@ -49,7 +49,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from pdgp.constraints._ipm import solve_dual_qp
-from pdgp.constraints._linalg import smat, svec, svec_congruence, svec_maps
+from pdgp.constraints._linalg import min_eigs, smat, svec, svec_congruence, svec_maps
 from pdgp.constraints.problem import (
     Problem,
     block_min_eigs,
@@ -60,6 +60,7 @@ from pdgp.constraints.problem import (
     whiten,
 )
 from pdgp.constraints.result import Certificate, ConstraintResult
+from pdgp.errors import PdgpError
 
 #: Default feasibility tolerance on the verified violation max(0, ε − λ_min), in inertia units.
 DEFAULT_FEAS_TOL = 1e-9
@@ -143,12 +144,8 @@ def solve_sdp(
             `DEFAULT_SUBSPACE_DIM`); it grows as needed, and None imposes whole blocks throughout.
     """
     if warm_start not in ("cuts", None):
-        from pdgp.errors import PdgpError
-
         raise PdgpError(f"warm_start: expected 'cuts' or None, got {warm_start!r}")
     if backend not in ("ipm", "clarabel"):
-        from pdgp.errors import PdgpError
-
         raise PdgpError(f"backend: expected 'ipm' or 'clarabel', got {backend!r}")
     t0 = time.perf_counter()
     eps = problem.margin
@@ -244,7 +241,7 @@ def solve_sdp(
         # A block that no affordable α can lift (M̂_r singular along a fixed direction for every α,
         # e.g. a joint the data never excite) makes the whole problem infeasible; one eigenvector per
         # violated block certifies that in a second, where constraint generation needs minutes.
-        pre = _single_block_farkas(problem, wh.w, alpha_c, violated0, base - offset)
+        pre = _single_block_farkas(problem, wh.w, m_c, violated0, base - offset)
         if pre is not None:
             r, ray, direction = pre
             rows = np.array([r], dtype=np.intp)
@@ -282,6 +279,7 @@ def solve_sdp(
         lam = np.zeros(0)
         lam_bs = np.zeros((0, wh.w.shape[1]))
         lam_h = np.zeros(0)
+        lam_h_solved = np.zeros(0)  # the h the last sub-problem saw (margin shift included)
         lam_k = k_dim
         eig = eig0
         history = []
@@ -291,10 +289,12 @@ def solve_sdp(
         shift_retries = 0
 
         def from_multipliers(lam_, bs_):
-            """α (and its u, block eigenvalues) from sub-problem multipliers on blocks with maps bs_."""
+            """u, α, every block's M̂_r(α) and its λ_min from sub-problem multipliers on blocks with
+            maps bs_."""
             u_ = 0.5 * (bs_.T @ lam_)
             alpha_ = alpha_c + wh.w @ u_
-            return u_, alpha_, block_min_eigs(problem, alpha_)
+            mats_ = problem.maps @ alpha_
+            return u_, alpha_, mats_, min_eigs(mats_)
 
         def certify(lam_, bs_, h_, k_, u_, alpha_, eig_):
             """(max violation, J increment, optimality certificate or None) of a candidate α."""
@@ -331,8 +331,8 @@ def solve_sdp(
                 status = "failed"
                 message = f"sub-problem solver failed in round {rounds}: {sub['detail']}"
                 break
-            lam, lam_bs, lam_h, lam_k = sub["lam"], bs, h0, k_dim
-            u, alpha, eig = from_multipliers(lam, bs)
+            lam, lam_bs, lam_h, lam_h_solved, lam_k = sub["lam"], bs, h0, h, k_dim
+            u, alpha, mats, eig = from_multipliers(lam, bs)
             outside = np.ones(problem.n_blocks, dtype=bool)
             outside[rows] = False
             new = np.flatnonzero(outside & (eig < add_below))
@@ -343,9 +343,9 @@ def solve_sdp(
             if k_dim < n:
                 inside = rows[eig[rows] < eps - feas_tol]
                 if inside.size:
-                    w_in, v_in = np.linalg.eigh(problem.maps[inside] @ alpha)
+                    w_in, v_in = np.linalg.eigh(mats[inside])
                     v_b = np.stack([bases[r] for r in inside])
-                    red_min = np.linalg.eigvalsh(np.swapaxes(v_b, 1, 2) @ (problem.maps[inside] @ alpha) @ v_b)[:, 0]
+                    red_min = np.linalg.eigvalsh(np.swapaxes(v_b, 1, 2) @ mats[inside] @ v_b)[:, 0]
                     for r, wr, vr, rm in zip(inside, w_in[:, 0], v_in[:, :, 0], red_min):
                         if rm - wr > 0.5 * (eps - wr) or shift_retries > 0:
                             escaped[int(r)] = vr
@@ -381,11 +381,10 @@ def solve_sdp(
                 active = [r for r, k in zip(active, keep) if k or r in escaped]
             if escaped:
                 k_dim += 1
-                mats = problem.maps[active] @ alpha
-                for r, mat in zip(active, mats):
-                    bases[r] = grow(bases[r], mat, escaped.get(r))
+                for r in active:
+                    bases[r] = grow(bases[r], mats[r], escaped.get(r))
             if new.size:
-                for r, v in zip(new, lowest(problem.maps[new] @ alpha, k_dim)):
+                for r, v in zip(new, lowest(mats[new], k_dim)):
                     bases[int(r)] = v
             active.extend(int(r) for r in new)
 
@@ -394,14 +393,13 @@ def solve_sdp(
             # A stalled interior point (accepted as good enough for the sub-problem) can leave
             # multipliers too inexact for the certificate; one Clarabel solve of the final set polishes
             # them, and it is kept only if it is feasible and closes the gap.
-            t_k = lam_k * (lam_k + 1) // 2
             remaining = None if deadline is None else deadline - time.perf_counter()
-            sub = _clarabel_primal(lam_bs, lam_h - shift * np.tile(svec(np.eye(lam_k)), lam_h.size // t_k), lam_k,
+            sub = _clarabel_primal(lam_bs, lam_h_solved, lam_k,
                                    ipm_tol, remaining) \
                 if remaining is None or remaining > 0 else {"status": "time_limit", "iterations": 0}
             total_iters += sub["iterations"]
             if sub["status"] == "ok":
-                u_p, alpha_p, eig_p = from_multipliers(sub["lam"], lam_bs)
+                u_p, alpha_p, _, eig_p = from_multipliers(sub["lam"], lam_bs)
                 viol_p, inc_p, cert_p = certify(sub["lam"], lam_bs, lam_h, lam_k, u_p, alpha_p, eig_p)
                 history.append({"round": rounds, "active_set_size": len(active), "polish": "clarabel",
                                 "duality_gap": cert_p.duality_gap})
@@ -537,7 +535,7 @@ def _optimality_certificate(lam, bs, h, n, inc, base_c, scale, viol, u, offset) 
     return Certificate("optimality", primal, dual, scale * (offset + inc - dual_inc), viol, dual_res, stat)
 
 
-def _single_block_farkas(problem: Problem, w: np.ndarray, alpha_c: np.ndarray, rows: np.ndarray, base: float):
+def _single_block_farkas(problem: Problem, w: np.ndarray, m_c: np.ndarray, rows: np.ndarray, base: float):
     """(block, svec(vvᵀ), description) for the violated block with an eigenvector v of M̂_r(α_c)
     (eigenvalue λ < ε) that certifies infeasibility alone -- vᵀM̂_r(α)v < ε for every α with
     J(α) − J* below INFEASIBILITY_RADIUS_FACTOR·(1 + |J*|) -- or None. With Λ = vvᵀ:
@@ -545,7 +543,7 @@ def _single_block_farkas(problem: Problem, w: np.ndarray, alpha_c: np.ndarray, r
     for the radius)."""
     if rows.size == 0 or w.shape[1] == 0:
         return None
-    lam, vec = np.linalg.eigh(problem.maps[rows] @ alpha_c)
+    lam, vec = np.linalg.eigh(m_c[rows])
     # Every eigenvector below the margin is a candidate, not only the smallest: the singular
     # direction need not be the most violated one.
     b_idx, j_idx = np.nonzero(lam < problem.margin)
