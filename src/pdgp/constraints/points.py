@@ -199,10 +199,12 @@ def solve_adaptive(
     final_min = -np.inf
     probed = 0
     passed = False
+    # a round adds a few dozen points to hundreds: only the new points' maps are computed
+    maps = np.asarray(maps_at(pts))
     while True:
         rounds += 1
         t0 = time.perf_counter()
-        problem = base.with_maps(np.asarray(maps_at(pts)))
+        problem = base.with_maps(maps)
         result = solve(problem, active_prev)
         if not result.succeeded:
             history.append({"round": rounds, "n_points": int(pts.shape[0]), "status": result.status})
@@ -250,6 +252,7 @@ def solve_adaptive(
         if new.shape[0] == 0:
             break
         pts = np.concatenate([pts, new])
+        maps = np.concatenate([maps, np.asarray(maps_at(new))])
         added += new.shape[0]
     report = AdaptiveReport(passed, rounds, added, int(pts.shape[0]), int(probed), final_min, accept, history)
     return result, pts, report
