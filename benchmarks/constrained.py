@@ -88,8 +88,7 @@ def run(args, on_rows=None) -> list[dict]:
             repeats = args.sdp_repeats if solver == "sdp" else 1
             runs = []
             for _ in range(repeats):
-                fresh = problem.with_maps(problem.maps)
-                object.__setattr__(fresh, "cache", {})  # time the whitening in every run
+                fresh = problem.with_cache({})  # time the whitening in every run
                 res = solve(fresh, solver, **opts)
                 runs.append(res)
             res = runs[int(np.argsort([r.wall_time_s for r in runs])[len(runs) // 2])]

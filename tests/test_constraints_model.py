@@ -189,7 +189,7 @@ def test_a_model_shares_its_whitening_across_constraint_sets():
     it, and the optimum is the one a model without the cache finds."""
     sm = make_synthetic(n=3, noise=0.2, seed=1)
     cached = FakeModel(sm)
-    cached._constraint_cache = {}
+    cached.constraint_cache_ = {}
     _, first = constrain(cached, points="random:60", seed=3)
     _, second = constrain(cached, points="random:80", seed=4)
     _, fresh = constrain(FakeModel(sm), points="random:80", seed=4)

@@ -401,7 +401,10 @@ class GPInverseDynamics:
 
     Fitted attributes (trailing underscore): ``X_train_``, ``y_train_``, ``params_``,
     ``alpha_``, ``alpha_unconstrained_``, ``subset_index_``, ``nll_trace_``, ``constraints_``,
-    ``fit_info_``, ``q_lower_``, ``q_upper_``.
+    ``fit_info_``, ``q_lower_``, ``q_upper_``, ``constraint_cache_`` (a dict that
+    :func:`pdgp.constraints.constrain` fills with what depends only on K and the noise -- the
+    whitening -- and that the model's `with_alpha` copies share, so several constraint sets on one
+    model decompose K once).
     """
 
     def __init__(self, kernel: str = "lip", *, optimizer: str = "lbfgs", n_steps: int | None = None,
@@ -587,7 +590,7 @@ class GPInverseDynamics:
         K = self._compute_gram()
         alpha, _ = gp.posterior_alpha(K, jnp.asarray(y), jnp.asarray(self.noise_variances()))
         self._gram = np.asarray(K)
-        self._constraint_cache = {}  # what `pdgp.constraints.constrain` derives from (K, noise) alone
+        self.constraint_cache_ = {}  # what `pdgp.constraints.constrain` derives from (K, noise) alone
         self.alpha_unconstrained_ = np.asarray(alpha)
         self.alpha_ = self.alpha_unconstrained_.copy()
         self.constraints_ = {}
@@ -940,6 +943,6 @@ def load_model(path) -> GPInverseDynamics:
     model.constraints_ = header.get("constraints", {}) or {}
     model.fit_info_ = header.get("fit", {}) or {}
     model._gram = None
-    model._constraint_cache = {}
+    model.constraint_cache_ = {}
     model._build()
     return model

@@ -115,7 +115,7 @@ def constrain(
     The model must provide gram() (P, P), targets() (P,), noise_variances() (P,),
     alpha_unconstrained_ (P,), X_train_ (m, 3n) with q in the first n columns, n_joints,
     training_range() -> (lower, upper), inertia_maps(q (Q, n)) -> (Q, n, n, P) and
-    with_alpha(alpha, constraints_info: dict) -> new model. A dict attribute ``_constraint_cache``,
+    with_alpha(alpha, constraints_info: dict) -> new model. A dict attribute ``constraint_cache_``,
     when present (a fitted `GPInverseDynamics` has one, shared with its `with_alpha` copies), keeps
     what depends only on (K, noise) -- the whitening -- between calls.
 
@@ -154,9 +154,9 @@ def constrain(
     # The whitening (one P×P eigen-decomposition, ~1 s on the Panda) depends only on K and the
     # noise, which a model shares with its `with_alpha` copies: several constraint sets on one
     # model decompose K once.
-    shared = getattr(model, "_constraint_cache", None)
+    shared = getattr(model, "constraint_cache_", None)
     if isinstance(shared, dict):
-        object.__setattr__(base, "cache", shared)
+        base = base.with_cache(shared)
     report: AdaptiveReport | None = None
     asymmetry = 0.0
     if isinstance(spec, str):

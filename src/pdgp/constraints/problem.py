@@ -16,6 +16,7 @@ would drown in cancellation if J were recomputed from scratch.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -91,6 +92,11 @@ class Problem:
         if self.constant_noise:
             return "paper: ||y - K a||^2 + sigma^2 a^T K a"
         return "noise-whitened: (y - K a)^T D^-1 (y - K a) + a^T K a"
+
+    def with_cache(self, cache: dict) -> "Problem":
+        """The same problem keeping its (K, noise)-only results in ``cache`` (a dict the caller
+        owns: pass a model's, to share its whitening; pass ``{}`` for a cold start)."""
+        return dataclasses.replace(self, cache=cache)
 
     def with_maps(self, maps: np.ndarray) -> "Problem":
         """The same objective with other constraint maps (new points); α* is reused."""
