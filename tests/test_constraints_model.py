@@ -197,3 +197,24 @@ def test_a_model_shares_its_whitening_across_constraint_sets():
     assert not first.info["whitening_cached"] and second.info["whitening_cached"]
     assert not fresh.info["whitening_cached"]
     np.testing.assert_array_equal(second.alpha, fresh.alpha)
+
+
+def test_adaptive_adds_points_at_the_bottom_of_their_dips(model):
+    """With ``refine_added`` the points a round adds are local minima of λ_min(M̂) under that
+    round's α: lower than the probe points the plain rule adds, and inside the box."""
+    sm = model.sm
+    base = sm.problem(np.zeros((0, 3)))
+    init = random_points(5, sm.lower, sm.upper, seed=0)
+    first = solve_sdp(base.with_maps(sm.maps_at(init)))
+    added = {}
+    for flag in (False, True):
+        _, pts, rep = solve_adaptive(base, sm.maps_at, sm.lower, sm.upper,
+                                     lambda pr, act: solve_sdp(pr, initial_active=act), initial_points=init,
+                                     probe=5_000, max_rounds=2, add_per_round=5, refine_added=flag, seed=0)
+        assert rep.rounds == 2
+        added[flag] = pts[init.shape[0]:]
+    assert added[True].shape[0] > 0 and added[False].shape[0] > 0
+    assert np.all(added[True] >= sm.lower) and np.all(added[True] <= sm.upper)
+    lam = {flag: probe_min_eigs(sm.maps_at, first.alpha, q) for flag, q in added.items()}
+    assert np.all(lam[True] < base.margin)
+    assert lam[True].mean() < lam[False].mean() - 1e-6, lam

@@ -38,9 +38,10 @@ class ReproduceConfig:
     solver: str = "sdp"
     margin: float | None = None  # None: the solver's documented default
     adaptive_probe: int = 100_000
-    # 40 spread-out points per round; 12 rounds took 102 s in the full run (probe min −0.023, 0.14 %
-    # of test samples non-PD), where 6 rounds took 271 s before the SDP warm start and batched refinement
-    adaptive_rounds: int = 12
+    # up to 40 spread-out points per round, each moved to the bottom of its dip; measured on the
+    # full run's LIP model, 16 rounds of these reach a probe minimum near −0.007 where 12 rounds of
+    # unrefined points reached −0.023 (24 rounds: −0.002, over the 15-minute budget)
+    adaptive_rounds: int = 16
     solver_time_limit: float | None = 300.0  # s per constrained solve; past it the status says so
     # constraint-generation rounds per SDP solve (None: the solver's default); unlike a wall-clock
     # limit, a round cap stops at the same point on any machine, so results stay reproducible

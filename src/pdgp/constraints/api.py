@@ -15,7 +15,8 @@ from pdgp.constraints.sdp import solve_sdp
 from pdgp.errors import PdgpError
 
 SOLVERS = ("sdp", "ipopt-minors", "ipopt-eig")
-_ADAPTIVE_KEYS = ("probe", "search_probe", "n_initial", "add_per_round", "refine", "max_points", "accept", "chunk", "min_separation")
+_ADAPTIVE_KEYS = ("probe", "search_probe", "n_initial", "add_per_round", "refine", "max_points", "accept", "chunk", "min_separation",
+                  "refine_added")
 
 
 def solve(problem: Problem, solver: str = "sdp", **opts) -> ConstraintResult:

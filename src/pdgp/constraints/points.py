@@ -17,6 +17,11 @@ The points added in a round are spread out: taken worst first, a violation close
 Why: the worst probe points crowd into the one most violated region, and ten constraints there
 fix one region per round; measured on the Panda model, 10 rounds × 10 crowded points (140 in all)
 left a probe minimum of −0.10.
+
+Each point chosen is then moved by the same local minimisation to the bottom of its dip before
+it is added (``refine_added``): a constraint at a dip's minimum lifts the whole dip, one at its
+flank leaves the bottom violated. Measured on the Panda model (24 rounds of 40): the last full
+probe's minimum went from −0.015 (624 points) to −0.0020 (483 points).
 """
 
 from __future__ import annotations
@@ -163,6 +168,7 @@ def solve_adaptive(
     accept: float | None = None,
     seed: int = 0,
     inertia_for: Callable[[np.ndarray], Callable[[np.ndarray], np.ndarray]] | None = None,
+    refine_added: bool = True,
 ) -> tuple[ConstraintResult, np.ndarray, AdaptiveReport]:
     """Adaptive constraint placement (see the module docstring).
 
@@ -184,6 +190,8 @@ def solve_adaptive(
             constraint holds exactly at the points and λ_min may dip slightly between them.
         seed: seeds the initial points and each round's probe (seed + round).
         inertia_for: optional α -> (q -> M̂(q)) used for the probe instead of the maps (faster).
+        refine_added: move every point chosen for adding to the local minimum of λ_min(M̂) near it
+            before adding it (see the module docstring); False adds the probe points as found.
 
     Returns: (result of the last solve, the constraint points, report).
     """
@@ -249,6 +257,9 @@ def solve_adaptive(
         new = _dedupe(cand_q[below], pts, tol=1e-9 * float(np.max(hi - lo) or 1.0))
         new = _spread(new, lo, hi, add_per_round, min_separation)
         new = new[: max(0, max_points - pts.shape[0])]
+        if refine_added and new.shape[0]:
+            new, _ = refine_worst(maps_at, result.alpha, new, lo, hi, inertia=inertia)
+            new = _dedupe(new, pts, tol=1e-9 * float(np.max(hi - lo) or 1.0))
         if new.shape[0] == 0:
             break
         pts = np.concatenate([pts, new])
