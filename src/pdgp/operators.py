@@ -140,7 +140,10 @@ def _tiling(X, n_tiles: int, chunk_pairs: int):
     (T, t, pad, I, J, Xt, per_chunk) with I ≤ J the static tile pairs, Xt (T, t, 3n) the tiled
     inputs and per_chunk the tile pairs per chunk of at most ``chunk_pairs`` sample pairs."""
     N = X.shape[0]
-    T = max(1, min(n_tiles, N))
+    # at least 2 samples a tile: with 1-sample tiles all in one chunk, XLA fused the tile
+    # computation into both a block and its mirror and rounded them differently (K − Kᵀ up to
+    # 5e-13 on a 3-joint test with 12 samples)
+    T = max(1, min(n_tiles, N // 2))
     t = -(-N // T)
     pad = T * t - N
     I, J = np.triu_indices(T)
@@ -248,15 +251,30 @@ def _closed_form_gram_bwd(kernel, n_tiles, chunk_pairs, res, dK):
 _closed_form_gram_vjp.defvjp(_closed_form_gram_fwd, _closed_form_gram_bwd)
 
 
-def torque_gram(kernel, theta, X1, X2=None, *, chunk_pairs: int = 8192, n_tiles: int = 8):
+#: chunking of the training Gram K(X, X): 16 × 16 tiles, 512 sample pairs per chunk. Measured on
+#: the Panda (N = 250, 2 cores, configurations interleaved in one process): NLL + gradient
+#: 0.97 s against 1.95 s with 8 tiles and 8192 pairs, 1.06 s with 32 tiles and 512, and
+#: slower again with larger chunks (16384: 2.3 s; 32768: 3.0 s). Small chunks keep each step of
+#: the backward scan's intermediates in cache.
+SYMMETRIC_TILES = 16
+SYMMETRIC_CHUNK_PAIRS = 512
+#: sample pairs per chunk of a cross-covariance K(X1, X2)
+CROSS_CHUNK_PAIRS = 8192
+
+
+def torque_gram(kernel, theta, X1, X2=None, *, chunk_pairs: int | None = None, n_tiles: int = SYMMETRIC_TILES):
     """Torque covariance K(X1, X2), (n·N1, n·N2), joint-major, without noise.
 
     With ``X2=None`` this is the training Gram K(X1, X1), computed from the tiles on and above
     the diagonal of an ``n_tiles`` × ``n_tiles`` tiling (about half the pairs) and exactly
     symmetric (see :func:`_assemble_symmetric`); its θ-gradient has a custom VJP (see
-    :func:`_closed_form_gram_bwd`) and X is treated as data (no gradient in X). Pairs are processed in chunks of ``chunk_pairs`` (see :func:`_chunked`),
+    :func:`_closed_form_gram_bwd`) and X is treated as data (no gradient in X). Pairs are
+    processed in chunks of ``chunk_pairs`` (see :func:`_chunked`; default
+    :data:`SYMMETRIC_CHUNK_PAIRS` for K(X, X), :data:`CROSS_CHUNK_PAIRS` for K(X1, X2)),
     bounding peak memory — also under reverse-mode differentiation for the NLL gradient."""
     X1 = jnp.asarray(X1)
+    if chunk_pairs is None:
+        chunk_pairs = SYMMETRIC_CHUNK_PAIRS if X2 is None else CROSS_CHUNK_PAIRS
     n = kernel.n_joints
     fast = _has_fast(kernel)
     block = None if fast else pair_block_fn(kernel, theta)
