@@ -6,6 +6,8 @@ Measured here (median of ``--repeats`` ≥ 5 runs after compilation unless state
 
 * LIP training Gram matrix, N = 250 (1750 × 1750), jit-compiled;
 * one NLL + gradient evaluation (134 hyper-parameters) on the same 250 samples;
+* the same with the previous default chunking of the Gram (8 × 8 tiles, 8192-pair chunks), the
+  two timed alternately in one run, and their ratio;
 * informative subset selection 250 of 5000 (one run);
 * fit time (one run, compilation included): subset given, ``--fit-steps`` L-BFGS iterations;
 * latency of M̂ + ĉ + ĝ at one state through ``model.dynamics`` (the public call, input checks
@@ -126,6 +128,20 @@ def main(argv=None) -> int:
     res["peak_memory_gram_nll_mb"] = _maxrss_mb()
     res["rss_after_gram_nll_mb"] = _rss_now_mb()
 
+    # The previous default chunking of the training Gram (8 × 8 tiles, 8192 pairs a chunk), in
+    # the same run and interleaved with the current one, so that machine drift hits both alike.
+    def loss_prev(p, X, y):
+        return gp.nll(operators.torque_gram(kern, p[:-1], X, n_tiles=8, chunk_pairs=8192), y, jnp.exp(2.0 * p[-1]))
+
+    vg_prev = jax.jit(jax.value_and_grad(loss_prev))
+    jax.block_until_ready(vg_prev(params, X, y))
+    now, prev = [], []
+    for _ in range(args.repeats):
+        now.append(_median_time(lambda: jax.block_until_ready(vg(params, X, y)), 1)[0])
+        prev.append(_median_time(lambda: jax.block_until_ready(vg_prev(params, X, y)), 1)[0])
+    res["nll_grad_interleaved_s"], res["nll_grad_prev_chunking_s"] = float(np.median(now)), float(np.median(prev))
+    res["speedup_nll_grad_vs_prev_chunking"] = res["nll_grad_prev_chunking_s"] / res["nll_grad_interleaved_s"]
+
     if args.skip_subset:
         idx = idx_even
         res["subset_s"] = None
@@ -168,6 +184,8 @@ def main(argv=None) -> int:
     rows = [
         ("LIP Gram N=250 (1750×1750)", f"{res['gram_s']:.3f} s", f"1.0 s (quoted)", f"{res['speedup_gram_vs_published']:.1f}×"),
         ("NLL + gradient (134 params)", f"{res['nll_grad_s']:.3f} s", "4 s (quoted)", f"{res['speedup_nll_grad_vs_published']:.1f}×"),
+        ("NLL + grad, interleaved runs", f"{res['nll_grad_interleaved_s']:.3f} s",
+         f"{res['nll_grad_prev_chunking_s']:.3f} s (8×8192)", f"{res['speedup_nll_grad_vs_prev_chunking']:.2f}×"),
         ("subset 250 of 5000 (1 run)", "-" if res["subset_s"] is None else f"{res['subset_s']:.1f} s", "", ""),
         (f"fit, {res['fit_steps']} L-BFGS steps (1 run)", f"{res['fit_s']:.1f} s", "", ""),
         ("M̂+ĉ+ĝ one state, dynamics()", f"{res['latency_dynamics_us']:.0f} µs", "target ≤ 100 µs", ""),
