@@ -50,7 +50,7 @@ def test_gram_symmetric_psd(lip3):
     assert np.linalg.eigvalsh(0.5 * (K + K.T)).min() > -1e-10 * np.abs(K).max()
 
 
-@pytest.mark.parametrize("tiles,chunk", [(8, 8192), (5, 10), (ops.SYMMETRIC_TILES, None)])
+@pytest.mark.parametrize("tiles,chunk", [(8, 8192), (5, 10), (None, None)])
 def test_training_gram_custom_gradient_matches_autodiff(lip3, tiles, chunk):
     """The hand-written VJP of the symmetric training Gram (ragged tiles, several chunks, one
     chunk) against JAX's own reverse mode through the plain K(X1, X2) route, and a central
@@ -72,7 +72,7 @@ def test_gram_chunking_and_symmetric_tiling_agree(lip3):
     n, k, theta, X, _ = lip3
     full = jax.jit(lambda th, X: ops.torque_gram(k, th, X, X))(theta, X)
     chunked = jax.jit(lambda th, X: ops.torque_gram(k, th, X, X, chunk_pairs=50))(theta, X)
-    for tiles, chunk in ((8, 8192), (5, 10), (1, 8192), (ops.SYMMETRIC_TILES, None)):  # ragged, chunked, defaults
+    for tiles, chunk in ((8, 8192), (5, 10), (1, 8192), (None, None)):  # ragged, chunked, defaults
         sym = np.asarray(jax.jit(lambda th, X: ops.torque_gram(k, th, X, n_tiles=tiles, chunk_pairs=chunk))(theta, X))
         np.testing.assert_array_equal(sym, sym.T)
         np.testing.assert_allclose(sym, full, rtol=1e-13, atol=1e-13 * float(np.abs(full).max()))

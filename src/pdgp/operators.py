@@ -135,15 +135,20 @@ def _chunked(fn, args, n_items: int, chunk: int, out_axis: int):
     return jax.lax.slice_in_dim(out.reshape(shape), 0, n_items, axis=out_axis)
 
 
-def _tiling(X, n_tiles: int, chunk_pairs: int):
+def _tiling(X, n_tiles, chunk_pairs: int):
     """Tiling of the N samples of X into T tiles of t (the last padded with copies of X[0]):
     (T, t, pad, I, J, Xt, per_chunk) with I ≤ J the static tile pairs, Xt (T, t, 3n) the tiled
-    inputs and per_chunk the tile pairs per chunk of at most ``chunk_pairs`` sample pairs."""
+    inputs and per_chunk the tile pairs per chunk of at most ``chunk_pairs`` sample pairs.
+    ``n_tiles=None``: :data:`SYMMETRIC_TILES`, but tiles of at least :data:`MIN_TILE_SAMPLES`."""
     N = X.shape[0]
-    # at least 2 samples a tile: with 1-sample tiles all in one chunk, XLA fused the tile
-    # computation into both a block and its mirror and rounded them differently (K − Kᵀ up to
-    # 5e-13 on a 3-joint test with 12 samples)
-    T = max(1, min(n_tiles, N // 2))
+    if n_tiles is None:
+        # Smaller tiles only add compiled code: the assembly is unrolled over the T × T tiles, and
+        # 16 × 16 tiles on the test suite's small sets multiplied its compile time. With 1-sample
+        # tiles all in one chunk, XLA also fused the tile computation into both a block and its
+        # mirror and rounded them differently (K − Kᵀ up to 5e-13, 3 joints, 12 samples).
+        T = max(1, min(SYMMETRIC_TILES, N // MIN_TILE_SAMPLES))
+    else:
+        T = max(1, min(int(n_tiles), N))
     t = -(-N // T)
     pad = T * t - N
     I, J = np.triu_indices(T)
@@ -257,16 +262,19 @@ _closed_form_gram_vjp.defvjp(_closed_form_gram_fwd, _closed_form_gram_bwd)
 #: slower again with larger chunks (16384: 2.3 s; 32768: 3.0 s). Small chunks keep each step of
 #: the backward scan's intermediates in cache.
 SYMMETRIC_TILES = 16
+#: fewest samples a tile holds (N = 250 still gets 16 tiles)
+MIN_TILE_SAMPLES = 15
 SYMMETRIC_CHUNK_PAIRS = 512
 #: sample pairs per chunk of a cross-covariance K(X1, X2)
 CROSS_CHUNK_PAIRS = 8192
 
 
-def torque_gram(kernel, theta, X1, X2=None, *, chunk_pairs: int | None = None, n_tiles: int = SYMMETRIC_TILES):
+def torque_gram(kernel, theta, X1, X2=None, *, chunk_pairs: int | None = None, n_tiles: int | None = None):
     """Torque covariance K(X1, X2), (n·N1, n·N2), joint-major, without noise.
 
     With ``X2=None`` this is the training Gram K(X1, X1), computed from the tiles on and above
-    the diagonal of an ``n_tiles`` × ``n_tiles`` tiling (about half the pairs) and exactly
+    the diagonal of an ``n_tiles`` × ``n_tiles`` tiling (default: see :func:`_tiling`; about half
+    the pairs) and exactly
     symmetric (see :func:`_assemble_symmetric`); its θ-gradient has a custom VJP (see
     :func:`_closed_form_gram_bwd`) and X is treated as data (no gradient in X). Pairs are
     processed in chunks of ``chunk_pairs`` (see :func:`_chunked`; default
