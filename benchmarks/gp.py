@@ -30,6 +30,7 @@ on which samples) so that they run before subset selection, whose factor (N·n �
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -117,8 +118,9 @@ def main(argv=None) -> int:
     res["gram_compile_s"] = time.perf_counter() - t
     res["gram_s"], res["gram_runs_s"] = _median_time(lambda: jax.block_until_ready(gram(params[:-1], X)), args.repeats)
 
-    def loss(p, X, y):
-        return gp.nll(operators.torque_gram(kern, p[:-1], X), y, jnp.exp(2.0 * p[-1]))
+    def loss(p, X, y, n_tiles=None, chunk_pairs=None):
+        K = operators.torque_gram(kern, p[:-1], X, n_tiles=n_tiles, chunk_pairs=chunk_pairs)
+        return gp.nll(K, y, jnp.exp(2.0 * p[-1]))
 
     vg = jax.jit(jax.value_and_grad(loss))
     t = time.perf_counter()
@@ -130,10 +132,7 @@ def main(argv=None) -> int:
 
     # The previous default chunking of the training Gram (8 × 8 tiles, 8192 pairs a chunk), in
     # the same run and interleaved with the current one, so that machine drift hits both alike.
-    def loss_prev(p, X, y):
-        return gp.nll(operators.torque_gram(kern, p[:-1], X, n_tiles=8, chunk_pairs=8192), y, jnp.exp(2.0 * p[-1]))
-
-    vg_prev = jax.jit(jax.value_and_grad(loss_prev))
+    vg_prev = jax.jit(jax.value_and_grad(functools.partial(loss, n_tiles=8, chunk_pairs=8192)))
     jax.block_until_ready(vg_prev(params, X, y))
     now, prev = [], []
     for _ in range(args.repeats):

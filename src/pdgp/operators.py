@@ -135,6 +135,19 @@ def _chunked(fn, args, n_items: int, chunk: int, out_axis: int):
     return jax.lax.slice_in_dim(out.reshape(shape), 0, n_items, axis=out_axis)
 
 
+#: chunking of the training Gram K(X, X): 16 × 16 tiles, 512 sample pairs per chunk. Measured on
+#: the Panda (N = 250, 2 cores, configurations interleaved in one process): NLL + gradient
+#: 0.97 s against 1.95 s with 8 tiles and 8192 pairs, 1.06 s with 32 tiles and 512, and
+#: slower again with larger chunks (16384: 2.3 s; 32768: 3.0 s). Small chunks keep each step of
+#: the backward scan's intermediates in cache.
+SYMMETRIC_TILES = 16
+SYMMETRIC_CHUNK_PAIRS = 512
+#: fewest samples a tile holds (N = 250 still gets 16 tiles)
+MIN_TILE_SAMPLES = 15
+#: sample pairs per chunk of a cross-covariance K(X1, X2)
+CROSS_CHUNK_PAIRS = 8192
+
+
 def _tiling(X, n_tiles, chunk_pairs: int):
     """Tiling of the N samples of X into T tiles of t (the last padded with copies of X[0]):
     (T, t, pad, I, J, Xt, per_chunk) with I ≤ J the static tile pairs, Xt (T, t, 3n) the tiled
@@ -254,19 +267,6 @@ def _closed_form_gram_bwd(kernel, n_tiles, chunk_pairs, res, dK):
 
 
 _closed_form_gram_vjp.defvjp(_closed_form_gram_fwd, _closed_form_gram_bwd)
-
-
-#: chunking of the training Gram K(X, X): 16 × 16 tiles, 512 sample pairs per chunk. Measured on
-#: the Panda (N = 250, 2 cores, configurations interleaved in one process): NLL + gradient
-#: 0.97 s against 1.95 s with 8 tiles and 8192 pairs, 1.06 s with 32 tiles and 512, and
-#: slower again with larger chunks (16384: 2.3 s; 32768: 3.0 s). Small chunks keep each step of
-#: the backward scan's intermediates in cache.
-SYMMETRIC_TILES = 16
-#: fewest samples a tile holds (N = 250 still gets 16 tiles)
-MIN_TILE_SAMPLES = 15
-SYMMETRIC_CHUNK_PAIRS = 512
-#: sample pairs per chunk of a cross-covariance K(X1, X2)
-CROSS_CHUNK_PAIRS = 8192
 
 
 def torque_gram(kernel, theta, X1, X2=None, *, chunk_pairs: int | None = None, n_tiles: int | None = None):

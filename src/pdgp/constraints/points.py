@@ -207,6 +207,7 @@ def solve_adaptive(
     final_min = -np.inf
     probed = 0
     passed = False
+    same_point = 1e-9 * float(np.max(hi - lo) or 1.0)  # max-norm distance of a duplicate
     # a round adds a few dozen points to hundreds: only the new points' maps are computed
     maps = np.asarray(maps_at(pts))
     while True:
@@ -254,12 +255,12 @@ def solve_adaptive(
             break
         below = np.argsort(cand_v)
         below = below[cand_v[below] < eps]
-        new = _dedupe(cand_q[below], pts, tol=1e-9 * float(np.max(hi - lo) or 1.0))
+        new = _dedupe(cand_q[below], pts, tol=same_point)
         new = _spread(new, lo, hi, add_per_round, min_separation)
         new = new[: max(0, max_points - pts.shape[0])]
         if refine_added and new.shape[0]:
             new, _ = refine_worst(maps_at, result.alpha, new, lo, hi, inertia=inertia)
-            new = _dedupe(new, pts, tol=1e-9 * float(np.max(hi - lo) or 1.0))
+            new = _dedupe(new, pts, tol=same_point)
         if new.shape[0] == 0:
             break
         pts = np.concatenate([pts, new])
