@@ -35,6 +35,10 @@ def test_true_model_tracks(robot):
     summary = summarise(runs)
     assert summary["succeeded"] == summary["total"] == 2
     assert summary["abs_error_p95"] < TRUE_MODEL_ERROR_BOUND
+    # The true Panda's λ_min(M) is 4e-3 … 7e-3 kg·m² over its workspace.
+    true_min = np.linalg.eigvalsh(robot.mass_matrix(_reference(robot).q))[:, 0].min()
+    assert 0 < summary["min_eig_min"] <= true_min + 1e-3
+    assert summary["failures_with_indefinite_inertia"] == 0
 
 
 def test_negative_definite_inertia_fails_and_is_recorded(robot):
@@ -49,6 +53,9 @@ def test_negative_definite_inertia_fails_and_is_recorded(robot):
         assert r.failure_reason
     summary = summarise(runs)
     assert summary["succeeded"] == 0 and len(summary["failure_times"]) == 2
+    # The record names the cause: the inertia the controller flew with was indefinite.
+    assert summary["failures_with_indefinite_inertia"] == 2
+    assert all(r.min_eig_last_second < 0 for r in runs)
 
 
 def test_non_finite_model_output_is_a_failure(robot):

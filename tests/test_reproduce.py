@@ -100,3 +100,15 @@ def test_report_says_whether_the_adaptive_probe_passed(runs):
     assert "lip-c-adaptive: adaptive placement NOT passed -- 10 rounds, 140 points" in text
     entry["adaptive"]["passed"] = True
     assert "adaptive placement passed" in markdown_report(r)
+
+
+def test_unknown_robot_fails_before_anything_is_written(tmp_path):
+    out = tmp_path / "never"
+    with pytest.raises(PdgpError, match="unknown robot"):
+        reproduce(ReproduceConfig.quick_mode(robot="ur5"), out, progress=False, log=lambda *_: None)
+    assert not out.exists()
+
+
+def test_the_robot_is_part_of_the_recorded_configuration(runs):
+    assert runs[1]["config"]["robot"] == "panda"
+    assert "robot: panda" in (runs[0] / "report.md").read_text()

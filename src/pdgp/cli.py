@@ -11,6 +11,9 @@ import json
 import sys
 import traceback
 
+# pdgp.robot.ROBOTS, spelled out so that parsing arguments does not import PyBullet.
+ROBOT_NAMES = ("panda", "panda-pybullet")
+
 
 class _Parser(argparse.ArgumentParser):
     """argparse, but a usage error is one line on stderr and exit code 2."""
@@ -207,7 +210,7 @@ def cmd_control(args) -> int:
     from pdgp.robot import load_robot
 
     _check_output_file(args.json, "--json")
-    robot = load_robot("panda")
+    robot = load_robot(args.robot)
     data = load_dataset(args.data, n_joints=robot.n_joints)
     if args.model == "true":
         dynamics = true_dynamics(robot)
@@ -230,7 +233,7 @@ def cmd_reproduce(args) -> int:
     from pdgp.experiments import ReproduceConfig, reproduce
 
     make = ReproduceConfig.quick_mode if args.quick else ReproduceConfig.full
-    config = make(seed=args.seed, jobs=args.jobs)
+    config = make(seed=args.seed, jobs=args.jobs, robot=args.robot)
     results = reproduce(config, args.out)
     print(f"wrote {args.out}/results.json, report.md, nmse.png, min_eig.png, tracking.png "
           f"in {results['timings']['total']:.0f} s")
@@ -247,13 +250,13 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
 
     p = sub.add_parser("robot", help="print the robot's joints, limits and model file")
-    p.add_argument("--name", default="panda")
+    p.add_argument("--name", choices=list(ROBOT_NAMES), default="panda")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=cmd_robot)
 
     p = sub.add_parser("simulate", help="simulate excitation trajectories: train/test/control datasets")
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--robot", default="panda")
+    p.add_argument("--robot", choices=list(ROBOT_NAMES), default="panda")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--noise", type=_nonnegative_float, default=0.01, help="torque noise σ in N·m (default 0.01)")
     p.add_argument("--n-test", type=_positive_int, default=50)
@@ -305,6 +308,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", required=True, help="model file, or 'true' for the simulator's own dynamics")
     p.add_argument("--data", required=True, help="reference trajectories (.npz at 100 Hz)")
     p.add_argument("--seconds", type=_nonnegative_float, default=None, help="track only the first S seconds")
+    p.add_argument("--robot", choices=list(ROBOT_NAMES), default="panda", help="the simulated robot (default panda)")
     p.add_argument("--json", default=None)
     p.set_defaults(func=cmd_control)
 
@@ -313,6 +317,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="the same protocol, shrunk to a few minutes")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jobs", type=_positive_int, default=1)
+    p.add_argument("--robot", choices=list(ROBOT_NAMES), default="panda",
+                   help="panda: identified inertias (default); panda-pybullet: pybullet_data's model, "
+                        "placeholder inertias, the paper's PyBullet setup")
     p.set_defaults(func=cmd_reproduce)
 
     return parser

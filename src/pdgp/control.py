@@ -58,6 +58,10 @@ class ControlRun:
     abs_error_max: float
     saturation_count: int
     ticks: int
+    # λ_min of the controller's (symmetrised) M̂ at the states it flew through: over the whole
+    # run, and over its last second, where a failure's cause shows (None: no model call)
+    min_eig_min: float | None
+    min_eig_last_second: float | None
     errors: np.ndarray = field(repr=False, compare=False)  # (ticks, n) e = q_d − q up to the end or failure
 
     def to_dict(self) -> dict:
@@ -117,6 +121,7 @@ def run_feedback_linearisation(
     errors = np.zeros((n_traj, n_ticks, n))
     ticks_done = np.zeros(n_traj, dtype=int)
     saturation = np.zeros(n_traj, dtype=int)
+    min_eig = np.full((n_traj, n_ticks), np.nan)
     failure_time = [None] * n_traj
     failure_reason = [None] * n_traj
     lo, hi = robot.lower + config.limit_tolerance, robot.upper - config.limit_tolerance
@@ -157,6 +162,8 @@ def run_feedback_linearisation(
             try:
                 m, c, g = (np.asarray(x, dtype=float)[active] for x in dynamics(q_all, qd_all))
                 tau = np.einsum("bij,bj->bi", m, a) + c + g
+                if np.all(np.isfinite(m)):
+                    min_eig[active, tick] = np.linalg.eigvalsh(0.5 * (m + np.swapaxes(m, 1, 2)))[:, 0]
             except (FloatingPointError, np.linalg.LinAlgError):
                 tau = np.full_like(q, np.nan)
         for row, k in enumerate(active):
@@ -169,8 +176,11 @@ def run_feedback_linearisation(
         s.close()
 
     runs = []
+    last_second = max(1, int(round(config.control_rate)))
     for k in range(n_traj):
         err = np.abs(errors[k, : ticks_done[k]])
+        eig = min_eig[k, : ticks_done[k]]
+        eig_last = eig[max(0, ticks_done[k] - 1 - last_second):]
         runs.append(
             ControlRun(
                 trajectory=int(ids[k]),
@@ -182,19 +192,35 @@ def run_feedback_linearisation(
                 abs_error_max=float(err.max()) if err.size else float("nan"),
                 saturation_count=int(saturation[k]),
                 ticks=int(ticks_done[k]),
+                min_eig_min=_nanmin(eig),
+                min_eig_last_second=_nanmin(eig_last),
                 errors=errors[k, : ticks_done[k]].copy(),
             )
         )
     return runs
 
 
+def _nanmin(x: np.ndarray) -> float | None:
+    x = x[np.isfinite(x)]
+    return float(x.min()) if x.size else None
+
+
 def summarise(runs: list[ControlRun]) -> dict:
-    """The per-model block of results.json's `control` section."""
+    """The per-model block of results.json's `control` section.
+
+    `failures_with_indefinite_inertia` counts the failed runs whose M̂ had λ_min ≤ 0 in their
+    last second: the failures the paper's constraint is meant to prevent.
+    """
     all_err = np.concatenate([np.abs(r.errors).ravel() for r in runs]) if runs else np.zeros(0)
+    eigs = [r.min_eig_min for r in runs if r.min_eig_min is not None]
     return {
         "succeeded": int(sum(r.succeeded for r in runs)),
         "total": len(runs),
         "failure_times": [r.failure_time for r in runs if not r.succeeded],
+        "failures_with_indefinite_inertia": int(sum(
+            (not r.succeeded) and r.min_eig_last_second is not None and r.min_eig_last_second <= 0 for r in runs
+        )),
+        "min_eig_min": min(eigs) if eigs else None,
         "abs_error_median": float(np.median(all_err)) if all_err.size else None,
         "abs_error_p95": float(np.percentile(all_err, 95)) if all_err.size else None,
         "per_trajectory": [r.to_dict() for r in runs],

@@ -26,6 +26,8 @@ class ReproduceConfig:
     """The protocol. `full()` is the paper's; `quick()` keeps its shape and shrinks its sizes."""
 
     seed: int = 0
+    # a robot shipped with pdgp (pdgp.robot.ROBOTS); "panda-pybullet" is the paper's PyBullet model
+    robot: str = "panda"
     noise: float = 0.01
     n_test: int = 50
     n_control: int = 10
@@ -81,8 +83,8 @@ RESULTS_SCHEMA = {
         }
     },
     "control": {
-        "*": {"succeeded": int, "total": int, "failure_times": list, "abs_error_median": float,
-              "abs_error_p95": float, "per_trajectory": list}
+        "*": {"succeeded": int, "total": int, "failure_times": list, "failures_with_indefinite_inertia": int,
+              "abs_error_median": float, "abs_error_p95": float, "per_trajectory": list}
     },
     "constraints": {
         # A solve that broke down has only these; a solver result adds objective_before/after,
@@ -169,6 +171,7 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
     from pdgp.subset import select_informative
     from pdgp.trajectories import simulate_datasets
 
+    robot = load_robot(config.robot)  # an unknown name fails before anything is written
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise PdgpError(f"--out {out} exists and is not a directory")
@@ -176,7 +179,6 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
     if not os.access(out, os.W_OK):
         raise PdgpError(f"--out {out} is not writable")
     clock = _Clock()
-    robot = load_robot("panda")
 
     with clock.stage("simulate"):
         log("simulating the training, test and control trajectories")
@@ -247,7 +249,7 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
     names = [m for m in config.control_models if m == "true" or m in models]
     with clock.stage("control"):
         jobs = [(name, None if name == "true" else str(models_dir / f"{name}.npz"), str(data_dir / "control.npz"),
-                 config.control_seconds, ccfg) for name in names]
+                 config.control_seconds, ccfg, config.robot) for name in names]
         if config.jobs > 1 and len(jobs) > 1:
             import multiprocessing
             from concurrent.futures import ProcessPoolExecutor
@@ -291,8 +293,8 @@ def _control_job(job, progress: bool = False):
     from pdgp.data import load_dataset
     from pdgp.robot import load_robot
 
-    name, model_path, data_path, seconds, ccfg = job
-    robot = load_robot("panda")
+    name, model_path, data_path, seconds, ccfg, robot_name = job
+    robot = load_robot(robot_name)
     if model_path is None:
         dynamics = true_dynamics(robot)
     else:

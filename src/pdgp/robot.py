@@ -9,6 +9,10 @@ PyBullet is the engine, and this module is the one place its quirks live:
   from collision shapes;
 * each Robot owns a private DIRECT client, so model queries never disturb a simulation.
 
+Two robots ship: "panda", with the link inertials identified by Gaz et al. (2019), the default
+everywhere, and "panda-pybullet", pybullet_data's own panda.urdf (placeholder inertias, diag
+0.1 kg·m² on every link, movable fingers held at mid-range), for runs in the paper's setup.
+
 Batched calls take arrays (N, n) and return (N, n) or (N, n, n); a single state (n,) gives (n,) or
 (n, n).
 """
@@ -47,7 +51,10 @@ def _import_pybullet_quietly():
 
 pybullet = _import_pybullet_quietly()
 
-ROBOTS = ("panda",)
+#: "panda": identified inertial parameters (Gaz et al. 2019), the default everywhere.
+#: "panda-pybullet": pybullet_data's own panda.urdf, placeholder inertias (diag 0.1 kg·m²), whose
+#: inertia is ten times the real Panda's at the wrist; for comparing with the paper's setup.
+ROBOTS = ("panda", "panda-pybullet")
 
 
 def _robot_dir(name: str) -> Path:
@@ -113,6 +120,16 @@ class Robot:
     @property
     def n_joints(self) -> int:
         return len(self.joint_names)
+
+    @property
+    def held_joints(self) -> tuple[tuple[int, float], ...]:
+        """(PyBullet joint index, position) of every movable joint that is not an arm joint.
+
+        The model queries pad these at their position (mid-range), and the simulator locks them
+        there, so both see the same rigid arm.
+        """
+        arm = set(self.joint_indices)
+        return tuple((j, float(self._held[k])) for k, j in enumerate(self._movable) if j not in arm)
 
     def facts(self) -> dict:
         """Everything `pdgp robot --json` prints."""
@@ -222,11 +239,15 @@ class Robot:
 
 
 def load_robot(name: str = "panda") -> Robot:
-    """Load a robot shipped with pdgp by name (`"panda"`)."""
+    """Load a robot shipped with pdgp by name: `"panda"` (default) or `"panda-pybullet"` (see ROBOTS)."""
     if name not in ROBOTS:
         raise PdgpError(f"unknown robot {name!r}; expected one of {list(ROBOTS)}")
     folder = _robot_dir(name)
     spec = json.loads((folder / f"{name}.json").read_text())
+    if spec.get("urdf_package") == "pybullet_data":
+        import pybullet_data
+
+        folder = Path(pybullet_data.getDataPath())
     return Robot(
         name=spec["name"],
         urdf_path=folder / spec["urdf"],

@@ -16,6 +16,9 @@ import numpy as np
 from pdgp.errors import PdgpError
 from pdgp.robot import Robot, connect_pybullet, pybullet
 
+# Motor force (N or N·m) that locks a held joint; far above what the arm's motion exerts on it.
+HELD_JOINT_FORCE = 1e4
+
 
 @dataclass(frozen=True)
 class StepReport:
@@ -55,7 +58,21 @@ class TorqueSimulator:
             self._body, self._joints, pybullet.VELOCITY_CONTROL,
             forces=[0.0] * len(self._joints), physicsClientId=self._client,
         )
+        # Movable joints outside the arm (a gripper's fingers) are locked where the model
+        # queries hold them, so the simulated arm is the rigid one M, c, g describe.
+        self._held = list(robot.held_joints)
+        if self._held:
+            pybullet.setJointMotorControlArray(
+                self._body, [j for j, _ in self._held], pybullet.POSITION_CONTROL,
+                targetPositions=[p for _, p in self._held], forces=[HELD_JOINT_FORCE] * len(self._held),
+                physicsClientId=self._client,
+            )
+        self._reset_held()
         self.time = 0.0
+
+    def _reset_held(self) -> None:
+        for j, p in self._held:
+            pybullet.resetJointState(self._body, j, p, 0.0, physicsClientId=self._client)
 
     @property
     def n_joints(self) -> int:
@@ -69,6 +86,7 @@ class TorqueSimulator:
             raise PdgpError(f"reset expects q and qd of shape ({self.n_joints},)")
         for j, qj, vj in zip(self._joints, q, qd):
             pybullet.resetJointState(self._body, j, float(qj), float(vj), physicsClientId=self._client)
+        self._reset_held()
         self.time = 0.0
 
     def state(self):

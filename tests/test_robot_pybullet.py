@@ -1,0 +1,80 @@
+"""The second shipped robot, pybullet_data's own Panda (placeholder inertias, diag 0.1 kg·m²): the
+paper's PyBullet setup. Its two finger joints are movable in the URDF; the model queries hold them
+at mid-range and the simulator locks them there, which these tests check against each other."""
+
+import numpy as np
+import pybullet
+import pytest
+
+import pdgp
+from pdgp.control import run_feedback_linearisation, true_dynamics
+from pdgp.sim import TorqueSimulator
+from test_control import TRUE_MODEL_ERROR_BOUND, _reference
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return pdgp.load_robot("panda-pybullet")
+
+
+def test_facts_are_pybullet_datas_placeholder_panda(robot):
+    assert robot.name == "panda-pybullet"
+    assert robot.n_joints == 7
+    assert robot.facts()["n_movable_joints_in_urdf"] == 9
+    assert "pybullet_data" in str(robot.urdf_path)
+    held = robot.held_joints
+    assert len(held) == 2 and all(abs(p - 0.02) < 1e-12 for _, p in held)
+    inertias = [pybullet.getDynamicsInfo(robot._body, j, physicsClientId=robot._client)[2] for j in robot.joint_indices]
+    np.testing.assert_allclose(inertias, 0.1)
+    np.testing.assert_allclose(robot.effort_limit, [87, 87, 87, 87, 12, 12, 12])
+
+
+def test_dynamics_decompose_and_inertia_far_exceeds_the_real_pandas(robot):
+    rng = np.random.default_rng(3)
+    q = robot.random_configurations(200, rng)
+    qd = rng.uniform(-1, 1, q.shape) * robot.velocity_limit
+    qdd = rng.uniform(-1, 1, q.shape) * robot.acceleration_limit
+    m = robot.mass_matrix(q)
+    np.testing.assert_allclose(m, np.swapaxes(m, 1, 2), atol=1e-12)
+    recon = np.einsum("nij,nj->ni", m, qdd) + robot.coriolis(q, qd) + robot.gravity(q)
+    np.testing.assert_allclose(robot.inverse_dynamics(q, qd, qdd), recon, atol=1e-9, rtol=0)
+    # The placeholder inertias make even the last link's M entry ≥ 0.1 kg·m².
+    assert np.diagonal(m, axis1=1, axis2=2)[:, 6].min() > 0.1 - 1e-9
+    assert np.linalg.eigvalsh(m)[:, 0].min() > 5 * np.linalg.eigvalsh(pdgp.load_robot("panda").mass_matrix(q))[:, 0].max()
+
+
+def test_free_fall_with_locked_fingers_matches_forward_dynamics(robot):
+    q0 = np.array([0.3, -0.4, 0.2, -1.8, 0.1, 1.4, 0.2])
+    dt, steps = 1e-3, 100
+    sim = TorqueSimulator(robot, physics_dt=dt)
+    sim.reset(q0)
+    q, qd = q0.copy(), np.zeros(7)
+    for _ in range(steps):
+        sim.apply(np.zeros(7), dt)
+        qd = qd + dt * robot.forward_dynamics(q, qd, np.zeros(7))
+        q = q + dt * qd
+    q_sim, qd_sim = sim.state()
+    assert np.abs(q_sim - q0).max() > 1e-3
+    np.testing.assert_allclose(q_sim, q, atol=2e-4)
+    np.testing.assert_allclose(qd_sim, qd, atol=5e-3)
+    fingers = pybullet.getJointStates(sim._body, [j for j, _ in robot.held_joints], physicsClientId=sim._client)
+    np.testing.assert_allclose([s[0] for s in fingers], [p for _, p in robot.held_joints], atol=1e-6)
+    sim.close()
+
+
+def test_true_model_tracks(robot):
+    runs = run_feedback_linearisation(true_dynamics(robot), robot, [_reference(robot)], progress=False)
+    assert runs[0].succeeded
+    assert runs[0].abs_error_max < TRUE_MODEL_ERROR_BOUND
+
+
+def test_cli_lists_every_shipped_robot(capsys):
+    from pdgp import cli
+    from pdgp.robot import ROBOTS
+
+    assert cli.ROBOT_NAMES == ROBOTS
+    assert cli.main(["robot", "--name", "panda-pybullet", "--json"]) == 0
+    assert '"n_movable_joints_in_urdf": 9' in capsys.readouterr().out
+    assert cli.main(["control", "--model", "true", "--data", "x.npz", "--robot", "ur5"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "invalid choice" in err[0]
