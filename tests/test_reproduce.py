@@ -112,3 +112,27 @@ def test_unknown_robot_fails_before_anything_is_written(tmp_path):
 def test_the_robot_is_part_of_the_recorded_configuration(runs):
     assert runs[1]["config"]["robot"] == "panda"
     assert "robot: panda" in (runs[0] / "report.md").read_text()
+
+
+def test_readme_documents_every_results_key(runs):
+    """The README's results.json section names every key the schema and a real run have."""
+    from pathlib import Path
+
+    from pdgp.experiments import RESULTS_SCHEMA
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = text.split("## `results.json`", 1)[1].split("\n## ", 1)[0]
+
+    def keys(schema):
+        for k, v in schema.items():
+            if k != "*":
+                yield k
+            if isinstance(v, dict):
+                yield from keys(v)
+
+    results = runs[1]
+    names = set(keys(RESULTS_SCHEMA)) | set(results["data"]) | set(results["control_config"])
+    names |= set(next(iter(results["control"].values()))["per_trajectory"][0])
+    names |= set(next(iter(results["control"].values())))
+    missing = sorted(n for n in names if f"`{n}`" not in section)
+    assert not missing, f"README's results.json section misses {missing}"
