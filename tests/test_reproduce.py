@@ -112,6 +112,12 @@ def test_unknown_robot_fails_before_anything_is_written(tmp_path):
 def test_the_robot_is_part_of_the_recorded_configuration(runs):
     assert runs[1]["config"]["robot"] == "panda"
     assert "robot: panda" in (runs[0] / "report.md").read_text()
+    # margin None in the config means the robot's own, and the run records the value it used
+    from pdgp.robot import load_robot
+
+    margin = load_robot("panda").inertia_margin
+    assert runs[1]["config"]["margin"] == margin
+    assert all(c["margin"] == margin for c in runs[1]["constraints"].values())
 
 
 def test_readme_documents_every_results_key(runs):

@@ -78,3 +78,14 @@ def test_cli_lists_every_shipped_robot(capsys):
     assert cli.main(["control", "--model", "true", "--data", "x.npz", "--robot", "ur5"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "invalid choice" in err[0]
+
+
+@pytest.mark.parametrize("name", ["panda", "panda-pybullet"])
+def test_inertia_margin_is_a_fifth_of_the_true_minimum(name):
+    """Each shipped robot's default ε follows the documented rule: about λ_min(M)/5 over the ranges."""
+    r = pdgp.load_robot(name)
+    q = r.random_configurations(2000, np.random.default_rng(0))
+    lam_min = np.linalg.eigvalsh(r.mass_matrix(q))[:, 0].min()
+    assert lam_min / 8 <= r.inertia_margin <= lam_min / 3
+    assert r.facts()["inertia_margin"] == r.inertia_margin
+

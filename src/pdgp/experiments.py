@@ -38,7 +38,8 @@ class ReproduceConfig:
     train_steps: int | None = 100
     constraint_sets: tuple = ("train", "random:200", "random:400", "adaptive")
     solver: str = "sdp"
-    margin: float | None = None  # None: the solver's documented default
+    # None: the robot's inertia_margin (about a fifth of its true λ_min(M)), else the solver's default
+    margin: float | None = None
     adaptive_probe: int = 100_000
     # up to 40 spread-out points per round, each moved to the bottom of its dip; measured on the
     # full run's LIP model, 16 rounds of these reach a probe minimum near −0.007 where 12 rounds of
@@ -172,6 +173,8 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
     from pdgp.trajectories import simulate_datasets
 
     robot = load_robot(config.robot)  # an unknown name fails before anything is written
+    if config.margin is None and robot.inertia_margin is not None:
+        config = replace(config, margin=robot.inertia_margin)  # recorded in results.json's config
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise PdgpError(f"--out {out} exists and is not a directory")

@@ -82,8 +82,11 @@ class Robot:
     `effort_limit` (N·m), `gravity` (m/s²), `urdf_path`.
     """
 
-    def __init__(self, name: str, urdf_path: Path, joint_names, acceleration_limit, gravity: float = 9.81):
+    def __init__(self, name: str, urdf_path: Path, joint_names, acceleration_limit, gravity: float = 9.81,
+                 inertia_margin: float | None = None):
         self.name = name
+        # ε for M̂ ⪰ εI on this robot's data: about a fifth of its true λ_min(M) (None: unknown)
+        self.inertia_margin = None if inertia_margin is None else float(inertia_margin)
         self.urdf_path = Path(urdf_path)
         self.gravity_constant = float(gravity)
         self._client, self._body = connect_pybullet(self.urdf_path, self.gravity_constant)
@@ -143,6 +146,7 @@ class Robot:
             "acceleration_limit": self.acceleration_limit.tolist(),
             "effort_limit": self.effort_limit.tolist(),
             "gravity": self.gravity_constant,
+            "inertia_margin": self.inertia_margin,
             "urdf_path": str(self.urdf_path),
             "n_movable_joints_in_urdf": len(self._movable),
         }
@@ -254,4 +258,5 @@ def load_robot(name: str = "panda") -> Robot:
         joint_names=spec["joint_names"],
         acceleration_limit=spec["acceleration_limit"],
         gravity=spec["gravity"],
+        inertia_margin=spec.get("inertia_margin"),
     )
