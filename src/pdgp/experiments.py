@@ -43,8 +43,9 @@ class ReproduceConfig:
     adaptive_probe: int = 100_000
     # up to 40 spread-out points per round, each moved to the bottom of its dip; measured on the
     # full run's LIP model, 16 rounds of these reach a probe minimum near −0.007 where 12 rounds of
-    # unrefined points reached −0.023 (24 rounds: −0.002, over the 15-minute budget)
-    adaptive_rounds: int = 16
+    # unrefined points reached −0.023; on pybullet_data's Panda (ε = 1e-2) round 19 passes the
+    # 10⁵ probe, where 16 rounds ended at +0.0046 < ε/2
+    adaptive_rounds: int = 20
     solver_time_limit: float | None = 300.0  # s per constrained solve; past it the status says so
     # constraint-generation rounds per SDP solve (None: the solver's default); unlike a wall-clock
     # limit, a round cap stops at the same point on any machine, so results stay reproducible
