@@ -130,8 +130,13 @@ def test_unknown_robot():
         pdgp.load_robot("ur5")
 
 
-def test_free_fall_from_rest_matches_forward_dynamics(robot):
-    """Zero torque from rest: the simulator's trajectory agrees with integrating M⁻¹(τ − c − g)."""
+@pytest.mark.parametrize("name", ["panda", "panda-pybullet"])
+def test_free_fall_from_rest_matches_forward_dynamics(name):
+    """Zero torque from rest: the simulator's trajectory agrees with integrating M⁻¹(τ − c − g).
+
+    For pybullet_data's Panda this also checks that the simulator locks the finger joints where
+    the model queries hold them."""
+    robot = pdgp.load_robot(name)
     q0 = np.array([0.3, -0.4, 0.2, -1.8, 0.1, 1.4, 0.2])
     dt, steps = 1e-3, 100
     sim = TorqueSimulator(robot, physics_dt=dt)
@@ -146,6 +151,10 @@ def test_free_fall_from_rest_matches_forward_dynamics(robot):
     assert np.abs(q_sim - q0).max() > 1e-3  # it did move
     np.testing.assert_allclose(q_sim, q, atol=2e-4)
     np.testing.assert_allclose(qd_sim, qd, atol=5e-3)
+    import pybullet
+
+    held = pybullet.getJointStates(sim._body, [j for j, _ in robot.held_joints], physicsClientId=sim._client) or []
+    np.testing.assert_allclose([s[0] for s in held], [p for _, p in robot.held_joints], atol=1e-6)
     sim.close()
 
 

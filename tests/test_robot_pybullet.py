@@ -1,6 +1,6 @@
 """The second shipped robot, pybullet_data's own Panda (placeholder inertias, diag 0.1 kg·m²): the
 paper's PyBullet setup. Its two finger joints are movable in the URDF; the model queries hold them
-at mid-range and the simulator locks them there, which these tests check against each other."""
+at mid-range and the simulator locks them there (checked by the free-fall test in test_robot.py)."""
 
 import numpy as np
 import pybullet
@@ -8,7 +8,6 @@ import pytest
 
 import pdgp
 from pdgp.control import run_feedback_linearisation, true_dynamics
-from pdgp.sim import TorqueSimulator
 from test_control import TRUE_MODEL_ERROR_BOUND, _reference
 
 
@@ -41,25 +40,6 @@ def test_dynamics_decompose_and_inertia_far_exceeds_the_real_pandas(robot):
     # The placeholder inertias make even the last link's M entry ≥ 0.1 kg·m².
     assert np.diagonal(m, axis1=1, axis2=2)[:, 6].min() > 0.1 - 1e-9
     assert np.linalg.eigvalsh(m)[:, 0].min() > 5 * np.linalg.eigvalsh(pdgp.load_robot("panda").mass_matrix(q))[:, 0].max()
-
-
-def test_free_fall_with_locked_fingers_matches_forward_dynamics(robot):
-    q0 = np.array([0.3, -0.4, 0.2, -1.8, 0.1, 1.4, 0.2])
-    dt, steps = 1e-3, 100
-    sim = TorqueSimulator(robot, physics_dt=dt)
-    sim.reset(q0)
-    q, qd = q0.copy(), np.zeros(7)
-    for _ in range(steps):
-        sim.apply(np.zeros(7), dt)
-        qd = qd + dt * robot.forward_dynamics(q, qd, np.zeros(7))
-        q = q + dt * qd
-    q_sim, qd_sim = sim.state()
-    assert np.abs(q_sim - q0).max() > 1e-3
-    np.testing.assert_allclose(q_sim, q, atol=2e-4)
-    np.testing.assert_allclose(qd_sim, qd, atol=5e-3)
-    fingers = pybullet.getJointStates(sim._body, [j for j, _ in robot.held_joints], physicsClientId=sim._client)
-    np.testing.assert_allclose([s[0] for s in fingers], [p for _, p in robot.held_joints], atol=1e-6)
-    sim.close()
 
 
 def test_true_model_tracks(robot):
