@@ -130,6 +130,10 @@ def _cases(d: Path):
         # reproduce
         ["reproduce", "--out", f("a_file")],
         ["reproduce", "--out", f("out/rep"), "--jobs", "0"],
+        ["reproduce", "--out", f("out/rep"), "--margin", "-1"],
+        ["reproduce", "--out", f("out/rep"), "--margin", "nan"],
+        ["reproduce", "--out", f("out/rep"), "--robot", "ur5"],
+        ["control", "--model", "true", "--data", good, "--robot", "ur5"],
         # no command, unknown command
         [],
         ["dance"],

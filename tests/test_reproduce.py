@@ -142,3 +142,19 @@ def test_readme_documents_every_results_key(runs):
     names |= set(next(iter(results["control"].values())))
     missing = sorted(n for n in names if f"`{n}`" not in section)
     assert not missing, f"README's results.json section misses {missing}"
+
+
+def test_cli_passes_robot_and_margin_to_the_protocol(monkeypatch, tmp_path):
+    import pdgp.experiments as experiments
+
+    seen = {}
+
+    def fake(config, out, **_):
+        seen["config"] = config
+        return {"timings": {"total": 0.0}}
+
+    monkeypatch.setattr(experiments, "reproduce", fake)
+    assert main(["reproduce", "--quick", "--out", str(tmp_path), "--robot", "panda-pybullet", "--margin", "0.02"]) == 0
+    assert seen["config"].robot == "panda-pybullet" and seen["config"].margin == 0.02 and seen["config"].quick
+    assert main(["reproduce", "--out", str(tmp_path)]) == 0
+    assert seen["config"].robot == "panda" and seen["config"].margin is None and not seen["config"].quick

@@ -233,7 +233,7 @@ def cmd_reproduce(args) -> int:
     from pdgp.experiments import ReproduceConfig, reproduce
 
     make = ReproduceConfig.quick_mode if args.quick else ReproduceConfig.full
-    config = make(seed=args.seed, jobs=args.jobs, robot=args.robot)
+    config = make(seed=args.seed, jobs=args.jobs, robot=args.robot, margin=args.margin)
     results = reproduce(config, args.out)
     print(f"wrote {args.out}/results.json, report.md, nmse.png, min_eig.png, tracking.png "
           f"in {results['timings']['total']:.0f} s")
@@ -320,6 +320,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--robot", choices=list(ROBOT_NAMES), default="panda",
                    help="panda: identified inertias (default); panda-pybullet: pybullet_data's model, "
                         "placeholder inertias, the paper's PyBullet setup")
+    p.add_argument("--margin", type=_nonnegative_float, default=None,
+                   help="require M ⪰ margin·I at the constraint points (default: the robot's inertia_margin)")
     p.set_defaults(func=cmd_reproduce)
 
     return parser
