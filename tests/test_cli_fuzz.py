@@ -193,3 +193,15 @@ def test_real_process_stderr_is_one_line(fuzz_dir):
     assert proc.returncode == 2
     assert len([x for x in proc.stderr.splitlines() if x.strip()]) == 1, proc.stderr
     assert not (fuzz_dir / "x.npz").exists()
+
+
+def test_fit_takes_the_robots_margin(files, tmp_path):
+    """`pdgp fit --robot R` constrains with R's inertia_margin; an explicit --margin wins."""
+    from pdgp.model import load_model
+
+    data = str(files / "good.npz")
+    for extra, expected in ((["--robot", "panda-pybullet"], 0.01), (["--robot", "panda-pybullet", "--margin", "0.002"], 0.002)):
+        out = tmp_path / f"m{len(extra)}.npz"
+        args = ["fit", "--data", data, "--steps", "1", "--subset", "20", "--constraints", "random:5", "--out", str(out)]
+        assert main(args + extra) == 0
+        assert load_model(out).constraints_["margin"] == expected

@@ -165,7 +165,12 @@ def cmd_fit(args) -> int:
     model = GPInverseDynamics(kernel=args.model, seed=args.seed, **opts).fit(data, subset=args.subset)
     status = 0
     if args.constraints != "none":
-        copts = {} if args.margin is None else {"margin": args.margin}
+        margin = args.margin
+        if margin is None and args.robot is not None:
+            from pdgp.robot import load_robot
+
+            margin = load_robot(args.robot).inertia_margin
+        copts = {} if margin is None else {"margin": margin}
         model, result = constrain(model, points=args.constraints, solver=args.solver, seed=args.seed, **copts)
         info = result.to_dict()
         print(f"constraints {args.constraints} ({args.solver}): {info['status']}, objective {info['objective_before']:.6g} -> "
@@ -287,7 +292,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "largest per-joint torque std of the subset")
     p.add_argument("--constraints", type=_constraints_spec, default="none", help="none | train | random:N | adaptive")
     p.add_argument("--solver", choices=["sdp", "ipopt-minors", "ipopt-eig"], default="sdp")
-    p.add_argument("--margin", type=_nonnegative_float, default=None, help="require M ⪰ margin·I")
+    p.add_argument("--margin", type=_nonnegative_float, default=None,
+                   help="require M ⪰ margin·I (default: --robot's inertia_margin, else 1e-3)")
+    p.add_argument("--robot", choices=list(ROBOT_NAMES), default=None,
+                   help="the robot the data come from; sets the default --margin")
     p.add_argument("--out", required=True, help="model file to write")
     p.set_defaults(func=cmd_fit)
 
