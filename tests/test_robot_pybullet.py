@@ -22,7 +22,8 @@ def test_facts_are_pybullet_datas_placeholder_panda(robot):
     assert robot.facts()["n_movable_joints_in_urdf"] == 9
     assert "pybullet_data" in str(robot.urdf_path)
     held = robot.held_joints
-    assert len(held) == 2 and all(abs(p - 0.02) < 1e-12 for _, p in held)
+    limits = [pybullet.getJointInfo(robot._body, j, physicsClientId=robot._client)[8:10] for j, _ in held]
+    assert len(held) == 2 and all(abs(p - 0.5 * (lo + hi)) < 1e-12 for (_, p), (lo, hi) in zip(held, limits))
     inertias = [pybullet.getDynamicsInfo(robot._body, j, physicsClientId=robot._client)[2] for j in robot.joint_indices]
     np.testing.assert_allclose(inertias, 0.1)
     np.testing.assert_allclose(robot.effort_limit, [87, 87, 87, 87, 12, 12, 12])

@@ -167,9 +167,9 @@ def cmd_fit(args) -> int:
     if args.constraints != "none":
         margin = args.margin
         if margin is None and args.robot is not None:
-            from pdgp.robot import load_robot
+            from pdgp.robot import robot_spec
 
-            margin = load_robot(args.robot).inertia_margin
+            margin = robot_spec(args.robot).get("inertia_margin")
         copts = {} if margin is None else {"margin": margin}
         model, result = constrain(model, points=args.constraints, solver=args.solver, seed=args.seed, **copts)
         info = result.to_dict()

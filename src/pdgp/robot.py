@@ -242,12 +242,17 @@ class Robot:
         return f"Robot({self.name!r}, n_joints={self.n_joints}, urdf={str(self.urdf_path)!r})"
 
 
-def load_robot(name: str = "panda") -> Robot:
-    """Load a robot shipped with pdgp by name: `"panda"` (default) or `"panda-pybullet"` (see ROBOTS)."""
+def robot_spec(name: str) -> dict:
+    """The JSON description of a shipped robot (limits, margin, model file), without loading it."""
     if name not in ROBOTS:
         raise PdgpError(f"unknown robot {name!r}; expected one of {list(ROBOTS)}")
+    return json.loads((_robot_dir(name) / f"{name}.json").read_text())
+
+
+def load_robot(name: str = "panda") -> Robot:
+    """Load a robot shipped with pdgp by name: `"panda"` (default) or `"panda-pybullet"` (see ROBOTS)."""
+    spec = robot_spec(name)
     folder = _robot_dir(name)
-    spec = json.loads((folder / f"{name}.json").read_text())
     if spec.get("urdf_package") == "pybullet_data":
         import pybullet_data
 
