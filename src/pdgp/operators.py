@@ -155,8 +155,7 @@ def _tiling(X, n_tiles, chunk_pairs: int):
     ``n_tiles=None``: :data:`SYMMETRIC_TILES`, but tiles of at least :data:`MIN_TILE_SAMPLES`."""
     N = X.shape[0]
     if n_tiles is None:
-        # Smaller tiles only add compiled code: the assembly is unrolled over the T × T tiles, and
-        # 16 × 16 tiles on the test suite's small sets multiplied its compile time. With 1-sample
+        # Tiny tiles buy nothing on the test suite's small sets (one chunk holds them all). With 1-sample
         # tiles all in one chunk, XLA also fused the tile computation into both a block and its
         # mirror and rounded them differently (K − Kᵀ up to 5e-13, 3 joints, 12 samples).
         T = max(1, min(SYMMETRIC_TILES, N // MIN_TILE_SAMPLES))
@@ -185,22 +184,25 @@ def _swap(B):
 
 def _assemble_symmetric(tiles, T, I, J, N, n):
     """(n, n, k, t, t) tiles I ≤ J → the (n·N, n·N) joint-major Gram: tiles below the diagonal
-    are the mirrored ones and diagonal tiles are symmetrised, so K is exactly symmetric."""
-    index = {(int(i), int(j)): k for k, (i, j) in enumerate(zip(I, J))}
-    rows = []
+    are the mirrored ones and diagonal tiles are symmetrised, so K is exactly symmetric.
+
+    One gather from [tiles, mirrored tiles, symmetrised diagonal tiles] by a static T × T index
+    table, not T² slices and concatenations: the unrolled version made XLA's compile of the N = 250
+    Gram take 9 s and 700 MB instead of 3 s and 230 MB (same values, bit for bit)."""
+    k = I.size
+    t = tiles.shape[-1]
+    position = {(int(i), int(j)): p for p, (i, j) in enumerate(zip(I, J))}
+    diagonal = np.asarray([position[(i, i)] for i in range(T)])
+    source = np.empty((T, T), dtype=np.int64)  # which of the k + k + T candidate tiles goes at (i, j)
     for i in range(T):
-        row = []
         for j in range(T):
-            if i == j:
-                B = tiles[:, :, index[(i, i)]]
-                row.append(0.5 * (B + _swap(B)))
-            elif i < j:
-                row.append(tiles[:, :, index[(i, j)]])
-            else:
-                row.append(_swap(tiles[:, :, index[(j, i)]]))
-        rows.append(jnp.concatenate(row, axis=3))
-    G = jnp.concatenate(rows, axis=2)[:, :, :N, :N]  # (j, l, a, b)
-    return jnp.transpose(G, (0, 2, 1, 3)).reshape(n * N, n * N)
+            source[i, j] = 2 * k + i if i == j else (position[(i, j)] if i < j else k + position[(j, i)])
+    mirrored = _swap(tiles)
+    candidates = jnp.concatenate(
+        [tiles, mirrored, 0.5 * (tiles[:, :, diagonal] + mirrored[:, :, diagonal])], axis=2)
+    G = candidates[:, :, source.reshape(-1)].reshape(n, n, T, T, t, t)
+    G = jnp.transpose(G, (0, 2, 4, 1, 3, 5)).reshape(n, T * t, n, T * t)[:, :N, :, :N]  # (j, a, l, b)
+    return G.reshape(n * N, n * N)
 
 
 def _tile_cotangents(dK, T, t, pad, I, J, N, n):
