@@ -156,5 +156,7 @@ def test_cli_passes_robot_and_margin_to_the_protocol(monkeypatch, tmp_path):
     monkeypatch.setattr(experiments, "reproduce", fake)
     assert main(["reproduce", "--quick", "--out", str(tmp_path), "--robot", "panda-pybullet", "--margin", "0.02"]) == 0
     assert seen["config"].robot == "panda-pybullet" and seen["config"].margin == 0.02 and seen["config"].quick
-    assert main(["reproduce", "--out", str(tmp_path)]) == 0
+    assert seen["config"].n_train == 1
+    assert main(["reproduce", "--out", str(tmp_path), "--n-train", "5"]) == 0
     assert seen["config"].robot == "panda" and seen["config"].margin is None and not seen["config"].quick
+    assert seen["config"].n_train == 5

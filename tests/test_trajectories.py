@@ -363,6 +363,25 @@ def test_sets_are_distinct_and_trajectories_independent_of_set_size(simulated, t
     np.testing.assert_array_equal(a["train"].tau, b["train"].tau)
 
 
+def test_n_train_spreads_the_same_samples_over_more_trajectories(simulated, tmp_path):
+    folder, _ = simulated
+    simulate_datasets(FakeRobot(), tmp_path, seed=3, noise=0.01, n_test=2, n_control=1, n_train=4, progress=False)
+    one, four = read_all(folder)["train"], read_all(tmp_path)["train"]
+    assert len(four) == 5000 and four.n_trajectories == 4
+    assert np.array_equal(np.bincount(four.traj), [1250] * 4)
+    # trajectory 0 is the one-trajectory set's, every 4th sample (seeding by (seed, set, k))
+    first = four.subset(np.flatnonzero(four.traj == 0))
+    np.testing.assert_array_equal(first.q, one.q[::4])
+    np.testing.assert_array_equal(first.t, one.t[::4])
+    # the others are other excitations, not shifted copies
+    assert all(np.abs(four.q[four.traj == k] - first.q).max() > 0.1 for k in (1, 2, 3))
+    meta = json.loads((tmp_path / "meta.json").read_text())
+    assert meta["files"]["train"]["n_trajectories"] == 4 and meta["files"]["train"]["rate_hz"] == 25.0
+    assert len(meta["trajectories"]["train"]) == 4
+    # test and control sets do not depend on n_train
+    np.testing.assert_array_equal(read_all(tmp_path)["test"].tau, read_all(folder)["test"].tau[:200])
+
+
 def test_quick_caps_counts_and_shortens_control(tmp_path):
     summary = simulate_datasets(FakeRobot(), tmp_path, seed=0, n_test=50, n_control=10, quick=True, progress=False)
     data = read_all(tmp_path)
@@ -394,7 +413,8 @@ def test_simulate_datasets_rejects_a_file_as_out_dir(tmp_path):
 @pytest.mark.parametrize(
     "kwargs, match",
     [({"seed": -1}, "seed"), ({"seed": 1.5}, "seed"), ({"noise": float("inf")}, "noise"),
-     ({"n_test": 0}, "n_test"), ({"n_control": -2}, "n_control")],
+     ({"n_test": 0}, "n_test"), ({"n_control": -2}, "n_control"), ({"n_train": 0}, "n_train"),
+     ({"n_train": 2.5}, "n_train"), ({"n_train": 4000}, "n_train")],
 )
 def test_simulate_datasets_rejects_bad_arguments(tmp_path, kwargs, match):
     with pytest.raises(PdgpError, match=match):

@@ -101,7 +101,7 @@ def cmd_simulate(args) -> int:
 
     summary = simulate_datasets(
         load_robot(args.robot), args.out, seed=args.seed, noise=args.noise,
-        n_test=args.n_test, n_control=args.n_control, quick=args.quick,
+        n_test=args.n_test, n_control=args.n_control, quick=args.quick, n_train=args.n_train,
     )
     _print_json(summary) if args.json else print(
         "\n".join(f"{k}: {v}" for k, v in summary.items()) if isinstance(summary, dict) else summary
@@ -238,7 +238,7 @@ def cmd_reproduce(args) -> int:
     from pdgp.experiments import ReproduceConfig, reproduce
 
     make = ReproduceConfig.quick_mode if args.quick else ReproduceConfig.full
-    config = make(seed=args.seed, jobs=args.jobs, robot=args.robot, margin=args.margin)
+    config = make(seed=args.seed, jobs=args.jobs, robot=args.robot, margin=args.margin, n_train=args.n_train)
     results = reproduce(config, args.out)
     print(f"wrote {args.out}/results.json, report.md, nmse.png, min_eig.png, tracking.png "
           f"in {results['timings']['total']:.0f} s")
@@ -246,6 +246,10 @@ def cmd_reproduce(args) -> int:
 
 
 # -- parser ----------------------------------------------------------------------------------------
+
+
+N_TRAIN_HELP = ("training trajectories (default 1, the paper's protocol); K > 1 spreads the same 5000 "
+                "training samples over K trajectories, each downsampled by K")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -264,6 +268,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--robot", choices=list(ROBOT_NAMES), default="panda")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--noise", type=_nonnegative_float, default=0.01, help="torque noise σ in N·m (default 0.01)")
+    p.add_argument("--n-train", type=_positive_int, default=1, help=N_TRAIN_HELP)
     p.add_argument("--n-test", type=_positive_int, default=50)
     p.add_argument("--n-control", type=_positive_int, default=10)
     p.add_argument("--quick", action="store_true", help="fewer and shorter trajectories")
@@ -330,6 +335,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "placeholder inertias, the paper's PyBullet setup")
     p.add_argument("--margin", type=_nonnegative_float, default=None,
                    help="require M ⪰ margin·I at the constraint points (default: the robot's inertia_margin)")
+    p.add_argument("--n-train", type=_positive_int, default=1, help=N_TRAIN_HELP)
     p.set_defaults(func=cmd_reproduce)
 
     return parser

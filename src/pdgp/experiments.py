@@ -29,6 +29,9 @@ class ReproduceConfig:
     # a robot shipped with pdgp (pdgp.robot.ROBOTS); "panda-pybullet" is the paper's PyBullet model
     robot: str = "panda"
     noise: float = 0.01
+    # training trajectories: 1 is the paper's protocol; K > 1 spreads the same 5000 samples over
+    # K excitations (each downsampled by K), to measure what the coverage of one trajectory costs
+    n_train: int = 1
     n_test: int = 50
     n_control: int = 10
     control_seconds: float = 50.0
@@ -188,7 +191,7 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
         log("simulating the training, test and control trajectories")
         data_dir = out / "data"
         simulate_datasets(robot, data_dir, seed=config.seed, noise=config.noise,
-                          n_test=config.n_test, n_control=config.n_control, quick=False)
+                          n_test=config.n_test, n_control=config.n_control, quick=False, n_train=config.n_train)
         train = load_dataset(data_dir / "train.npz")
         test = load_dataset(data_dir / "test.npz")
         n_refs = load_dataset(data_dir / "control.npz").n_trajectories
@@ -278,7 +281,8 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
         "models": generalisation,
         "control": control,
         "constraints": constraint_results,
-        "data": {"train_samples": len(train), "subset": int(len(subset_index)), "test_samples": len(test),
+        "data": {"train_samples": len(train), "train_trajectories": train.n_trajectories,
+                 "subset": int(len(subset_index)), "test_samples": len(test),
                  "control_references": n_refs, "control_seconds": config.control_seconds},
     }
     with clock.stage("report"):

@@ -399,6 +399,7 @@ def simulate_datasets(
     n_control: int = 10,
     quick: bool = False,
     *,
+    n_train: int = 1,
     config: ExcitationConfig | None = None,
     progress: bool = True,
 ) -> dict:
@@ -406,7 +407,10 @@ def simulate_datasets(
 
     Files (every NPZ in the `pdgp.data` schema; written atomically, meta.json last):
 
-    - `train.npz`: one trajectory, config.duration (50 s) at config.rate (100 Hz) = 5000 samples;
+    - `train.npz`: one trajectory, config.duration (50 s) at config.rate (100 Hz) = 5000 samples
+      (the paper's protocol); with `n_train` = K > 1, K such trajectories, each downsampled with
+      a constant stride K, so the set keeps its 5000 samples but spreads them over K excitations
+      (how much of the configuration space the training set covers, at the same size);
     - `test.npz`: `n_test` other trajectories, each downsampled with a constant stride to 100 samples;
     - `control.npz`: `n_control` other reference trajectories, 50 s at 100 Hz;
     - `meta.json`: robot, seed, noise, rates, limits, generator parameters, seeding scheme, per-
@@ -425,11 +429,14 @@ def simulate_datasets(
         raise PdgpError(f"config must be an ExcitationConfig, got {type(config).__name__}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise PdgpError(f"seed must be a non-negative integer, got {seed!r}")
-    for name, v in (("n_test", n_test), ("n_control", n_control)):
+    for name, v in (("n_train", n_train), ("n_test", n_test), ("n_control", n_control)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
             raise PdgpError(f"{name} must be a positive integer, got {v!r}")
     if isinstance(noise, bool) or not isinstance(noise, (int, float, np.floating)) or not (math.isfinite(noise) and noise >= 0):
         raise PdgpError(f"noise must be a non-negative standard deviation in N·m, got {noise!r}")
+    if n_train > 1 and config.n_samples // int(n_train) < 2:
+        raise PdgpError(f"n_train={n_train} leaves fewer than 2 samples per training trajectory "
+                        f"({config.n_samples} samples in all)")
     if config.n_samples < TEST_SAMPLES:
         raise PdgpError(f"config gives {config.n_samples} samples per trajectory; test sets need {TEST_SAMPLES}")
     out = _prepare_out_dir(out_dir)
@@ -442,7 +449,8 @@ def simulate_datasets(
     root = np.random.SeedSequence(int(seed))
     streams = dict(zip(("train", "test", "control"), root.spawn(3)))
     plan = {
-        "train": {"n": 1, "duration": config.duration, "samples": None},
+        "train": {"n": int(n_train), "duration": config.duration,
+                  "samples": None if n_train == 1 else config.n_samples // int(n_train)},
         "test": {"n": n_test, "duration": config.duration, "samples": TEST_SAMPLES},
         "control": {"n": n_control, "duration": control_duration, "samples": None},
     }
