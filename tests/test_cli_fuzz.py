@@ -73,6 +73,8 @@ def _cases(d: Path):
         ["simulate", "--out", f("out/sim"), "--noise", "-1"],
         ["simulate", "--out", f("out/sim"), "--noise", "nan"],
         ["simulate", "--out", f("out/sim"), "--n-test", "0"],
+        ["simulate", "--out", f("out/sim"), "--n-train", "0"],
+        ["simulate", "--out", f("out/sim"), "--n-train", "4000"],
         ["simulate", "--out", f("out/sim"), "--n-control", "many"],
         ["simulate", "--out", f("out/sim"), "--seed", "1.5"],
         ["simulate"],
@@ -133,6 +135,7 @@ def _cases(d: Path):
         ["reproduce", "--out", f("out/rep"), "--margin", "-1"],
         ["reproduce", "--out", f("out/rep"), "--margin", "nan"],
         ["reproduce", "--out", f("out/rep"), "--robot", "ur5"],
+        ["reproduce", "--out", f("out/rep"), "--n-train", "0"],
         ["control", "--model", "true", "--data", good, "--robot", "ur5"],
         # no command, unknown command
         [],
