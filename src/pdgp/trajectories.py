@@ -409,8 +409,8 @@ def simulate_datasets(
 
     - `train.npz`: one trajectory, config.duration (50 s) at config.rate (100 Hz) = 5000 samples
       (the paper's protocol); with `n_train` = K > 1, K such trajectories, each downsampled with
-      a constant stride K, so the set keeps its 5000 samples but spreads them over K excitations
-      (how much of the configuration space the training set covers, at the same size);
+      a constant stride to 5000 // K samples, so the set keeps its size but spreads it over K
+      excitations (how much of the configuration space the training set covers, at one size);
     - `test.npz`: `n_test` other trajectories, each downsampled with a constant stride to 100 samples;
     - `control.npz`: `n_control` other reference trajectories, 50 s at 100 Hz;
     - `meta.json`: robot, seed, noise, rates, limits, generator parameters, seeding scheme, per-
