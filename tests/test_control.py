@@ -39,6 +39,7 @@ def test_true_model_tracks(robot):
     true_min = np.linalg.eigvalsh(robot.mass_matrix(_reference(robot).q))[:, 0].min()
     assert 0 < summary["min_eig_min"] <= true_min + 1e-3
     assert summary["failures_with_indefinite_inertia"] == 0
+    assert summary["failure_joints"] == [] and all(r.failure_joint is None for r in runs)
 
 
 def test_negative_definite_inertia_fails_and_is_recorded(robot):
@@ -56,6 +57,14 @@ def test_negative_definite_inertia_fails_and_is_recorded(robot):
     # The record names the cause: the inertia the controller flew with was indefinite.
     assert summary["failures_with_indefinite_inertia"] == 2
     assert all(r.min_eig_last_second < 0 for r in runs)
+    # ... and which joint failed: the one with the largest |e| at the failing tick
+    for r in runs:
+        if r.failure_reason.startswith("tracking error"):
+            assert r.failure_joint == int(np.argmax(np.abs(r.errors[-1]))) + 1
+            assert np.abs(r.errors[-1]).max() > 0.5
+        else:
+            assert 1 <= r.failure_joint <= robot.n_joints
+    assert summary["failure_joints"] == [r.failure_joint for r in runs]
 
 
 def test_non_finite_model_output_is_a_failure(robot):
@@ -64,7 +73,7 @@ def test_non_finite_model_output_is_a_failure(robot):
         return m, c * np.nan, g
 
     (run,) = run_feedback_linearisation(broken, robot, [_reference(robot, seconds=1.0)], progress=False)
-    assert not run.succeeded and run.failure_reason == "non-finite torque"
+    assert not run.succeeded and run.failure_reason == "non-finite torque" and run.failure_joint is None
 
 
 def test_one_failure_does_not_stop_the_others(robot):

@@ -53,6 +53,8 @@ class ControlRun:
     succeeded: bool
     failure_time: float | None
     failure_reason: str | None
+    # the joint (1-based) that failed: largest |e| past the bound, or the one past its limit
+    failure_joint: int | None
     abs_error_median: float
     abs_error_p95: float
     abs_error_max: float
@@ -124,12 +126,14 @@ def run_feedback_linearisation(
     min_eig = np.full((n_traj, n_ticks), np.nan)
     failure_time = [None] * n_traj
     failure_reason = [None] * n_traj
+    failure_joint = [None] * n_traj
     lo, hi = robot.lower + config.limit_tolerance, robot.upper - config.limit_tolerance
 
-    def fail(k, tick, reason):
+    def fail(k, tick, reason, joint=None):
         alive[k] = False
         failure_time[k] = float(t[tick])
         failure_reason[k] = reason
+        failure_joint[k] = None if joint is None else int(joint) + 1
 
     for tick in tqdm(range(n_ticks), desc=label, disable=not progress, leave=False):
         active = np.flatnonzero(alive)
@@ -146,9 +150,9 @@ def run_feedback_linearisation(
             if not (np.all(np.isfinite(q[row])) and np.all(np.isfinite(qd[row]))):
                 fail(k, tick, "non-finite state")
             elif np.any(q[row] < lo) or np.any(q[row] > hi):
-                fail(k, tick, "joint limit reached")
+                fail(k, tick, "joint limit reached", np.argmax(np.maximum(lo - q[row], q[row] - hi)))
             elif np.abs(e[row]).max() > config.error_bound:
-                fail(k, tick, f"tracking error above {config.error_bound} rad")
+                fail(k, tick, f"tracking error above {config.error_bound} rad", np.argmax(np.abs(e[row])))
         keep = alive[active]
         active, q, qd, e, ed = active[keep], q[keep], qd[keep], e[keep], ed[keep]
         if active.size == 0 or tick == n_ticks - 1:
@@ -187,6 +191,7 @@ def run_feedback_linearisation(
                 succeeded=failure_time[k] is None,
                 failure_time=failure_time[k],
                 failure_reason=failure_reason[k],
+                failure_joint=failure_joint[k],
                 abs_error_median=float(np.median(err)) if err.size else float("nan"),
                 abs_error_p95=float(np.percentile(err, 95)) if err.size else float("nan"),
                 abs_error_max=float(err.max()) if err.size else float("nan"),
@@ -217,6 +222,7 @@ def summarise(runs: list[ControlRun]) -> dict:
         "succeeded": int(sum(r.succeeded for r in runs)),
         "total": len(runs),
         "failure_times": [r.failure_time for r in runs if not r.succeeded],
+        "failure_joints": [r.failure_joint for r in runs if not r.succeeded],
         "failures_with_indefinite_inertia": int(sum(
             (not r.succeeded) and r.min_eig_last_second is not None and r.min_eig_last_second <= 0 for r in runs
         )),

@@ -88,7 +88,8 @@ RESULTS_SCHEMA = {
         }
     },
     "control": {
-        "*": {"succeeded": int, "total": int, "failure_times": list, "failures_with_indefinite_inertia": int,
+        "*": {"succeeded": int, "total": int, "failure_times": list, "failure_joints": list,
+              "failures_with_indefinite_inertia": int,
               "abs_error_median": float, "abs_error_p95": float, "per_trajectory": list}
     },
     "constraints": {

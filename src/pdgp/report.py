@@ -122,12 +122,13 @@ def markdown_report(results: dict) -> str:
                          f"({a.get('points_added')} added), final probe of {a.get('probe_size')} configurations: "
                          f"min λ_min(M̂) = {_fmt(a.get('final_probe_min_eig'))} (accepted: ≥ {_fmt(a.get('accept'))})")
     lines += ["", "## Control (feedback linearisation, 100 Hz)", "",
-              "| model | tracked | failure times [s] | median abs error [rad] | p95 abs error [rad] | saturated ticks "
+              "| model | tracked | failure times [s] and failing joint | median abs error [rad] | p95 abs error [rad] | saturated ticks "
               "| min λ_min(M̂) flown | failures with M̂ indefinite in their last second |",
               "|---|---|---|---|---|---|---|---|"]
     for name, c in results.get("control", {}).items():
         sat = sum(r["saturation_count"] for r in c["per_trajectory"])
-        ft = ", ".join(f"{t:.2f}" for t in c["failure_times"]) or "—"
+        joints = c.get("failure_joints") or [None] * len(c["failure_times"])
+        ft = ", ".join(f"{t:.2f}" + (f" j{j}" if j else "") for t, j in zip(c["failure_times"], joints)) or "—"
         n_failed = c["total"] - c["succeeded"]
         lines.append(f"| {name} | {c['succeeded']}/{c['total']} | {ft} | {_fmt(c['abs_error_median'])} | {_fmt(c['abs_error_p95'])} | {sat} "
                      f"| {_fmt(c.get('min_eig_min'))} | {c['failures_with_indefinite_inertia']}/{n_failed} |")
