@@ -25,6 +25,10 @@ each Ipopt run is capped at ``--ipopt-time`` seconds of wall time (default 120) 
 ``--ipopt-iter`` iterations (default 300); a capped run is reported with status "iteration_limit"
 and its verified violation, never as converged. The speed-up against a capped Ipopt run is a
 lower bound and is marked as such.
+
+Verdicts: the run exits 1, naming the row, when an SDP solve is wrong -- not converged, an LMI
+violated by more than 1e-8, or an objective above a converged Ipopt solve's -- and prints whether
+the speed goals (400 points in <= 1 s, >= 50x Ipopt-minors) were met.
 """
 
 from __future__ import annotations
@@ -149,6 +153,49 @@ def print_table(rows: list[dict]) -> None:
           "objective in paper scaling)")
 
 
+#: goals of issue 4 for the SDP route, checked on every run (reported, not enforced)
+GOAL_TIME_400_S = 1.0
+GOAL_SPEEDUP = 50.0
+#: an SDP row fails the benchmark when it did not converge, violates an LMI by more than this,
+#: or ends above a converged Ipopt row's objective by more than OBJECTIVE_RTOL relative
+VIOLATION_TOL = 1e-8
+OBJECTIVE_RTOL = 1e-6
+
+
+def verdicts(rows: list[dict]) -> tuple[list[str], list[str]]:
+    """(failures, goal lines) for the rows of one run.
+
+    Failures are wrong answers: an SDP solve that is not converged, breaks an LMI, or is beaten by
+    a converged Ipopt solve on the same set (the convex problem has one global optimum, so a
+    local solver must not find a lower objective). Goal lines say whether the speed goals were
+    met; a miss is reported, not a failure."""
+    failures, goals = [], []
+    for spec in dict.fromkeys(r["constraints"] for r in rows):
+        same = [r for r in rows if r["constraints"] == spec]
+        for r in (r for r in same if r["solver"].startswith("sdp")):
+            if r["status"] != "converged":
+                failures.append(f"{spec} {r['solver']}: status {r['status']}")
+            elif not (r["max_violation"] <= VIOLATION_TOL):
+                failures.append(f"{spec} {r['solver']}: max violation {r['max_violation']:.2e} > {VIOLATION_TOL:g}")
+            for ref in (q for q in same if q["solver"].startswith("ipopt") and q["status"] == "converged"):
+                if r["objective"] > ref["objective"] + OBJECTIVE_RTOL * max(1.0, abs(ref["objective"])):
+                    failures.append(f"{spec} {r['solver']}: objective {r['objective']:.10g} above "
+                                    f"{ref['solver']}'s {ref['objective']:.10g}")
+        sdp = next((r for r in same if r["solver"] == "sdp"), None)
+        if sdp is None:
+            continue
+        if spec == "random:400":
+            met = sdp["time_s"] <= GOAL_TIME_400_S
+            goals.append(f"SDP on {spec} in <= {GOAL_TIME_400_S:g} s: {'met' if met else 'NOT met'} "
+                         f"({sdp['time_s']:.2f} s, whitening {sdp.get('whitening_s') or 0:.2f} s of it)")
+        if "speedup_vs_ipopt_minors" in sdp:
+            met = sdp["speedup_vs_ipopt_minors"] >= GOAL_SPEEDUP
+            bound = " (lower bound: Ipopt-minors hit its cap)" if sdp["speedup_is_lower_bound"] else ""
+            goals.append(f"SDP >= {GOAL_SPEEDUP:g}x Ipopt-minors on {spec}: {'met' if met else 'NOT met'} "
+                         f"({sdp['speedup_vs_ipopt_minors']:.0f}x{bound})")
+    return failures, goals
+
+
 def _finite(obj):
     """JSON has no inf/nan: such values become null."""
     if isinstance(obj, dict):
@@ -189,7 +236,12 @@ def main(argv=None) -> int:
     rows = run(args, on_rows=write)
     print_table(rows)
     write(rows)
-    return 0
+    failures, goals = verdicts(rows)
+    for line in goals:
+        print("goal: " + line)
+    for line in failures:
+        print("FAILED: " + line)
+    return 1 if failures else 0
 
 
 if __name__ == "__main__":

@@ -22,6 +22,13 @@ The published implementation's numbers (sympy-generated PyTorch, float64, 2 CPU 
 1.0 s, NLL+gradient 4 s, peak about 5 GB) are QUOTED from shared/reference/README.md, not measured
 here; the ratios compare against those quoted values.
 
+Checks and goals: the run exits 1, naming the check, when what it timed computes a wrong answer
+(the two Gram chunkings give different NLLs or gradients, the Gram is not exactly symmetric,
+``dynamics()`` disagrees with ``inertia()`` or with ``predict()`` through τ = M̂q̈ + ĉ + ĝ). It
+prints, and writes under ``goals``, whether each of issue 3's goals was met (≥ 5× the published
+Gram and NLL + gradient, ≤ 100 µs one-state latency, < 1 GB peak memory); a miss is reported, not
+a failure.
+
 The Gram and NLL benchmarks use every 20th training sample (250 samples; the cost does not depend
 on which samples) so that they run before subset selection, whose factor (N·n × m·n floats,
 ~0.5 GB) would otherwise dominate the memory reading.
@@ -58,6 +65,25 @@ def _rss_now_mb() -> float:
     except OSError:
         pass
     return None
+
+
+#: issue 3's goals: (result key, comparison, target)
+GOALS = {
+    "gram_5x_published": ("speedup_gram_vs_published", ">=", 5.0),
+    "nll_grad_5x_published": ("speedup_nll_grad_vs_published", ">=", 5.0),
+    "latency_one_state_us": ("latency_dynamics_us", "<=", 100.0),
+    "peak_memory_mb": ("peak_memory_gram_nll_mb", "<", 1024.0),
+}
+
+
+def goals(res: dict) -> dict:
+    """Whether each goal of GOALS was met in this run: name → {value, target, met}."""
+    out = {}
+    for name, (key, op, target) in GOALS.items():
+        value = float(res[key])
+        met = value >= target if op == ">=" else (value <= target if op == "<=" else value < target)
+        out[name] = {"value": value, "target": f"{op} {target:g}", "met": bool(met)}
+    return out
 
 
 def _median_time(fn, repeats: int) -> tuple[float, list[float]]:
@@ -139,6 +165,14 @@ def main(argv=None) -> int:
         now.append(_median_time(lambda: jax.block_until_ready(vg(params, X, y)), 1)[0])
         prev.append(_median_time(lambda: jax.block_until_ready(vg_prev(params, X, y)), 1)[0])
     res["nll_grad_interleaved_s"], res["nll_grad_prev_chunking_s"] = float(np.median(now)), float(np.median(prev))
+    # the two chunkings compute the same NLL and gradient: a benchmark of a wrong answer fails
+    (v_now, g_now), (v_prev, g_prev) = vg(params, X, y), vg_prev(params, X, y)
+    checks = {
+        "nll_same_across_chunkings": abs(float(v_now) - float(v_prev)) <= 1e-9 * max(1.0, abs(float(v_prev))),
+        "nll_grad_same_across_chunkings": float(jnp.max(jnp.abs(g_now - g_prev))) <= 1e-8 * max(1.0, float(jnp.max(jnp.abs(g_prev)))),
+    }
+    K_now = jax.block_until_ready(gram(params[:-1], X))
+    checks["gram_exactly_symmetric"] = bool(jnp.array_equal(K_now, K_now.T))
     res["speedup_nll_grad_vs_prev_chunking"] = res["nll_grad_prev_chunking_s"] / res["nll_grad_interleaved_s"]
 
     if args.skip_subset:
@@ -174,11 +208,20 @@ def main(argv=None) -> int:
     model.dynamics(q, qd)
     res["batched_1000_s"], _ = _median_time(lambda: model.dynamics(q, qd), args.repeats)
     res["batched_per_state_us"] = 1e6 * res["batched_1000_s"] / q.shape[0]
+    # the timed closed-form path agrees with the independent public calls (operator route for M̂)
+    M0, c0, g0 = model.dynamics(q0, qd0)
+    qdd0 = np.asarray(src.qdd[0])
+    tau0 = model.predict(q0[None], qd0[None], qdd0[None])[0]
+    scale = max(1.0, float(np.abs(tau0).max()))
+    checks["dynamics_matches_inertia"] = float(np.abs(M0 - model.inertia(q0)).max()) <= 1e-9 * max(1.0, float(np.abs(M0).max()))
+    checks["dynamics_matches_predict"] = float(np.abs(M0 @ qdd0 + c0 + g0 - tau0).max()) <= 1e-8 * scale
+    res["checks"] = checks
     res["peak_memory_end_mb"] = _maxrss_mb()
     res["baseline_memory_mb"] = baseline_mb
     res["published_quoted"] = PUBLISHED
     res["speedup_gram_vs_published"] = PUBLISHED["gram_s"] / res["gram_s"]
     res["speedup_nll_grad_vs_published"] = PUBLISHED["nll_grad_s"] / res["nll_grad_s"]
+    res["goals"] = goals(res)
 
     rows = [
         ("LIP Gram N=250 (1750×1750)", f"{res['gram_s']:.3f} s", f"1.0 s (quoted)", f"{res['speedup_gram_vs_published']:.1f}×"),
@@ -201,11 +244,16 @@ def main(argv=None) -> int:
     for r in rows:
         print(f"{r[0]:<{w}}  {r[1]:>12}  {r[2]:>16}  {r[3]}")
     print("published numbers are quoted from shared/reference/README.md, not measured here")
+    for name, g in res["goals"].items():
+        print(f"goal {name}: {'met' if g['met'] else 'NOT met'} ({g['value']:.3g} against {g['target']})")
+    failed = [name for name, ok in res["checks"].items() if not ok]
+    for name in failed:
+        print(f"FAILED check: {name}")
     if args.json:
         out = Path(args.json)
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(res, indent=1))
-    return 0
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

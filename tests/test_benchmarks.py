@@ -1,0 +1,65 @@
+"""The benchmarks' verdicts: a wrong answer fails the run, a missed speed goal is reported."""
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", BENCHMARKS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def constrained():
+    return _load("constrained")
+
+
+def _row(spec, solver, status="converged", objective=100.0, violation=1e-10, time_s=0.5, **extra):
+    return {"constraints": spec, "solver": solver, "status": status, "objective": objective,
+            "max_violation": violation, "time_s": time_s, **extra}
+
+
+def _sdp(spec, speedup=80.0, lower_bound=True, **kw):
+    return _row(spec, "sdp", speedup_vs_ipopt_minors=speedup, speedup_is_lower_bound=lower_bound,
+                whitening_s=0.3, **kw)
+
+
+def test_a_sound_run_has_no_failures_and_reports_its_goals(constrained):
+    rows = [_sdp("train"), _row("train", "ipopt-minors", status="iteration_limit", objective=90.0, violation=0.05),
+            _row("train", "ipopt-eig", objective=100.00001),
+            _sdp("random:400", time_s=2.4, speedup=20.0, lower_bound=False),
+            _row("random:400", "ipopt-minors", objective=100.0)]
+    failures, goals = constrained.verdicts(rows)
+    # an unconverged Ipopt row may sit below the optimum (it is infeasible); a converged one
+    # within the relative tolerance does not beat the SDP
+    assert failures == []
+    assert any("random:400 in <= 1 s: NOT met (2.40 s" in g for g in goals)
+    assert any("on train: met (80x (lower bound" in g for g in goals)
+    assert any("on random:400: NOT met (20x)" in g for g in goals)
+
+
+@pytest.mark.parametrize("bad, reason", [
+    (_sdp("random:200", status="iteration_limit"), "status iteration_limit"),
+    (_sdp("random:200", violation=1e-6), "max violation 1.00e-06"),
+    (_sdp("random:200", objective=101.0), "objective 101 above ipopt-minors's 100"),
+])
+def test_a_wrong_sdp_answer_fails_the_run(constrained, bad, reason):
+    failures, _ = constrained.verdicts([bad, _row("random:200", "ipopt-minors", objective=100.0)])
+    assert len(failures) == 1 and reason in failures[0] and failures[0].startswith("random:200 sdp")
+
+
+def test_gp_goals_compare_each_value_with_its_target():
+    gp = _load("gp")
+    res = {"speedup_gram_vs_published": 3.4, "speedup_nll_grad_vs_published": 5.2,
+           "latency_dynamics_us": 100.0, "peak_memory_gram_nll_mb": 1024.0}
+    out = gp.goals(res)
+    assert {k: v["met"] for k, v in out.items()} == {
+        "gram_5x_published": False, "nll_grad_5x_published": True,
+        "latency_one_state_us": True, "peak_memory_mb": False}
+    assert out["peak_memory_mb"]["target"] == "< 1024"
