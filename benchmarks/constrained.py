@@ -175,8 +175,8 @@ def verdicts(rows: list[dict]) -> tuple[list[str], list[str]]:
         for r in (r for r in same if r["solver"].startswith("sdp")):
             if r["status"] != "converged":
                 failures.append(f"{spec} {r['solver']}: status {r['status']}")
-            elif not (r["max_violation"] <= VIOLATION_TOL):
-                failures.append(f"{spec} {r['solver']}: max violation {r['max_violation']:.2e} > {VIOLATION_TOL:g}")
+            elif r["max_violation"] is None or not (r["max_violation"] <= VIOLATION_TOL):  # None: not finite in JSON
+                failures.append(f"{spec} {r['solver']}: max violation {r['max_violation']} above {VIOLATION_TOL:g}")
             for ref in (q for q in same if q["solver"].startswith("ipopt") and q["status"] == "converged"):
                 if r["objective"] > ref["objective"] + OBJECTIVE_RTOL * max(1.0, abs(ref["objective"])):
                     failures.append(f"{spec} {r['solver']}: objective {r['objective']:.10g} above "

@@ -46,7 +46,9 @@ def test_a_sound_run_has_no_failures_and_reports_its_goals(constrained):
 
 @pytest.mark.parametrize("bad, reason", [
     (_sdp("random:200", status="iteration_limit"), "status iteration_limit"),
-    (_sdp("random:200", violation=1e-6), "max violation 1.00e-06"),
+    (_sdp("random:200", violation=1e-6), "max violation 1e-06 above"),
+    (_sdp("random:200", violation=None), "max violation None above"),
+    (_sdp("random:200", violation=float("nan")), "max violation nan above"),
     (_sdp("random:200", objective=101.0), "objective 101 above ipopt-minors's 100"),
 ])
 def test_a_wrong_sdp_answer_fails_the_run(constrained, bad, reason):
