@@ -39,6 +39,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import operator
 import os
 import platform
 import resource
@@ -68,6 +69,7 @@ def _rss_now_mb() -> float:
 
 
 #: issue 3's goals: (result key, comparison, target)
+COMPARISONS = {">=": operator.ge, "<=": operator.le, "<": operator.lt}
 GOALS = {
     "gram_5x_published": ("speedup_gram_vs_published", ">=", 5.0),
     "nll_grad_5x_published": ("speedup_nll_grad_vs_published", ">=", 5.0),
@@ -81,8 +83,7 @@ def goals(res: dict) -> dict:
     out = {}
     for name, (key, op, target) in GOALS.items():
         value = float(res[key])
-        met = value >= target if op == ">=" else (value <= target if op == "<=" else value < target)
-        out[name] = {"value": value, "target": f"{op} {target:g}", "met": bool(met)}
+        out[name] = {"value": value, "target": f"{op} {target:g}", "met": bool(COMPARISONS[op](value, target))}
     return out
 
 

@@ -127,8 +127,7 @@ def markdown_report(results: dict) -> str:
               "|---|---|---|---|---|---|---|---|"]
     for name, c in results.get("control", {}).items():
         sat = sum(r["saturation_count"] for r in c["per_trajectory"])
-        joints = c.get("failure_joints") or [None] * len(c["failure_times"])
-        ft = ", ".join(f"{t:.2f}" + (f" j{j}" if j else "") for t, j in zip(c["failure_times"], joints)) or "—"
+        ft = ", ".join(f"{t:.2f}" + (f" j{j}" if j else "") for t, j in zip(c["failure_times"], c["failure_joints"])) or "—"
         n_failed = c["total"] - c["succeeded"]
         lines.append(f"| {name} | {c['succeeded']}/{c['total']} | {ft} | {_fmt(c['abs_error_median'])} | {_fmt(c['abs_error_p95'])} | {sat} "
                      f"| {_fmt(c.get('min_eig_min'))} | {c['failures_with_indefinite_inertia']}/{n_failed} |")
