@@ -136,6 +136,10 @@ def _cases(d: Path):
         ["reproduce", "--out", f("out/rep"), "--margin", "nan"],
         ["reproduce", "--out", f("out/rep"), "--robot", "ur5"],
         ["reproduce", "--out", f("out/rep"), "--n-train", "0"],
+        ["reproduce", "--out", f("out/rep"), "--subset", "0"],
+        ["reproduce", "--out", f("out/rep"), "--omega", "nan"],
+        ["control", "--model", "true", "--data", good, "--omega", "0"],
+        ["control", "--model", "true", "--data", good, "--omega", "-3"],
         ["control", "--model", "true", "--data", good, "--robot", "ur5"],
         # no command, unknown command
         [],

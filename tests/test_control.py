@@ -96,3 +96,30 @@ def test_reference_rate_must_match(robot):
     ref = _reference(robot, rate=50.0)
     with pytest.raises(PdgpError, match="100"):
         run_feedback_linearisation(true_dynamics(robot), robot, [ref], ControlConfig(), progress=False)
+
+
+def _scaled_inertia(robot, r):
+    """The true c and g with M̂ = r·M: positive definite, overestimated r times."""
+    def dynamics(q, qd):
+        M, c, g = robot.dynamics(q, qd)
+        return r * np.asarray(M), c, g
+    return dynamics
+
+
+def test_bandwidth_gains_and_the_sampling_limit_they_document(robot):
+    assert ControlConfig.from_bandwidth() == ControlConfig()
+    cfg = ControlConfig.from_bandwidth(5.0, n_joints=3)
+    assert cfg.kp == (25.0,) * 3 and cfg.kd == (10.0,) * 3
+    # At ω = 10 the 100 Hz hold is unstable once M⁻¹M̂ passes ~10; at ω = 5 it holds to ~20.
+    refs = [_reference(robot, seconds=3.0)]
+    stiff, soft = ControlConfig.from_bandwidth(10.0), ControlConfig.from_bandwidth(5.0)
+    assert run_feedback_linearisation(_scaled_inertia(robot, 5.0), robot, refs, stiff, progress=False)[0].succeeded
+    fail = run_feedback_linearisation(_scaled_inertia(robot, 15.0), robot, refs, stiff, progress=False)[0]
+    assert not fail.succeeded and fail.failure_time < 3.0
+    assert run_feedback_linearisation(_scaled_inertia(robot, 15.0), robot, refs, soft, progress=False)[0].succeeded
+
+
+@pytest.mark.parametrize("omega", [0.0, -1.0, float("nan"), float("inf"), True, "10"])
+def test_bad_bandwidth_is_rejected(omega):
+    with pytest.raises(PdgpError, match="omega"):
+        ControlConfig.from_bandwidth(omega)

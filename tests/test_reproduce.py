@@ -160,3 +160,15 @@ def test_cli_passes_robot_and_margin_to_the_protocol(monkeypatch, tmp_path):
     assert main(["reproduce", "--out", str(tmp_path), "--n-train", "5"]) == 0
     assert seen["config"].robot == "panda" and seen["config"].margin is None and not seen["config"].quick
     assert seen["config"].n_train == 5
+    assert seen["config"].subset == 250 and seen["config"].control_omega == 10.0
+    assert main(["reproduce", "--out", str(tmp_path), "--subset", "500", "--omega", "5"]) == 0
+    assert seen["config"].subset == 500 and seen["config"].control_omega == 5.0
+    assert main(["reproduce", "--quick", "--out", str(tmp_path)]) == 0
+    assert seen["config"].subset == 80  # quick mode's own size unless --subset says otherwise
+
+
+def test_a_bad_control_bandwidth_fails_before_anything_is_written(tmp_path):
+    out = tmp_path / "never"
+    with pytest.raises(PdgpError, match="omega"):
+        reproduce(ReproduceConfig.quick_mode(control_omega=0.0), out, progress=False, log=lambda *_: None)
+    assert not out.exists()

@@ -226,7 +226,8 @@ def cmd_control(args) -> int:
     refs = [d for _, d in data.trajectories()]
     if args.seconds is not None:
         refs = [d.subset(d.t - d.t[0] < args.seconds - 1e-9) for d in refs]
-    summary = summarise(run_feedback_linearisation(dynamics, robot, refs, ControlConfig()))
+    config = ControlConfig.from_bandwidth(args.omega, n_joints=robot.n_joints)
+    summary = summarise(run_feedback_linearisation(dynamics, robot, refs, config))
     if args.json:
         _write_json_atomic(args.json, summary)
     print(f"{args.model}: tracked {summary['succeeded']}/{summary['total']} references; median |e| "
@@ -238,7 +239,9 @@ def cmd_reproduce(args) -> int:
     from pdgp.experiments import ReproduceConfig, reproduce
 
     make = ReproduceConfig.quick_mode if args.quick else ReproduceConfig.full
-    config = make(seed=args.seed, jobs=args.jobs, robot=args.robot, margin=args.margin, n_train=args.n_train)
+    overrides = {} if args.subset is None else {"subset": args.subset}
+    config = make(seed=args.seed, jobs=args.jobs, robot=args.robot, margin=args.margin, n_train=args.n_train,
+                  control_omega=args.omega, **overrides)
     results = reproduce(config, args.out)
     print(f"wrote {args.out}/results.json, report.md, nmse.png, min_eig.png, tracking.png "
           f"in {results['timings']['total']:.0f} s")
@@ -250,6 +253,9 @@ def cmd_reproduce(args) -> int:
 
 N_TRAIN_HELP = ("training trajectories (default 1, the paper's protocol); K > 1 spreads the same 5000 "
                 "training samples over K trajectories, each downsampled by K")
+
+
+OMEGA_HELP = "control bandwidth ω in rad/s: gains K_P = ω², K_D = 2ω on every joint (default 10)"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -322,6 +328,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, help="reference trajectories (.npz at 100 Hz)")
     p.add_argument("--seconds", type=_nonnegative_float, default=None, help="track only the first S seconds")
     p.add_argument("--robot", choices=list(ROBOT_NAMES), default="panda", help="the simulated robot (default panda)")
+    p.add_argument("--omega", type=_positive_float, default=10.0, help=OMEGA_HELP)
     p.add_argument("--json", default=None)
     p.set_defaults(func=cmd_control)
 
@@ -336,6 +343,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--margin", type=_nonnegative_float, default=None,
                    help="require M ⪰ margin·I at the constraint points (default: the robot's inertia_margin)")
     p.add_argument("--n-train", type=_positive_int, default=1, help=N_TRAIN_HELP)
+    p.add_argument("--subset", type=_positive_int, default=None,
+                   help="informative training samples (default 250; 80 with --quick)")
+    p.add_argument("--omega", type=_positive_float, default=10.0, help=OMEGA_HELP)
     p.set_defaults(func=cmd_reproduce)
 
     return parser

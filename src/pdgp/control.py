@@ -26,6 +26,10 @@ from pdgp.sim import TorqueSimulator
 DynamicsFn = Callable[[np.ndarray, np.ndarray], tuple]
 
 
+#: ω in rad/s of the default gains K_P = ω², K_D = 2ω
+DEFAULT_BANDWIDTH = 10.0
+
+
 @dataclass(frozen=True)
 class ControlConfig:
     """Gains and failure rules, identical for every model compared.
@@ -43,6 +47,20 @@ class ControlConfig:
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @staticmethod
+    def from_bandwidth(omega: float = DEFAULT_BANDWIDTH, n_joints: int = 7, **overrides) -> "ControlConfig":
+        """K_P = ω², K_D = 2ω on every joint (critically damped error dynamics at ω rad/s).
+
+        With a zero-order hold at 100 Hz the loop stays stable while every eigenvalue of M⁻¹M̂
+        is below about 10 at ω = 10 and about 20 at ω = 5 (frozen-state analysis of ë = −r(K_P e
+        + K_D ė) sampled at 10 ms), so a softer loop tolerates a more overestimated M̂ but rejects
+        torque error less: the steady error per rad/s² of acceleration error is 1/ω²."""
+        if isinstance(omega, bool) or not isinstance(omega, (int, float, np.floating, np.integer)) \
+                or not np.isfinite(omega) or omega <= 0:
+            raise PdgpError(f"control bandwidth omega must be a finite number > 0 rad/s, got {omega!r}")
+        omega = float(omega)
+        return ControlConfig(kp=(omega * omega,) * n_joints, kd=(2.0 * omega,) * n_joints, **overrides)
 
 
 @dataclass(frozen=True)

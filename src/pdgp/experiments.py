@@ -53,6 +53,8 @@ class ReproduceConfig:
     # constraint-generation rounds per SDP solve (None: the solver's default); unlike a wall-clock
     # limit, a round cap stops at the same point on any machine, so results stay reproducible
     solver_max_rounds: int | None = None
+    # feedback-linearisation gains K_P = ω², K_D = 2ω (pdgp.control.ControlConfig.from_bandwidth)
+    control_omega: float = 10.0
     control_models: tuple = ("true", "lip", "lip-c-train", "lip-c-200", "lip-c-400", "lip-c-adaptive")
     jobs: int = 1
     quick: bool = False
@@ -178,6 +180,7 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
     from pdgp.trajectories import simulate_datasets
 
     robot = load_robot(config.robot)  # an unknown name fails before anything is written
+    ccfg = ControlConfig.from_bandwidth(config.control_omega, n_joints=robot.n_joints)  # so does a bad ω
     if config.margin is None and robot.inertia_margin is not None:
         config = replace(config, margin=robot.inertia_margin)  # recorded in results.json's config
     out = Path(out_dir)
@@ -253,7 +256,6 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
         model.save(models_dir / f"{name}.npz")
 
     control = {}
-    ccfg = ControlConfig()
     names = [m for m in config.control_models if m == "true" or m in models]
     with clock.stage("control"):
         jobs = [(name, None if name == "true" else str(models_dir / f"{name}.npz"), str(data_dir / "control.npz"),
