@@ -47,8 +47,10 @@ class ReproduceConfig:
     # up to 40 spread-out points per round, each moved to the bottom of its dip; measured on the
     # full run's LIP model, 16 rounds of these reach a probe minimum near −0.007 where 12 rounds of
     # unrefined points reached −0.023; on pybullet_data's Panda (ε = 1e-2) round 19 passes the
-    # 10⁵ probe, where 16 rounds ended at +0.0046 < ε/2
-    adaptive_rounds: int = 20
+    # 10⁵ probe, where 16 rounds ended at +0.0046 < ε/2; on the default Panda 20 rounds ended at
+    # −0.0034 and round 24 passes (+9.2e-4, 473 points). Placement stops at the first pass, so the
+    # cap only costs time where a pass has not come yet.
+    adaptive_rounds: int = 30
     solver_time_limit: float | None = 300.0  # s per constrained solve; past it the status says so
     # constraint-generation rounds per SDP solve (None: the solver's default); unlike a wall-clock
     # limit, a round cap stops at the same point on any machine, so results stay reproducible
