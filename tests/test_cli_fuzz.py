@@ -103,6 +103,8 @@ def _cases(d: Path):
         ["fit", "--data", good, "--constraints", "random:0", "--steps", "1", "--out", out_model],
         ["fit", "--data", good, "--constraints", "random:-4", "--steps", "1", "--out", out_model],
         ["fit", "--data", good, "--constraints", "sometimes", "--steps", "1", "--out", out_model],
+        ["fit", "--data", good, "--constraints", "adaptive", "--adaptive-rounds", "0", "--out", out_model],
+        ["fit", "--data", good, "--constraints", "adaptive", "--probe", "-5", "--out", out_model],
         ["fit", "--data", good, "--solver", "cplex", "--out", out_model],
         ["fit", "--data", good, "--margin", "-1", "--out", out_model],
         ["fit", "--data", good, "--steps", "0", "--out", out_model],
@@ -212,3 +214,17 @@ def test_fit_takes_the_robots_margin(files, tmp_path):
         args = ["fit", "--data", data, "--steps", "1", "--subset", "20", "--constraints", "random:5", "--out", str(out)]
         assert main(args + extra) == 0
         assert load_model(out).constraints_["margin"] == expected
+
+
+def test_fit_adaptive_reports_its_probe(files, tmp_path, capsys):
+    """`pdgp fit --constraints adaptive` passes its budget on and says whether the probe passed."""
+    from pdgp.model import load_model
+
+    out = tmp_path / "adaptive.npz"
+    args = ["fit", "--data", str(files / "good.npz"), "--steps", "1", "--subset", "20", "--constraints", "adaptive",
+            "--adaptive-rounds", "2", "--probe", "500", "--out", str(out)]
+    assert main(args) == 0
+    report = load_model(out).constraints_["adaptive"]
+    assert report["rounds"] <= 2 and report["probe_size"] <= 500
+    verdict = "passed" if report["passed"] else "did NOT pass"
+    assert f"adaptive placement {verdict} its probe: {report['rounds']} rounds" in capsys.readouterr().out

@@ -171,6 +171,8 @@ def cmd_fit(args) -> int:
 
             margin = robot_spec(args.robot).get("inertia_margin")
         copts = {} if margin is None else {"margin": margin}
+        if args.constraints == "adaptive":
+            copts.update(adaptive_rounds=args.adaptive_rounds, probe=args.probe)
         model, result = constrain(model, points=args.constraints, solver=args.solver, seed=args.seed, **copts)
         info = result.to_dict()
         print(f"constraints {args.constraints} ({args.solver}): {info['status']}, objective {info['objective_before']:.6g} -> "
@@ -178,6 +180,12 @@ def cmd_fit(args) -> int:
         if not result.succeeded:
             print(f"pdgp: constrained solve did not converge (status {info['status']}); no model written", file=sys.stderr)
             return 1
+        adaptive = model.constraints_.get("adaptive")
+        if adaptive is not None:
+            verdict = "passed" if adaptive["passed"] else "did NOT pass"
+            print(f"adaptive placement {verdict} its probe: {adaptive['rounds']} rounds, {adaptive['n_points']} points, "
+                  f"min λ_min(M) over {adaptive['probe_size']} configurations {adaptive['final_probe_min_eig']:.3g} "
+                  f"(accepted: >= {adaptive['accept']:.3g})")
     model.save(args.out)
     print(f"wrote {args.out}")
     return status
@@ -305,6 +313,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--solver", choices=["sdp", "ipopt-minors", "ipopt-eig"], default="sdp")
     p.add_argument("--margin", type=_nonnegative_float, default=None,
                    help="require M ⪰ margin·I (default: --robot's inertia_margin, else 1e-3)")
+    p.add_argument("--adaptive-rounds", type=_positive_int, default=30,
+                   help="with --constraints adaptive: placement rounds at most (default 30, as pdgp reproduce)")
+    p.add_argument("--probe", type=_positive_int, default=100_000,
+                   help="with --constraints adaptive: random configurations a pass is claimed on (default 100000)")
     p.add_argument("--robot", choices=list(ROBOT_NAMES), default=None,
                    help="the robot the data come from; sets the default --margin")
     p.add_argument("--out", required=True, help="model file to write")
