@@ -46,6 +46,10 @@ DEFAULT_MIN_SEPARATION = 0.25
 #: configurations in each round's search probe (the full probe confirms a pass)
 DEFAULT_SEARCH_PROBE = 20_000
 
+#: rounds at most; placement stops at the first pass (the default Panda's full-protocol model
+#: passes in round 24, pybullet_data's in round 19), so the cap only binds where none comes
+DEFAULT_MAX_ROUNDS = 30
+
 
 def random_points(n_points: int, lower, upper, seed: int = 0) -> np.ndarray:
     """`n_points` configurations uniform in the box [lower, upper] (each (n,)), seeded."""
@@ -163,7 +167,7 @@ def solve_adaptive(
     add_per_round: int = DEFAULT_ADD_PER_ROUND,
     refine: int = 5,
     min_separation: float = DEFAULT_MIN_SEPARATION,
-    max_rounds: int = 10,
+    max_rounds: int = DEFAULT_MAX_ROUNDS,
     max_points: int = 2000,
     accept: float | None = None,
     seed: int = 0,
