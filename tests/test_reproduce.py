@@ -172,3 +172,13 @@ def test_a_bad_control_bandwidth_fails_before_anything_is_written(tmp_path):
     with pytest.raises(PdgpError, match="omega"):
         reproduce(ReproduceConfig.quick_mode(control_omega=0.0), out, progress=False, log=lambda *_: None)
     assert not out.exists()
+
+
+def test_protocol_defaults_are_the_libraries():
+    """ReproduceConfig spells two library defaults out (it imports the pipeline lazily); they agree."""
+    from pdgp.constraints.points import DEFAULT_MAX_ROUNDS
+    from pdgp.control import DEFAULT_BANDWIDTH, ControlConfig
+
+    assert ReproduceConfig().adaptive_rounds == DEFAULT_MAX_ROUNDS
+    assert ReproduceConfig().control_omega == DEFAULT_BANDWIDTH
+    assert ControlConfig.from_bandwidth(ReproduceConfig().control_omega) == ControlConfig()

@@ -172,7 +172,9 @@ def cmd_fit(args) -> int:
             margin = robot_spec(args.robot).get("inertia_margin")
         copts = {} if margin is None else {"margin": margin}
         if args.constraints == "adaptive":
-            copts.update(adaptive_rounds=args.adaptive_rounds, probe=args.probe)
+            # unset options keep the library's defaults (pdgp.constraints.points)
+            copts.update({k: v for k, v in (("adaptive_rounds", args.adaptive_rounds), ("probe", args.probe))
+                          if v is not None})
         model, result = constrain(model, points=args.constraints, solver=args.solver, seed=args.seed, **copts)
         info = result.to_dict()
         print(f"constraints {args.constraints} ({args.solver}): {info['status']}, objective {info['objective_before']:.6g} -> "
@@ -234,7 +236,8 @@ def cmd_control(args) -> int:
     refs = [d for _, d in data.trajectories()]
     if args.seconds is not None:
         refs = [d.subset(d.t - d.t[0] < args.seconds - 1e-9) for d in refs]
-    config = ControlConfig.from_bandwidth(args.omega, n_joints=robot.n_joints)
+    omega = {} if args.omega is None else {"omega": args.omega}
+    config = ControlConfig.from_bandwidth(n_joints=robot.n_joints, **omega)
     summary = summarise(run_feedback_linearisation(dynamics, robot, refs, config))
     if args.json:
         _write_json_atomic(args.json, summary)
@@ -247,9 +250,10 @@ def cmd_reproduce(args) -> int:
     from pdgp.experiments import ReproduceConfig, reproduce
 
     make = ReproduceConfig.quick_mode if args.quick else ReproduceConfig.full
-    overrides = {} if args.subset is None else {"subset": args.subset}
+    # unset options keep ReproduceConfig's (or quick mode's) values
+    overrides = {k: v for k, v in (("subset", args.subset), ("control_omega", args.omega)) if v is not None}
     config = make(seed=args.seed, jobs=args.jobs, robot=args.robot, margin=args.margin, n_train=args.n_train,
-                  control_omega=args.omega, **overrides)
+                  **overrides)
     results = reproduce(config, args.out)
     print(f"wrote {args.out}/results.json, report.md, nmse.png, min_eig.png, tracking.png "
           f"in {results['timings']['total']:.0f} s")
@@ -313,9 +317,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--solver", choices=["sdp", "ipopt-minors", "ipopt-eig"], default="sdp")
     p.add_argument("--margin", type=_nonnegative_float, default=None,
                    help="require M ⪰ margin·I (default: --robot's inertia_margin, else 1e-3)")
-    p.add_argument("--adaptive-rounds", type=_positive_int, default=30,
+    p.add_argument("--adaptive-rounds", type=_positive_int, default=None,
                    help="with --constraints adaptive: placement rounds at most (default 30, as pdgp reproduce)")
-    p.add_argument("--probe", type=_positive_int, default=100_000,
+    p.add_argument("--probe", type=_positive_int, default=None,
                    help="with --constraints adaptive: random configurations a pass is claimed on (default 100000)")
     p.add_argument("--robot", choices=list(ROBOT_NAMES), default=None,
                    help="the robot the data come from; sets the default --margin")
@@ -340,7 +344,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, help="reference trajectories (.npz at 100 Hz)")
     p.add_argument("--seconds", type=_nonnegative_float, default=None, help="track only the first S seconds")
     p.add_argument("--robot", choices=list(ROBOT_NAMES), default="panda", help="the simulated robot (default panda)")
-    p.add_argument("--omega", type=_positive_float, default=10.0, help=OMEGA_HELP)
+    p.add_argument("--omega", type=_positive_float, default=None, help=OMEGA_HELP)
     p.add_argument("--json", default=None)
     p.set_defaults(func=cmd_control)
 
@@ -357,7 +361,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-train", type=_positive_int, default=1, help=N_TRAIN_HELP)
     p.add_argument("--subset", type=_positive_int, default=None,
                    help="informative training samples (default 250; 80 with --quick)")
-    p.add_argument("--omega", type=_positive_float, default=10.0, help=OMEGA_HELP)
+    p.add_argument("--omega", type=_positive_float, default=None, help=OMEGA_HELP)
     p.set_defaults(func=cmd_reproduce)
 
     return parser

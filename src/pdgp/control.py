@@ -38,8 +38,8 @@ class ControlConfig:
     below the 100 Hz loop's Nyquist rate, stiff enough to reject model error.
     """
 
-    kp: tuple = (100.0,) * 7
-    kd: tuple = (20.0,) * 7
+    kp: tuple = (DEFAULT_BANDWIDTH**2,) * 7
+    kd: tuple = (2.0 * DEFAULT_BANDWIDTH,) * 7
     control_rate: float = 100.0
     physics_dt: float = 1e-3
     error_bound: float = 0.5  # rad, on any joint

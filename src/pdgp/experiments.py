@@ -49,13 +49,15 @@ class ReproduceConfig:
     # unrefined points reached −0.023; on pybullet_data's Panda (ε = 1e-2) round 19 passes the
     # 10⁵ probe, where 16 rounds ended at +0.0046 < ε/2; on the default Panda 20 rounds ended at
     # −0.0034 and round 24 passes (+9.2e-4, 473 points). Placement stops at the first pass, so the
-    # cap only costs time where a pass has not come yet.
+    # cap only costs time where a pass has not come yet (the library's DEFAULT_MAX_ROUNDS; spelled
+    # out because this module imports the pipeline's modules only inside `reproduce`)
     adaptive_rounds: int = 30
     solver_time_limit: float | None = 300.0  # s per constrained solve; past it the status says so
     # constraint-generation rounds per SDP solve (None: the solver's default); unlike a wall-clock
     # limit, a round cap stops at the same point on any machine, so results stay reproducible
     solver_max_rounds: int | None = None
-    # feedback-linearisation gains K_P = ω², K_D = 2ω (pdgp.control.ControlConfig.from_bandwidth)
+    # feedback-linearisation gains K_P = ω², K_D = 2ω (pdgp.control.ControlConfig.from_bandwidth;
+    # pdgp.control.DEFAULT_BANDWIDTH, spelled out for the same reason)
     control_omega: float = 10.0
     control_models: tuple = ("true", "lip", "lip-c-train", "lip-c-200", "lip-c-400", "lip-c-adaptive")
     jobs: int = 1
