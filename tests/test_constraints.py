@@ -23,7 +23,7 @@ from pdgp.constraints import (
     solve_ipopt,
     solve_sdp,
 )
-from pdgp.constraints._linalg import smat, svec, svec_congruence, sym_kron
+from pdgp.constraints._linalg import apply_maps, quadratic_forms, smat, svec, svec_congruence, sym_kron
 from pdgp.constraints.problem import objective_increment, whiten
 from pdgp.constraints.synthetic import make_synthetic
 from pdgp.errors import PdgpError
@@ -138,6 +138,41 @@ def test_whitening_turns_the_objective_into_a_squared_norm(small):
     u = np.random.default_rng(4).standard_normal(wh.rank)
     alpha = small.alpha_star + wh.w @ u
     assert objective_increment(small, alpha) == pytest.approx(float(u @ u), rel=1e-8)
+
+
+def test_whitening_of_a_rank_deficient_gram_with_unequal_noise():
+    """K = ΦΦᵀ of rank 12 < P = 30 (as with repeated training inputs): the whitening keeps 12
+    directions, WᵀHW = I in the exact form of J, and KW has full column rank (no direction lost)."""
+    rng = np.random.default_rng(11)
+    phi = rng.standard_normal((30, 12)) * np.logspace(0, -3, 12)
+    k = phi @ phi.T
+    noise = np.logspace(-6, -2, 30)
+    problem = make_problem(k, rng.standard_normal(30), noise, np.zeros((0, 2, 2, 30)))
+    wh = whiten(problem)
+    assert wh.rank == 12 and wh.w.shape == (30, 12)
+    for _ in range(3):
+        u = rng.standard_normal(12)
+        assert objective_increment(problem, problem.alpha_star + wh.w @ u) == pytest.approx(float(u @ u), rel=1e-8)
+    assert np.linalg.matrix_rank(k @ wh.w, tol=1e-9 * np.linalg.norm(k @ wh.w, 2)) == 12
+
+
+def test_a_zero_gram_has_an_empty_whitening():
+    problem = make_problem(np.zeros((4, 4)), np.ones(4), 0.1, np.zeros((0, 2, 2, 4)))
+    assert whiten(problem).rank == 0
+
+
+def test_quadratic_forms_and_apply_maps_match_their_definitions():
+    rng = np.random.default_rng(12)
+    maps = rng.standard_normal((6, 3, 3, 9))
+    blocks = np.array([4, 1, 4, 0, 5, 1, 1])
+    vecs = rng.standard_normal((7, 3))
+    want = np.einsum("ci,cijp,cj->cp", vecs, maps[blocks], vecs)
+    np.testing.assert_allclose(quadratic_forms(maps, blocks, vecs), want, rtol=1e-13, atol=1e-13)
+    assert quadratic_forms(maps, blocks[:0], vecs[:0]).shape == (0, 9)
+    alpha = rng.standard_normal(9)
+    np.testing.assert_allclose(apply_maps(maps, alpha), maps @ alpha, rtol=1e-13, atol=1e-13)
+    strided = np.swapaxes(maps, 1, 2)  # not C-contiguous
+    np.testing.assert_allclose(apply_maps(strided, alpha), strided @ alpha, rtol=1e-13, atol=1e-13)
 
 
 # ---------------------------------------------------------------- the solvers agree

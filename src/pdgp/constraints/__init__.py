@@ -3,7 +3,7 @@
 The problem in numbers is `Problem` (built by `make_problem`); three solvers return a verified
 `ConstraintResult`:
 
-* ``"sdp"`` -- `solve_sdp`: the exact convex route (whitening on range(K), constraint generation
+* ``"sdp"`` -- `solve_sdp`: the exact convex route (whitened objective, constraint generation
   over the blocks, dense interior point on the small dual), with a duality certificate;
 * ``"ipopt-minors"`` -- `solve_ipopt(kind="minors")`: the paper's leading-principal-minor form;
 * ``"ipopt-eig"`` -- `solve_ipopt(kind="eig")`: λ_min constraints.

@@ -88,8 +88,36 @@ def sym_kron(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def apply_maps(maps: np.ndarray, alpha: np.ndarray) -> np.ndarray:
-    """M̂_r(α) for every block: (B, n, n, P) @ (P,) -> (B, n, n)."""
-    return maps @ alpha
+    """M̂_r(α) for every block: (B, n, n, P) @ (P,) -> (B, n, n).
+
+    One (B·n·n, P) matrix-vector product: ``maps @ alpha`` on the 4-d array broadcasts into B·n
+    small products, which BLAS cannot spread over threads."""
+    maps = np.asarray(maps)
+    if not maps.flags.c_contiguous:
+        return maps @ alpha
+    return (maps.reshape(-1, maps.shape[-1]) @ alpha).reshape(maps.shape[:-1])
+
+
+def quadratic_forms(maps: np.ndarray, blocks: np.ndarray, vecs: np.ndarray) -> np.ndarray:
+    """vᵀ A_b v as a map of α for each pair (blocks[c], vecs[c]): (N, n, n, P) -> (c, P).
+
+    One small product per distinct block, (k_b, n²) @ (n², P): each block's maps are read in place
+    once, where gathering maps[blocks] would copy c·n²·P numbers (200 MB for 300 cuts on the
+    Panda)."""
+    blocks = np.asarray(blocks, dtype=np.intp)
+    vecs = np.asarray(vecs, dtype=float)
+    n, p = maps.shape[1], maps.shape[3]
+    out = np.empty((blocks.size, p))
+    if blocks.size == 0:
+        return out
+    flat = maps.reshape(maps.shape[0], n * n, p)
+    outer = (vecs[:, :, None] * vecs[:, None, :]).reshape(blocks.size, n * n)
+    order = np.argsort(blocks, kind="stable")
+    starts = np.flatnonzero(np.r_[True, blocks[order][1:] != blocks[order][:-1]])
+    for lo, hi in zip(starts, np.r_[starts[1:], order.size]):
+        sel = order[lo:hi]
+        out[sel] = outer[sel] @ flat[blocks[sel[0]]]
+    return out
 
 
 def min_eigs(mats: np.ndarray) -> np.ndarray:

@@ -152,7 +152,7 @@ def constrain(
         np.zeros((0, n, n, np.asarray(model.alpha_unconstrained_).size)), margin,
         alpha_star=np.asarray(model.alpha_unconstrained_, dtype=float),
     )
-    # The whitening (one P×P eigen-decomposition, ~1 s on the Panda) depends only on K and the
+    # The whitening (a P×P pivoted Cholesky and a QR, ~0.4 s on the Panda) depends only on K and the
     # noise, which a model shares with its `with_alpha` copies: several constraint sets on one
     # model decompose K once.
     shared = getattr(model, "constraint_cache_", None)

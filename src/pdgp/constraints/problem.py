@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg
 
-from pdgp.constraints._linalg import min_eigs
+from pdgp.constraints._linalg import apply_maps, min_eigs
 from pdgp.errors import PdgpError
 
 #: Default margin ε in M̂ ⪰ εI, in the units of the inertia matrix (kg·m² for revolute joints).
@@ -35,8 +35,10 @@ from pdgp.errors import PdgpError
 #: smaller margin (or 0) there, and read objective_after before trusting the constrained model.
 DEFAULT_MARGIN = 1e-3
 
-#: Numerical rank of K: eigenvalues below RANGE_RTOL·max(P, 10)·λ_max(K) (≈ P·machine-ε, the
-#: accuracy of a computed eigenvalue) are treated as K's null space, where α changes no prediction.
+#: Numerical rank of K: the pivoted Cholesky factorisation stops at the first pivot (the diagonal of
+#: the remaining Schur complement) below RANGE_RTOL·max(P, 10)·max_i K_ii (≈ P·machine-ε, LAPACK's
+#: own default for dpstrf); the directions left out are K's numerical null space, where α changes
+#: no prediction.
 RANGE_RTOL = 2.2e-16
 
 
@@ -181,7 +183,7 @@ def objective(problem: Problem, alpha: np.ndarray) -> float:
 
 def block_min_eigs(problem: Problem, alpha: np.ndarray) -> np.ndarray:
     """λ_min(M̂_r(α)) for every constraint block, by eigen-decomposition."""
-    return min_eigs(problem.maps @ alpha)
+    return min_eigs(apply_maps(problem.maps, alpha))
 
 
 def max_violation(problem: Problem, eigs: np.ndarray) -> float:
@@ -193,11 +195,11 @@ def max_violation(problem: Problem, eigs: np.ndarray) -> float:
 
 @dataclass(frozen=True)
 class Whitening:
-    """Wᵀ H W = I for H = K D⁻¹ K + K, range(W) = range(K): J(α_c + Wu) = J(α_c) + ‖u‖².
+    """Wᵀ H W = I for H = K D⁻¹ K + K, range(W) ⊕ null(K) = ℝᴾ: J(α_c + Wu) = J(α_c) + ‖u‖².
 
-    ``w`` is (P, P') with P' the numerical rank of K (see RANGE_RTOL). The cut is on K's own
-    eigenvalues, not H's: H's are ~s²/σ² and a relative cut on them would drop directions that
-    K resolves perfectly well.
+    ``w`` is (P, P') with P' the numerical rank of K (see RANGE_RTOL). W is supported on the
+    pivots of K's pivoted Cholesky factorisation: every prediction depends on α only through its
+    class modulo null(K), so α can be taken there without loss.
     """
 
     w: np.ndarray
@@ -205,37 +207,51 @@ class Whitening:
 
 
 def whiten(problem: Problem) -> Whitening:
-    """Whitening of the objective on range(K): one P×P symmetric eigen-decomposition (cached on
-    the problem and its `with_maps` copies).
-
-    For constant noise σ², H = K(K + σ²I)/σ² shares K's eigenvectors; otherwise a second, r×r
-    eigen-decomposition whitens the data term on range(K).
-    """
+    """Whitening of the objective: a pivoted Cholesky factorisation of K and one structured QR
+    (cached on the problem and its `with_maps` copies)."""
     if "whitening" not in problem.cache:
         problem.cache["whitening"] = _whiten(problem)
     return problem.cache["whitening"]
 
 
 def _whiten(problem: Problem) -> Whitening:
+    """With Π K Πᵀ = L Lᵀ (L (P, r) lower trapezoidal, L₁ its leading r×r block), take α = Π₁ᵀ L₁⁻ᵀ γ:
+    then Kα = Πᵀ L γ and αᵀKα = ‖γ‖², so J's quadratic form in γ is I + Lᵀ D⁻¹ L = FᵀF for
+    F = [I; D^{-½} L]. F = Q R gives W = Π₁ᵀ L₁⁻ᵀ R⁻¹.
+
+    Factorising F rather than forming FᵀF keeps the error at ε·cond(F) = ε·cond(H)^½: learned noise
+    variances spanning 1e-14..1e-4 (seen on the Panda) put cond(H) near 1e19, where the
+    normal-equations route could not close the SDP's duality gap. Reversing rows and columns makes
+    F an identity on top of a matrix whose last r rows are upper triangular, which LAPACK's
+    triangular-pentagonal QR (dtpqrt) factorises in about a fifth of the flops of a dense QR.
+    Measured on the Panda model (P = 1750): 0.4 s against 1.0 s for the eigen-decomposition and
+    dense QR used before, a relative error in ‖u‖² of 3e-9 against 2e-7, and constrained optima
+    that are as low or lower (the eigenvalue cut had dropped 4 directions that the pivoted Cholesky keeps).
+    """
     k = problem.gram
-    # numpy's LAPACK, like every other dense call here: alternating numpy's and scipy's
-    # OpenBLAS thread pools on a 2-core machine makes either one several times slower.
-    s, u = np.linalg.eigh(k)
-    top = float(np.max(s)) if s.size else 0.0
-    keep = s > RANGE_RTOL * max(k.shape[0], 10) * top
-    if top <= 0 or not np.any(keep):
-        return Whitening(np.zeros((k.shape[0], 0)), 0)
-    s, u = s[keep], u[:, keep]
-    if problem.constant_noise:
-        # H = K (K + σ²I)/σ² on range(K): eigenvalues s (s + σ²)/σ², K's eigenvectors.
-        w = u / np.sqrt(s * (s + problem.noise[0]) / problem.noise[0])[None, :]
-    else:
-        # With α = U β on range(K), H_β = S Uᵀ D⁻¹ U S + S = FᵀF for F = [D^{-½} U S; S^½], and
-        # F = Q R gives W = U R⁻¹. Factorising F rather than eigen-decomposing FᵀF keeps the
-        # error at ε·cond(F) = ε·cond(H)^½: learned noise variances spanning 1e-14..1e-4 (seen on
-        # the Panda) put cond(H) near 1e19, where the normal-equations route returned a W with
-        # WᵀHW far from I and the SDP's duality gap could not close.
-        f = np.concatenate([(u * s[None, :]) / np.sqrt(problem.noise)[:, None], np.diag(np.sqrt(s))])
-        r = np.linalg.qr(f, mode="r")
-        w = scipy.linalg.solve_triangular(r, u.T, trans="T", lower=False, check_finite=False).T
-    return Whitening(w, int(s.size))
+    p_dim = k.shape[0]
+    top = float(np.max(np.diag(k))) if p_dim else 0.0
+    if not top > 0:
+        return Whitening(np.zeros((p_dim, 0)), 0)
+    # numpy's and scipy's LAPACK are both called here; the whitening runs before the solver limits
+    # BLAS to one thread, so the large factorisations keep every core.
+    c, piv, rank, info = scipy.linalg.lapack.dpstrf(k, tol=RANGE_RTOL * max(p_dim, 10) * top, lower=1)
+    if info < 0 or rank <= 0:
+        return Whitening(np.zeros((p_dim, 0)), 0)
+    order = piv - 1
+    low = np.tril(c[:, :rank])  # rows in pivot order
+    b = low / np.sqrt(problem.noise[order])[:, None]
+    # J·(D^{-½}L₁)·J is upper triangular (J reverses the order); the rows beyond the rank are dense.
+    pent = np.concatenate([b[rank:, ::-1], b[:rank][::-1, ::-1]])
+    r_fac, _, _, info_qr = scipy.linalg.lapack.dtpqrt(rank, min(64, rank), np.eye(rank), pent,
+                                                      overwrite_a=1, overwrite_b=1)
+    if info_qr != 0:
+        raise PdgpError(f"whitening: LAPACK dtpqrt failed (info {info_qr})")
+    r_inv, info_tr = scipy.linalg.lapack.dtrtri(np.triu(r_fac), lower=0)
+    if info_tr != 0:
+        raise PdgpError(f"whitening: the QR factor is singular (dtrtri info {info_tr})")
+    # F' = F·J, so W_γ = J R⁻¹; then α = Π₁ᵀ L₁⁻ᵀ W_γ u.
+    w_small = scipy.linalg.solve_triangular(low[:rank], r_inv[::-1], trans="T", lower=True, check_finite=False)
+    w = np.zeros((p_dim, rank))
+    w[order[:rank]] = w_small
+    return Whitening(w, int(rank))

@@ -1,8 +1,9 @@
 """The exact convex route: the constrained problem as an SDP, solved by constraint generation.
 
 Reduction. Only Kα matters to any prediction, and J(α* + δ) − J(α*) = δᵀHδ with
-H = K D⁻¹ K + K. With H = V Λ Vᵀ on its numerical range and δ = W u, W = V Λ^{-1/2}, the problem is
-the projection of u = 0 onto an intersection of LMIs:
+H = K D⁻¹ K + K. With δ = W u, WᵀHW = I and range(W) a complement of null(K) (`whiten`: a pivoted
+Cholesky factorisation of K and one QR), the problem is the projection of u = 0 onto an
+intersection of LMIs:
 
     min_u ‖u‖²   s.t.  M̂_r(α*) + B_r(u) ⪰ εI,   B_r(u) = A_r W u,   r = 1..N_c.
 
@@ -43,13 +44,22 @@ whole blocks, the same optimum.
 
 from __future__ import annotations
 
+import contextlib
 import time
 
 import numpy as np
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 
 from pdgp.constraints._ipm import solve_dual_qp
-from pdgp.constraints._linalg import min_eigs, smat, svec, svec_congruence, svec_maps
+from pdgp.constraints._linalg import (
+    apply_maps,
+    min_eigs,
+    quadratic_forms,
+    smat,
+    svec,
+    svec_congruence,
+    svec_maps,
+)
 from pdgp.constraints.problem import (
     Problem,
     block_min_eigs,
@@ -98,7 +108,7 @@ def active_count(problem: Problem, alpha: np.ndarray, rtol: float = 1e-6) -> int
     """Blocks with λ_min(M̂_r) − ε ≤ rtol·max|λ(M̂_r)| (active up to a relative tolerance)."""
     if problem.n_blocks == 0:
         return 0
-    w = np.linalg.eigvalsh(problem.maps @ alpha)
+    w = np.linalg.eigvalsh(apply_maps(problem.maps, alpha))
     scale = np.max(np.abs(w), axis=1)
     return int(np.count_nonzero(w[:, 0] - problem.margin <= rtol * scale))
 
@@ -191,17 +201,26 @@ def solve_sdp(
     # What follows is many small dense calls -- batched 7×7 eigen-decompositions, sub-problems of
     # a few hundred unknowns -- alternating between numpy's and scipy's OpenBLAS pools; with two
     # threads each the pools contend. One BLAS thread made the random:400 solve on the Panda model
-    # 1.9 s instead of 2.9 s (sub-problems 0.30 s instead of 0.95 s); the whitening above, one large
-    # eigen-decomposition, keeps every core.
-    with threadpool_limits(limits=1, user_api="blas"):
+    # 1.9 s instead of 2.9 s (sub-problems 0.30 s instead of 0.95 s); the whitening above, a few
+    # large factorisations, keeps every core, and so do the products with all N_c maps (`wide`): a
+    # (28·N_c·… × P) matrix-vector product is memory-bound and threads well (random:400 on the
+    # Panda model: 9 ms on two threads against 18 ms on one, about 15 of them per solve).
+    controller = ThreadpoolController()
+    cores = max([lib["num_threads"] for lib in controller.select(user_api="blas").info()] + [1])
+
+    def wide():
+        return controller.limit(limits=cores, user_api="blas")
+
+    with controller.limit(limits=1, user_api="blas"):
         t_sub = 0.0
         # The given α* may be the model's (jittered) coefficients rather than the exact minimiser of J:
         # with g* = ∇J(α*)/2, J(α* + Wu) = J(α*) − ‖Wᵀg*‖² + ‖u + Wᵀg*‖², so the projection is centred
-        # at α_c = α* − W Wᵀ g*, the exact minimiser on range(K).
+        # at α_c = α* − W Wᵀ g*, the exact minimiser on α* + range(W).
         u_c = -(wh.w.T @ _half_gradient(problem))
         alpha_c = alpha_star + wh.w @ u_c
         offset = float(u_c @ u_c)  # J(α*) − J(α_c), noise-whitened
-        m_c = problem.maps @ alpha_c  # M̂_r(α_c), (N_c, n, n)
+        with wide():
+            m_c = apply_maps(problem.maps, alpha_c)  # M̂_r(α_c), (N_c, n, n)
         bases: dict[int, np.ndarray] = {}  # block -> V_r (n, k), orthonormal
         full_cache: dict[int, np.ndarray] = {}  # block -> whitened map of svec(M̂_r) (t_n, P')
 
@@ -209,7 +228,9 @@ def solve_sdp(
             """Whitened maps (B·t_k, P') and h = svec(V_rᵀ(M̂_r(α_c) − εI)V_r) (B·t_k,) of the rows."""
             missing = [r for r in rows if r not in full_cache]
             if missing:
-                for r, bw_r in zip(missing, svec_maps(problem.maps[missing]) @ wh.w):
+                with wide():
+                    whitened = svec_maps(problem.maps[missing]) @ wh.w
+                for r, bw_r in zip(missing, whitened):
                     full_cache[r] = bw_r
             v = np.stack([bases[r] for r in rows])
             full = np.stack([full_cache[r] for r in rows])
@@ -261,7 +282,7 @@ def solve_sdp(
         alpha_w = alpha_c
         if warm_start == "cuts":
             cut_rows, cut_iters, alpha_w = _cut_warm_start(problem, wh.w, alpha_c, m_c,
-                                                           deadline=deadline)
+                                                           deadline=deadline, wide=wide)
             if cut_rows.size:
                 order = cut_rows
         t_cuts = time.perf_counter() - t_c
@@ -293,7 +314,8 @@ def solve_sdp(
             maps bs_."""
             u_ = 0.5 * (bs_.T @ lam_)
             alpha_ = alpha_c + wh.w @ u_
-            mats_ = problem.maps @ alpha_
+            with wide():
+                mats_ = apply_maps(problem.maps, alpha_)
             return u_, alpha_, mats_, min_eigs(mats_)
 
         def certify(lam_, bs_, h_, k_, u_, alpha_, eig_):
@@ -552,10 +574,8 @@ def _single_block_farkas(problem: Problem, w: np.ndarray, m_c: np.ndarray, rows:
     owner = b_idx
     v = vec[b_idx, :, j_idx]  # (c, n)
     farkas = problem.margin - lam[b_idx, j_idx]
-    # vᵀA_r v for the candidates only, 64 at a time (the gathered maps are (64, n, n, P)).
     blocks = rows[b_idx]
-    quad = np.concatenate([np.einsum("ci,cijp,cj->cp", v[s:s + 64], problem.maps[blocks[s:s + 64]], v[s:s + 64],
-                                     optimize=True) for s in range(0, v.shape[0], 64)])
+    quad = quadratic_forms(problem.maps, blocks, v)
     resid = np.linalg.norm(quad @ w, axis=1)
     with np.errstate(divide="ignore", invalid="ignore"):
         radius2 = np.where(resid > 0, (farkas / resid) ** 2, np.inf)
@@ -622,7 +642,8 @@ def _infeasible_result(problem, ray, bs, h, rows, iters, rounds, t0, common, sub
 
 
 def _cut_warm_start(problem: Problem, w: np.ndarray, alpha_c: np.ndarray, m_c: np.ndarray, *,
-                    max_iter: int = 20, per_round: int = 100, rtol: float = 1e-2, deadline=None):
+                    max_iter: int = 20, per_round: int = 100, rtol: float = 1e-2, deadline=None,
+                    wide=contextlib.nullcontext):
     """Blocks likely active at the optimum, from an outer approximation by eigenvector cuts.
 
     Every eigenvector v of M̂_r(α) gives a valid linear cut vᵀM̂_r(α)v ≥ ε of the r-th LMI (exact,
@@ -643,7 +664,9 @@ def _cut_warm_start(problem: Problem, w: np.ndarray, alpha_c: np.ndarray, m_c: n
     alpha = alpha_c
     it = 0
     for it in range(1, max_iter + 1):
-        wv, vv = np.linalg.eigh(maps @ alpha)
+        with wide():
+            mats = apply_maps(maps, alpha)
+        wv, vv = np.linalg.eigh(mats)
         bad = np.flatnonzero(wv[:, 0] < eps - rtol * eps)
         if bad.size == 0 or (deadline is not None and time.perf_counter() > deadline):
             break
@@ -651,9 +674,9 @@ def _cut_warm_start(problem: Problem, w: np.ndarray, alpha_c: np.ndarray, m_c: n
         b_idx, j_idx = np.nonzero(wv[bad] < eps)
         new_rows = bad[b_idx]
         vecs = vv[new_rows, :, j_idx]  # (c, n)
-        quad = np.concatenate([np.einsum("ci,cijp,cj->cp", vecs[s:s + 64], maps[new_rows[s:s + 64]], vecs[s:s + 64],
-                                         optimize=True) for s in range(0, new_rows.size, 64)])
-        new_c = quad @ w
+        quad = quadratic_forms(maps, new_rows, vecs)
+        with wide():
+            new_c = quad @ w
         new_h = np.einsum("ci,cij,cj->c", vecs, m_c[new_rows], vecs) - eps
         if mu.size:
             keep = mu > 1e-9 * max(float(mu.max()), 1e-300)
@@ -661,7 +684,9 @@ def _cut_warm_start(problem: Problem, w: np.ndarray, alpha_c: np.ndarray, m_c: n
         rows = np.concatenate([rows, new_rows])
         cuts = np.concatenate([cuts, new_c])
         h = np.concatenate([h, new_h])
-        res = solve_dual_qp(cuts @ cuts.T, h, 1, tol=1e-10, max_iter=100, deadline=deadline)
+        with wide():
+            gram = cuts @ cuts.T
+        res = solve_dual_qp(gram, h, 1, tol=1e-10, max_iter=100, deadline=deadline)
         if res.status not in ("converged", "stalled"):
             break
         mu = np.clip(res.lam, 0.0, None)
