@@ -3,7 +3,7 @@
     .venv/bin/python examples/quickstart.py [--out DIR] [--subset M] [--steps S]
 
 The defaults are the paper's sizes (a 5000-sample excitation of the simulated Panda, a 250-sample
-informative subset, 100 L-BFGS steps) and the full protocol's adaptive placement (at most 30
+informative subset, 100 L-BFGS steps) and the full protocol's adaptive placement (at most 40
 rounds, a 10⁵-configuration probe); they take about six minutes on two cores. Smaller values
 (e.g. --subset 80 --steps 20 --rounds 3 --probe 10000) run in a minute or two, with a less
 accurate model. Every number printed comes from the calls shown here.
@@ -28,7 +28,7 @@ def main(argv=None) -> int:
     parser.add_argument("--subset", type=int, default=250)
     parser.add_argument("--steps", type=int, default=100)
     parser.add_argument("--probe", type=int, default=100_000, help="random configurations per adaptive check")
-    parser.add_argument("--rounds", type=int, default=30, help="adaptive placement rounds at most")
+    parser.add_argument("--rounds", type=int, default=40, help="adaptive placement rounds at most")
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(args.out or tmp)

@@ -218,3 +218,27 @@ def test_adaptive_adds_points_at_the_bottom_of_their_dips(model):
     lam = {flag: probe_min_eigs(sm.maps_at, first.alpha, q) for flag, q in added.items()}
     assert np.all(lam[True] < base.margin)
     assert lam[True].mean() < lam[False].mean() - 1e-6, lam
+
+
+def test_adaptive_adds_near_misses_below_add_below_only(model):
+    """Candidates are the probe points with λ_min below ``add_below``: ε adds violations only, a
+    larger value adds near misses too (not yet violated), never anything above it."""
+    sm = model.sm
+    base = sm.problem(np.zeros((0, 3)))
+    init = random_points(5, sm.lower, sm.upper, seed=0)
+    first = solve_sdp(base.with_maps(sm.maps_at(init)))
+    eps = base.margin
+    # a threshold that the lowest tenth of the first round's probe values lies under
+    probe_q = random_points(5_000, sm.lower, sm.upper, seed=1001)
+    high = float(np.quantile(probe_min_eigs(sm.maps_at, first.alpha, probe_q), 0.1))
+    assert high > eps
+    added = {}
+    for below in (eps, high):
+        _, pts, rep = solve_adaptive(base, sm.maps_at, sm.lower, sm.upper,
+                                     lambda pr, act: solve_sdp(pr, initial_active=act), initial_points=init,
+                                     probe=5_000, max_rounds=2, add_per_round=1000, min_separation=0.0,
+                                     refine=0, refine_added=False, add_below=below, seed=0)
+        added[below] = probe_min_eigs(sm.maps_at, first.alpha, pts[init.shape[0]:])
+    assert added[eps].size > 0 and np.all(added[eps] < eps)
+    near = added[high]
+    assert np.all(near < high + 1e-12) and np.any(near >= eps) and near.size > added[eps].size

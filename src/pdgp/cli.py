@@ -318,7 +318,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--margin", type=_nonnegative_float, default=None,
                    help="require M ⪰ margin·I (default: --robot's inertia_margin, else 1e-3)")
     p.add_argument("--adaptive-rounds", type=_positive_int, default=None,
-                   help="with --constraints adaptive: placement rounds at most (default 30, as pdgp reproduce)")
+                   help="with --constraints adaptive: placement rounds at most (default 40, as pdgp reproduce)")
     p.add_argument("--probe", type=_positive_int, default=None,
                    help="with --constraints adaptive: random configurations a pass is claimed on (default 100000)")
     p.add_argument("--robot", choices=list(ROBOT_NAMES), default=None,

@@ -44,14 +44,13 @@ class ReproduceConfig:
     # None: the robot's inertia_margin (about a fifth of its true λ_min(M)), else the solver's default
     margin: float | None = None
     adaptive_probe: int = 100_000
-    # up to 40 spread-out points per round, each moved to the bottom of its dip; measured on the
-    # full run's LIP model, 16 rounds of these reach a probe minimum near −0.007 where 12 rounds of
-    # unrefined points reached −0.023; on pybullet_data's Panda (ε = 1e-2) round 19 passes the
-    # 10⁵ probe, where 16 rounds ended at +0.0046 < ε/2; on the default Panda 20 rounds ended at
-    # −0.0034 and round 24 passes (+9.2e-4, 473 points). Placement stops at the first pass, so the
-    # cap only costs time where a pass has not come yet (the library's DEFAULT_MAX_ROUNDS; spelled
-    # out because this module imports the pipeline's modules only inside `reproduce`)
-    adaptive_rounds: int = 30
+    # up to 40 spread-out points per round (violations and near misses below 3ε), each moved to
+    # the bottom of its dip; with the final code the default Panda's LIP model passes the 10⁵
+    # probe in round 17 and pybullet_data's (ε = 1e-2) in round 15. Placement stops at the first
+    # pass, so the cap only costs time where a pass has not come yet (the library's
+    # DEFAULT_MAX_ROUNDS; spelled out because this module imports the pipeline's modules only
+    # inside `reproduce`)
+    adaptive_rounds: int = 40
     solver_time_limit: float | None = 300.0  # s per constrained solve; past it the status says so
     # constraint-generation rounds per SDP solve (None: the solver's default); unlike a wall-clock
     # limit, a round cap stops at the same point on any machine, so results stay reproducible

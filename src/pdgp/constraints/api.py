@@ -16,7 +16,7 @@ from pdgp.errors import PdgpError
 
 SOLVERS = ("sdp", "ipopt-minors", "ipopt-eig")
 _ADAPTIVE_KEYS = ("probe", "search_probe", "n_initial", "add_per_round", "refine", "max_points", "accept", "chunk", "min_separation",
-                  "refine_added")
+                  "refine_added", "add_below")
 
 
 def solve(problem: Problem, solver: str = "sdp", **opts) -> ConstraintResult:

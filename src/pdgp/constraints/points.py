@@ -22,6 +22,16 @@ Each point chosen is then moved by the same local minimisation to the bottom of 
 it is added (``refine_added``): a constraint at a dip's minimum lifts the whole dip, one at its
 flank leaves the bottom violated. Measured on the Panda model (24 rounds of 40): the last full
 probe's minimum went from −0.015 (624 points) to −0.0020 (483 points).
+
+Near misses. Candidates are the probe configurations with λ_min below ``add_below`` (default 3ε),
+not only the violated ones. A point a little above ε is not violated yet, but it is where the next
+re-solved α tends to open a dip, and constraining it costs nothing while it stays inactive (only
+active blocks move the optimum). Without it, late rounds add a handful of points each (the few
+dips a probe finds), fix those and open new ones, and whether a pass comes by the round cap is
+close to chance. Measured on the full protocol's LIP models: the default Panda passes in round 17
+(690 points, 129 s) against round 33 (494 points, 227 s) with violated points only, and
+pybullet_data's Panda (ε = 1e-2) in round 15 (610 points) against round 20 (485 points), with
+the test-set nMSE and λ_min the same to within 2 %.
 """
 
 from __future__ import annotations
@@ -46,9 +56,12 @@ DEFAULT_MIN_SEPARATION = 0.25
 #: configurations in each round's search probe (the full probe confirms a pass)
 DEFAULT_SEARCH_PROBE = 20_000
 
-#: rounds at most; placement stops at the first pass (the default Panda's full-protocol model
-#: passes in round 24, pybullet_data's in round 19), so the cap only binds where none comes
-DEFAULT_MAX_ROUNDS = 30
+#: rounds at most; placement stops at the first pass, so the cap only binds where none comes
+DEFAULT_MAX_ROUNDS = 40
+
+#: probe configurations with λ_min below this multiple of ε are candidates for adding, not only the
+#: violated ones (see the module docstring, "Near misses")
+DEFAULT_ADD_BELOW_FACTOR = 3.0
 
 
 def random_points(n_points: int, lower, upper, seed: int = 0) -> np.ndarray:
@@ -173,6 +186,7 @@ def solve_adaptive(
     seed: int = 0,
     inertia_for: Callable[[np.ndarray], Callable[[np.ndarray], np.ndarray]] | None = None,
     refine_added: bool = True,
+    add_below: float | None = None,
 ) -> tuple[ConstraintResult, np.ndarray, AdaptiveReport]:
     """Adaptive constraint placement (see the module docstring).
 
@@ -196,12 +210,15 @@ def solve_adaptive(
         inertia_for: optional α -> (q -> M̂(q)) used for the probe instead of the maps (faster).
         refine_added: move every point chosen for adding to the local minimum of λ_min(M̂) near it
             before adding it (see the module docstring); False adds the probe points as found.
+        add_below: probe configurations with λ_min below this are candidates for adding (default
+            `DEFAULT_ADD_BELOW_FACTOR`·ε; ε adds the violated ones only).
 
     Returns: (result of the last solve, the constraint points, report).
     """
     lo, hi = _box(lower, upper)
     eps = base.margin
     accept = 0.5 * eps if accept is None else float(accept)
+    add_below = DEFAULT_ADD_BELOW_FACTOR * eps if add_below is None else float(add_below)
     pts = random_points(n_initial, lo, hi, seed) if initial_points is None else np.asarray(initial_points, float)
     history: list[dict[str, Any]] = []
     result = None
@@ -240,7 +257,7 @@ def solve_adaptive(
         order = np.argsort(vals)
         worst = order[: max(refine, add_per_round)]
         # every violation is a candidate, so that a spread-out choice can reach past the crowd
-        viol = order[vals[order] < eps]
+        viol = order[vals[order] < add_below]
         pool = np.union1d(worst, viol[: max(50 * add_per_round, 1000)])
         pool = pool[np.argsort(vals[pool])]
         cand_q, cand_v = qs[pool], vals[pool]
@@ -258,7 +275,7 @@ def solve_adaptive(
         if rounds >= max_rounds or pts.shape[0] >= max_points:
             break
         below = np.argsort(cand_v)
-        below = below[cand_v[below] < eps]
+        below = below[cand_v[below] < add_below]
         new = _dedupe(cand_q[below], pts, tol=same_point)
         new = _spread(new, lo, hi, add_per_round, min_separation)
         new = new[: max(0, max_points - pts.shape[0])]

@@ -203,7 +203,7 @@ def solve_sdp(
     # threads each the pools contend. One BLAS thread made the random:400 solve on the Panda model
     # 1.9 s instead of 2.9 s (sub-problems 0.30 s instead of 0.95 s); the whitening above, a few
     # large factorisations, keeps every core, and so do the products with all N_c maps (`wide`): a
-    # (28·N_c·… × P) matrix-vector product is memory-bound and threads well (random:400 on the
+    # (n²·N_c × P) matrix-vector product is memory-bound and threads well (random:400 on the
     # Panda model: 9 ms on two threads against 18 ms on one, about 15 of them per solve).
     controller = ThreadpoolController()
     cores = max([lib["num_threads"] for lib in controller.select(user_api="blas").info()] + [1])
