@@ -15,8 +15,10 @@ problem is used (P = 1750 = 7 × 250, n = 7, feature model from `pdgp.constraint
 "train" set is 250 random points) and the JSON says so.
 
 SDP timing: the SDP is solved ``--sdp-repeats`` times (default 5), each on a fresh copy of the
-problem so that the whitening (one P×P eigen-decomposition, shared by a model's constraint sets in
-the pipeline) is timed every time; ``time_s`` is the median, ``whitening_s`` its median share. A
+problem so that the whitening (a P×P pivoted Cholesky and a QR, shared by a model's constraint
+sets in the pipeline) is timed every time; ``time_s`` is the median, ``whitening_s`` its median
+share. ``time_s_shared_whitening`` is the median of as many solves that share one whitening, as
+the pipeline's do. A
 row "sdp-cold" (the same solver without the eigenvector-cut warm start) is measured the same way
 with ``--sdp-cold``, as the before/after reference for the warm start.
 
@@ -98,6 +100,12 @@ def run(args, on_rows=None) -> list[dict]:
             res = runs[int(np.argsort([r.wall_time_s for r in runs])[len(runs) // 2])]
             results[label] = res
             times[label] = [r.wall_time_s for r in runs]
+            if label == "sdp":
+                # as in the pipeline: one whitening per model (untimed), shared by every solve
+                cache: dict = {}
+                solve(problem.with_cache(cache), solver, **opts)
+                times["sdp-shared"] = [solve(problem.with_cache(cache), solver, **opts).wall_time_s
+                                       for _ in range(repeats)]
             print(f"  {spec:11s} {label:13s} {res.status:16s} {np.median(times[label]):9.3f} s  {res.message[:90]}",
                   file=sys.stderr)
         for label in labels:
@@ -124,6 +132,9 @@ def run(args, on_rows=None) -> list[dict]:
             if label.startswith("sdp"):
                 row["whitening_s"] = res.info.get("whitening_s")
                 row["rounds"] = res.info.get("rounds")
+            if label == "sdp":
+                row["time_s_shared_whitening"] = float(np.median(times["sdp-shared"]))
+                row["time_s_shared_whitening_runs"] = times["sdp-shared"]
             if label == "sdp" and "sdp-cold" in results:
                 row["speedup_vs_sdp_cold"] = float(np.median(times["sdp-cold"]) / row["time_s"])
             if label == "sdp" and "ipopt-minors" in results:
@@ -138,7 +149,7 @@ def run(args, on_rows=None) -> list[dict]:
 
 
 def print_table(rows: list[dict]) -> None:
-    head = f"{'constraints':12s} {'solver':13s} {'status':16s} {'time s':>9s} {'whiten s':>8s} {'iter':>5s} {'objective':>16s} " \
+    head = f"{'constraints':12s} {'solver':13s} {'status':16s} {'time s':>9s} {'whiten s':>8s} {'shared s':>8s} {'iter':>5s} {'objective':>16s} " \
            f"{'max viol':>9s} {'active':>6s} {'speed-up':>9s}"
     print(head)
     print("-" * len(head))
@@ -147,9 +158,11 @@ def print_table(rows: list[dict]) -> None:
         if "speedup_vs_ipopt_minors" in r:
             sp = f"{r['speedup_vs_ipopt_minors']:.0f}x" + ("+" if r["speedup_is_lower_bound"] else "")
         wh = f"{r['whitening_s']:8.3f}" if r.get("whitening_s") is not None else f"{'':8s}"
-        print(f"{r['constraints']:12s} {r['solver']:13s} {r['status']:16s} {r['time_s']:9.3f} {wh} {r['iterations']:5d} "
+        sh = f"{r['time_s_shared_whitening']:8.3f}" if r.get("time_s_shared_whitening") is not None else f"{'':8s}"
+        print(f"{r['constraints']:12s} {r['solver']:13s} {r['status']:16s} {r['time_s']:9.3f} {wh} {sh} {r['iterations']:5d} "
               f"{r['objective']:16.10g} {r['max_violation']:9.2e} {r['n_active']:6d} {sp:>9s}")
-    print("(time: median over runs, whitening included; + : lower bound, Ipopt-minors stopped at its cap; "
+    print("(time: median over runs, whitening included; shared: median with the model's whitening computed once; "
+          "+ : lower bound, Ipopt-minors stopped at its cap; "
           "objective in paper scaling)")
 
 
@@ -186,8 +199,13 @@ def verdicts(rows: list[dict]) -> tuple[list[str], list[str]]:
             continue
         if spec == "random:400":
             met = sdp["time_s"] <= GOAL_TIME_400_S
-            goals.append(f"SDP on {spec} in <= {GOAL_TIME_400_S:g} s: {'met' if met else 'NOT met'} "
+            goals.append(f"SDP on {spec} in <= {GOAL_TIME_400_S:g} s, whitening included: {'met' if met else 'NOT met'} "
                          f"({sdp['time_s']:.2f} s, whitening {sdp.get('whitening_s') or 0:.2f} s of it)")
+            shared = sdp.get("time_s_shared_whitening")
+            if shared is not None:
+                met = shared <= GOAL_TIME_400_S
+                goals.append(f"SDP on {spec} in <= {GOAL_TIME_400_S:g} s, the model's whitening shared (as in "
+                             f"the pipeline): {'met' if met else 'NOT met'} ({shared:.2f} s)")
         if "speedup_vs_ipopt_minors" in sdp:
             met = sdp["speedup_vs_ipopt_minors"] >= GOAL_SPEEDUP
             bound = " (lower bound: Ipopt-minors hit its cap)" if sdp["speedup_is_lower_bound"] else ""

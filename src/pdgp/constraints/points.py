@@ -43,7 +43,7 @@ from typing import Any, Callable
 import numpy as np
 import scipy.optimize
 
-from pdgp.constraints._linalg import min_eigs
+from pdgp.constraints._linalg import apply_maps, min_eigs
 from pdgp.constraints.problem import Problem
 from pdgp.constraints.result import ConstraintResult
 from pdgp.errors import PdgpError
@@ -239,7 +239,7 @@ def solve_adaptive(
         if not result.succeeded:
             history.append({"round": rounds, "n_points": int(pts.shape[0]), "status": result.status})
             break
-        eig_pts = min_eigs(problem.maps @ result.alpha)
+        eig_pts = min_eigs(apply_maps(problem.maps, result.alpha))
         active_prev = np.flatnonzero(eig_pts - eps <= 1e-6 * max(eps, 1e-12) + 1e-9)
         rng = np.random.default_rng(seed + 1000 + rounds)
         inertia = inertia_for(result.alpha) if inertia_for is not None else None
