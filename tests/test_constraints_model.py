@@ -242,3 +242,12 @@ def test_adaptive_adds_near_misses_below_add_below_only(model):
     assert added[eps].size > 0 and np.all(added[eps] < eps)
     near = added[high]
     assert np.all(near < high + 1e-12) and np.any(near >= eps) and near.size > added[eps].size
+
+
+@pytest.mark.parametrize("below", [float("nan"), float("inf"), 0.0])
+def test_adaptive_rejects_an_add_below_under_the_margin(model, below):
+    sm = model.sm
+    base = sm.problem(np.zeros((0, 3)))
+    with pytest.raises(PdgpError, match="add_below"):
+        solve_adaptive(base, sm.maps_at, sm.lower, sm.upper, lambda pr, act: solve_sdp(pr), n_initial=2,
+                       probe=100, max_rounds=1, add_below=below)

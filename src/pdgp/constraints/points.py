@@ -219,6 +219,9 @@ def solve_adaptive(
     eps = base.margin
     accept = 0.5 * eps if accept is None else float(accept)
     add_below = DEFAULT_ADD_BELOW_FACTOR * eps if add_below is None else float(add_below)
+    if not (np.isfinite(add_below) and add_below >= eps):
+        # below ε a violated point could never be added, and placement would stop without a pass
+        raise PdgpError(f"add_below: expected a finite number >= the margin {eps:g}, got {add_below!r}")
     pts = random_points(n_initial, lo, hi, seed) if initial_points is None else np.asarray(initial_points, float)
     history: list[dict[str, Any]] = []
     result = None
