@@ -233,8 +233,8 @@ def _whiten(problem: Problem) -> Whitening:
     top = float(np.max(np.diag(k))) if p_dim else 0.0
     if not top > 0:
         return Whitening(np.zeros((p_dim, 0)), 0)
-    # numpy's and scipy's LAPACK are both called here; the whitening runs before the solver limits
-    # BLAS to one thread, so the large factorisations keep every core.
+    # scipy's LAPACK (numpy has no pivoted Cholesky or dtpqrt); the whitening runs before the
+    # solver limits BLAS to one thread, so the large factorisations keep every core.
     c, piv, rank, info = scipy.linalg.lapack.dpstrf(k, tol=RANGE_RTOL * max(p_dim, 10) * top, lower=1)
     if info < 0 or rank <= 0:
         return Whitening(np.zeros((p_dim, 0)), 0)

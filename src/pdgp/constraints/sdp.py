@@ -104,11 +104,12 @@ DEFAULT_SUBSPACE_DIM = 1
 INFEASIBILITY_RADIUS_FACTOR = 1e8
 
 
-def active_count(problem: Problem, alpha: np.ndarray, rtol: float = 1e-6) -> int:
-    """Blocks with λ_min(M̂_r) − ε ≤ rtol·max|λ(M̂_r)| (active up to a relative tolerance)."""
+def active_count(problem: Problem, alpha: np.ndarray, rtol: float = 1e-6, mats: np.ndarray | None = None) -> int:
+    """Blocks with λ_min(M̂_r) − ε ≤ rtol·max|λ(M̂_r)| (active up to a relative tolerance);
+    ``mats``: the blocks M̂_r(α) when the caller has them already."""
     if problem.n_blocks == 0:
         return 0
-    w = np.linalg.eigvalsh(apply_maps(problem.maps, alpha))
+    w = np.linalg.eigvalsh(apply_maps(problem.maps, alpha) if mats is None else mats)
     scale = np.max(np.abs(w), axis=1)
     return int(np.count_nonzero(w[:, 0] - problem.margin <= rtol * scale))
 
@@ -160,7 +161,8 @@ def solve_sdp(
     t0 = time.perf_counter()
     eps = problem.margin
     alpha_star = problem.alpha_star
-    eig0 = block_min_eigs(problem, alpha_star)
+    mats0 = apply_maps(problem.maps, alpha_star)
+    eig0 = min_eigs(mats0)
     before = objective(problem, alpha_star)
     scale = problem.objective_scale
     base = objective_raw(problem, alpha_star)
@@ -182,7 +184,7 @@ def solve_sdp(
             objective_after=before,
             max_violation=max_violation(problem, eig0),
             min_eig=common["min_eig_before"],
-            n_active=active_count(problem, alpha_star),
+            n_active=active_count(problem, alpha_star, mats=mats0),
             iterations=0,
             wall_time_s=time.perf_counter() - t0,
             message="no constraint is violated at the unconstrained optimum; alpha = alpha*",
@@ -303,6 +305,7 @@ def solve_sdp(
         lam_h_solved = np.zeros(0)  # the h the last sub-problem saw (margin shift included)
         lam_k = k_dim
         eig = eig0
+        mats = mats0  # M̂_r(alpha), kept next to alpha
         history = []
         # Interior-point sub-solutions may miss an LMI by ~1e-10 relative; if the verified violation
         # exceeds feas_tol the same set is re-solved with the margin raised by twice the miss.
@@ -421,12 +424,13 @@ def solve_sdp(
                 if remaining is None or remaining > 0 else {"status": "time_limit", "iterations": 0}
             total_iters += sub["iterations"]
             if sub["status"] == "ok":
-                u_p, alpha_p, _, eig_p = from_multipliers(sub["lam"], lam_bs)
+                u_p, alpha_p, mats_p, eig_p = from_multipliers(sub["lam"], lam_bs)
                 viol_p, inc_p, cert_p = certify(sub["lam"], lam_bs, lam_h, lam_k, u_p, alpha_p, eig_p)
                 history.append({"round": rounds, "active_set_size": len(active), "polish": "clarabel",
                                 "duality_gap": cert_p.duality_gap})
                 if viol_p <= feas_tol and gap_ok(cert_p):
-                    lam, u, alpha, eig, viol, inc, cert = sub["lam"], u_p, alpha_p, eig_p, viol_p, inc_p, cert_p
+                    lam, u, alpha, mats, eig, viol, inc, cert = (sub["lam"], u_p, alpha_p, mats_p, eig_p, viol_p,
+                                                                 inc_p, cert_p)
         after = scale * (base + inc)
         if status == "converged" and viol > feas_tol:
             status = "failed"
@@ -444,7 +448,7 @@ def solve_sdp(
             objective_after=after,
             max_violation=viol,
             min_eig=float(np.min(eig)),
-            n_active=active_count(problem, alpha),
+            n_active=active_count(problem, alpha, mats=mats),
             iterations=total_iters,
             wall_time_s=time.perf_counter() - t0,
             message=message,
