@@ -125,7 +125,7 @@ def main(argv=None) -> int:
 
     import pdgp
     from pdgp import gp, operators
-    from pdgp.kernels import LIPKernel
+    from pdgp.kernels import ChainLIPKernel, LIPKernel
 
     baseline_mb = _maxrss_mb()
     train, test = _load_train(Path(args.data))
@@ -176,6 +176,28 @@ def main(argv=None) -> int:
     checks["gram_exactly_symmetric"] = bool(jnp.array_equal(K_now, K_now.T))
     res["speedup_nll_grad_vs_prev_chunking"] = res["nll_grad_prev_chunking_s"] / res["nll_grad_interleaved_s"]
 
+    # The chain-invariant LIP kernel (pdgp.kernels.ChainLIPKernel, same θ): its Gram and NLL +
+    # gradient, interleaved with LIP's so that the ratio is measured under the same conditions.
+    chain = ChainLIPKernel(n)
+    gram_c = jax.jit(lambda th, X: operators.torque_gram(chain, th, X))
+
+    def loss_c(p, X, y):
+        return gp.nll(operators.torque_gram(chain, p[:-1], X), y, jnp.exp(2.0 * p[-1]))
+
+    vg_c = jax.jit(jax.value_and_grad(loss_c))
+    jax.block_until_ready((gram_c(params[:-1], X), vg_c(params, X, y)))
+    g_lip, g_ch, v_lip, v_ch = [], [], [], []
+    for _ in range(args.repeats):
+        g_lip.append(_median_time(lambda: jax.block_until_ready(gram(params[:-1], X)), 1)[0])
+        g_ch.append(_median_time(lambda: jax.block_until_ready(gram_c(params[:-1], X)), 1)[0])
+        v_lip.append(_median_time(lambda: jax.block_until_ready(vg(params, X, y)), 1)[0])
+        v_ch.append(_median_time(lambda: jax.block_until_ready(vg_c(params, X, y)), 1)[0])
+    res["chain_gram_s"], res["chain_nll_grad_s"] = float(np.median(g_ch)), float(np.median(v_ch))
+    res["chain_over_lip_gram"] = res["chain_gram_s"] / float(np.median(g_lip))
+    res["chain_over_lip_nll_grad"] = res["chain_nll_grad_s"] / float(np.median(v_lip))
+    K_c = gram_c(params[:-1], X)
+    checks["chain_gram_exactly_symmetric"] = bool(jnp.array_equal(K_c, K_c.T))
+
     if args.skip_subset:
         idx = idx_even
         res["subset_s"] = None
@@ -216,6 +238,12 @@ def main(argv=None) -> int:
     scale = max(1.0, float(np.abs(tau0).max()))
     checks["dynamics_matches_inertia"] = float(np.abs(M0 - model.inertia(q0)).max()) <= 1e-9 * max(1.0, float(np.abs(M0).max()))
     checks["dynamics_matches_predict"] = float(np.abs(M0 @ qdd0 + c0 + g0 - tau0).max()) <= 1e-8 * scale
+    # the chain kernel's one-state M̂, ĉ, ĝ on the same training set and α (timing only)
+    theta_c = jnp.asarray(model.params_[:-n])
+    dyn_c = jax.jit(operators.posterior_dynamics(chain, theta_c, jnp.asarray(model.X_train_), jnp.asarray(model.alpha_)))
+    jax.block_until_ready(dyn_c(jnp.asarray(q0), jnp.asarray(qd0)))
+    res["chain_latency_compiled_only_us"] = 1e6 * _median_time(
+        lambda: jax.block_until_ready(dyn_c(jnp.asarray(q0), jnp.asarray(qd0))), reps)[0]
     res["checks"] = checks
     res["peak_memory_end_mb"] = _maxrss_mb()
     res["baseline_memory_mb"] = baseline_mb
@@ -229,11 +257,16 @@ def main(argv=None) -> int:
         ("NLL + gradient (134 params)", f"{res['nll_grad_s']:.3f} s", "4 s (quoted)", f"{res['speedup_nll_grad_vs_published']:.1f}×"),
         ("NLL + grad, interleaved runs", f"{res['nll_grad_interleaved_s']:.3f} s",
          f"{res['nll_grad_prev_chunking_s']:.3f} s (8×8192)", f"{res['speedup_nll_grad_vs_prev_chunking']:.2f}×"),
+        ("chain LIP Gram N=250, interleaved", f"{res['chain_gram_s']:.3f} s", "LIP same run",
+         f"{res['chain_over_lip_gram']:.2f}× LIP's time"),
+        ("chain LIP NLL + gradient, interleaved", f"{res['chain_nll_grad_s']:.3f} s", "LIP same run",
+         f"{res['chain_over_lip_nll_grad']:.2f}× LIP's time"),
         ("subset 250 of 5000 (1 run)", "-" if res["subset_s"] is None else f"{res['subset_s']:.1f} s", "", ""),
         (f"fit, {res['fit_steps']} L-BFGS steps (1 run)", f"{res['fit_s']:.1f} s", "", ""),
         ("M̂+ĉ+ĝ one state, dynamics()", f"{res['latency_dynamics_us']:.0f} µs", "target ≤ 100 µs", ""),
         ("inertia+coriolis+gravity calls", f"{res['latency_separate_us']:.0f} µs", "", ""),
         ("compiled call only, one state", f"{res['latency_compiled_only_us']:.0f} µs", "", ""),
+        ("chain LIP compiled call, one state", f"{res['chain_latency_compiled_only_us']:.0f} µs", "", ""),
         ("dynamics() batched 1000 states", f"{res['batched_1000_s'] * 1e3:.1f} ms", "", ""),
         ("peak RSS after Gram + NLL", f"{res['peak_memory_gram_nll_mb']:.0f} MB", "≈5 GB (quoted)", ""),
         ("RSS after Gram + NLL (current)", f"{res['rss_after_gram_nll_mb'] or float('nan'):.0f} MB", "", ""),

@@ -165,6 +165,29 @@ def test_cli_passes_robot_and_margin_to_the_protocol(monkeypatch, tmp_path):
     assert seen["config"].subset == 500 and seen["config"].control_omega == 5.0
     assert main(["reproduce", "--quick", "--out", str(tmp_path)]) == 0
     assert seen["config"].subset == 80  # quick mode's own size unless --subset says otherwise
+    assert seen["config"].kernel == "lip"
+    assert main(["reproduce", "--quick", "--out", str(tmp_path), "--kernel", "lip-chain"]) == 0
+    assert seen["config"].kernel == "lip-chain"
+
+
+def test_models_are_named_after_the_lip_family_kernel():
+    from pdgp.experiments import LIP_FAMILY_KERNELS, constrained_name, control_model_names
+    from pdgp.model import LIP_KERNELS
+
+    assert LIP_FAMILY_KERNELS == LIP_KERNELS
+    assert control_model_names(ReproduceConfig()) == (
+        "true", "lip", "lip-c-train", "lip-c-200", "lip-c-400", "lip-c-adaptive")
+    assert control_model_names(ReproduceConfig(kernel="lip-chain", constraint_sets=("random:50",))) == (
+        "true", "lip-chain", "lip-chain-c-50")
+    assert constrained_name("adaptive", "lip-chain") == "lip-chain-c-adaptive"
+    assert control_model_names(ReproduceConfig(control_models=("true",))) == ("true",)
+
+
+def test_unknown_kernel_fails_before_anything_is_written(tmp_path):
+    out = tmp_path / "never"
+    with pytest.raises(PdgpError, match="kernel"):
+        reproduce(ReproduceConfig.quick_mode(kernel="rbf"), out, progress=False, log=lambda *_: None)
+    assert not out.exists()
 
 
 def test_a_bad_control_bandwidth_fails_before_anything_is_written(tmp_path):

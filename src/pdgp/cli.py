@@ -152,8 +152,8 @@ def cmd_fit(args) -> int:
     from pdgp.errors import PdgpError
 
     _check_output_file(args.out, "--out")
-    if args.constraints != "none" and args.model != "lip":
-        raise PdgpError("--constraints needs --model lip (the RBF inertia is not symmetric)")
+    if args.constraints != "none" and args.model == "rbf":
+        raise PdgpError("--constraints needs --model lip or lip-chain (the RBF inertia is not symmetric)")
     data = load_dataset(args.data)
     if isinstance(args.subset, int) and args.subset > len(data):
         raise PdgpError(f"--subset {args.subset} is larger than the dataset ({len(data)} samples)")
@@ -253,7 +253,7 @@ def cmd_reproduce(args) -> int:
     # unset options keep ReproduceConfig's (or quick mode's) values
     overrides = {k: v for k, v in (("subset", args.subset), ("control_omega", args.omega)) if v is not None}
     config = make(seed=args.seed, jobs=args.jobs, robot=args.robot, margin=args.margin, n_train=args.n_train,
-                  **overrides)
+                  kernel=args.kernel, **overrides)
     results = reproduce(config, args.out)
     print(f"wrote {args.out}/results.json, report.md, nmse.png, min_eig.png, tracking.png "
           f"in {results['timings']['total']:.0f} s")
@@ -303,7 +303,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("fit", help="fit a GP inverse-dynamics model, optionally constrained")
     p.add_argument("--data", required=True, help="training dataset (.npz)")
-    p.add_argument("--model", choices=["lip", "rbf"], default="lip")
+    p.add_argument("--model", choices=["lip", "lip-chain", "rbf"], default="lip")
     p.add_argument("--subset", type=_subset, default=250, help="number of informative samples, or 'all'")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=_positive_int, default=None, help="hyper-parameter optimisation steps")
@@ -362,6 +362,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--subset", type=_positive_int, default=None,
                    help="informative training samples (default 250; 80 with --quick)")
     p.add_argument("--omega", type=_positive_float, default=None, help=OMEGA_HELP)
+    p.add_argument("--kernel", choices=["lip", "lip-chain"], default="lip",
+                   help="energy kernel of the LIP-family models: lip (the paper's, default) or lip-chain "
+                        "(LIP with the serial chain's invariance); its models are named after it")
     p.set_defaults(func=cmd_reproduce)
 
     return parser

@@ -18,7 +18,9 @@ import numpy as np
 
 from pdgp.errors import PdgpError
 
-UNCONSTRAINED = ("rbf", "lip")
+#: energy kernels the LIP family of models can use (pdgp.model.LIP_KERNELS; spelled out because
+#: this module imports the pipeline's modules only inside `reproduce`)
+LIP_FAMILY_KERNELS = ("lip", "lip-chain")
 
 
 @dataclass(frozen=True)
@@ -36,6 +38,10 @@ class ReproduceConfig:
     n_control: int = 10
     control_seconds: float = 50.0
     subset: int = 250
+    # the energy kernel of the LIP family: "lip" (the paper's) or "lip-chain" (LIP with the serial
+    # chain's invariance, pdgp.kernels.ChainLIPKernel); its models are named after it: lip,
+    # lip-c-200, … or lip-chain, lip-chain-c-200, …
+    kernel: str = "lip"
     # optimiser steps per round; LIP runs another round only after reviving a switched-off
     # kinetic term (pdgp.model.lip_revive_dead_terms, at most LIP_REVIVE_ROUNDS more rounds)
     train_steps: int | None = 100
@@ -58,7 +64,8 @@ class ReproduceConfig:
     # feedback-linearisation gains K_P = ω², K_D = 2ω (pdgp.control.ControlConfig.from_bandwidth;
     # pdgp.control.DEFAULT_BANDWIDTH, spelled out for the same reason)
     control_omega: float = 10.0
-    control_models: tuple = ("true", "lip", "lip-c-train", "lip-c-200", "lip-c-400", "lip-c-adaptive")
+    # None: "true", the unconstrained LIP-family model and every constrained one
+    control_models: tuple | None = None
     jobs: int = 1
     quick: bool = False
 
@@ -127,9 +134,18 @@ def validate_results(results: dict, schema: dict = RESULTS_SCHEMA, where: str = 
                 raise PdgpError(f"{path} must be {expected.__name__}, got {type(value).__name__}")
 
 
-def constrained_name(points: str) -> str:
-    """'random:200' → 'lip-c-200', 'train' → 'lip-c-train', 'adaptive' → 'lip-c-adaptive'."""
-    return "lip-c-" + (points.split(":", 1)[1] if points.startswith("random:") else points)
+def constrained_name(points: str, kernel: str = "lip") -> str:
+    """'random:200' → 'lip-c-200', 'train' → 'lip-c-train', 'adaptive' → 'lip-c-adaptive' (with
+    kernel "lip-chain": 'lip-chain-c-200', …)."""
+    return f"{kernel}-c-" + (points.split(":", 1)[1] if points.startswith("random:") else points)
+
+
+def control_model_names(config: "ReproduceConfig") -> tuple:
+    """The models the control experiment flies: config.control_models, or by default the true
+    model, the unconstrained LIP-family model and every constrained one."""
+    if config.control_models is not None:
+        return tuple(config.control_models)
+    return ("true", config.kernel) + tuple(constrained_name(p, config.kernel) for p in config.constraint_sets)
 
 
 def _versions() -> dict:
@@ -183,6 +199,8 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
     from pdgp.trajectories import simulate_datasets
 
     robot = load_robot(config.robot)  # an unknown name fails before anything is written
+    if config.kernel not in LIP_FAMILY_KERNELS:
+        raise PdgpError(f"kernel must be one of {LIP_FAMILY_KERNELS}, got {config.kernel!r}")
     ccfg = ControlConfig.from_bandwidth(config.control_omega, n_joints=robot.n_joints)  # so does a bad ω
     if config.margin is None and robot.inertia_margin is not None:
         config = replace(config, margin=robot.inertia_margin)  # recorded in results.json's config
@@ -209,7 +227,7 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
         subset_index = select_informative(train, config.subset)
 
     fit_opts = {} if config.train_steps is None else {"n_steps": config.train_steps}
-    for kind in UNCONSTRAINED:
+    for kind in ("rbf", config.kernel):
         with clock.stage(f"fit_{kind}"):
             log(f"fitting {kind}: hyper-parameters by marginal likelihood")
             models[kind] = GPInverseDynamics(kernel=kind, seed=config.seed, progress=progress, **fit_opts).fit(
@@ -217,7 +235,7 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
             )
 
     for points in config.constraint_sets:
-        name = constrained_name(points)
+        name = constrained_name(points, config.kernel)
         with clock.stage(f"constrain_{name}"):
             log(f"constrained fit {name} ({config.solver})")
             opts = {"probe": config.adaptive_probe, "adaptive_rounds": config.adaptive_rounds} if points == "adaptive" else {}
@@ -228,7 +246,7 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
             if config.margin is not None:
                 opts["margin"] = config.margin
             try:
-                model_c, result = constrain(models["lip"], points=points, solver=config.solver, seed=config.seed, **opts)
+                model_c, result = constrain(models[config.kernel], points=points, solver=config.solver, seed=config.seed, **opts)
             except PdgpError as exc:
                 # Recorded, and the experiment goes on without this model.
                 constraint_results[name] = {"status": "failed", "succeeded": False, "solver": config.solver,
@@ -259,7 +277,7 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
         model.save(models_dir / f"{name}.npz")
 
     control = {}
-    names = [m for m in config.control_models if m == "true" or m in models]
+    names = [m for m in control_model_names(config) if m == "true" or m in models]
     with clock.stage("control"):
         jobs = [(name, None if name == "true" else str(models_dir / f"{name}.npz"), str(data_dir / "control.npz"),
                  config.control_seconds, ccfg, config.robot) for name in names]

@@ -5,7 +5,7 @@
     M, c, g = model.dynamics(q, qd)                               # jit-compiled, batched
     model.save("lip.npz"); same = load_model("lip.npz")
 
-Two kernels:
+Three kernels:
 
 * ``"lip"`` — the multi-output LIP kernel (:mod:`pdgp.kernels.lip`): GP priors on kinetic and
   potential energy, torques by the Lagrange operator. Hyper-parameters: θ (133 for 7 joints,
@@ -15,6 +15,10 @@ Two kernels:
   kinetic scale s_T (log a += s_T/2) and a log potential scale s_V (log p += s_V/n), i.e. k_T·e^{s_T}
   and k_V·e^{s_V}, both picked by the marginal likelihood on a coarse grid. M̂, ĉ, ĝ,
   T̂, V̂ come from the operator route (M̂ exactly symmetric).
+* ``"lip-chain"`` — LIP with the invariance of a serial chain built into the kinetic prior
+  (:class:`pdgp.kernels.ChainLIPKernel`, not in the paper): the coefficient of q̇_k q̇_l in link
+  i's kinetic energy depends on q_{min(k,l)+1..i} only. Same θ layout, initialisation and
+  training as ``"lip"``; everything else follows from the kernel.
 * ``"rbf"`` — the paper's baseline: one independent GP per joint, ARD lengthscales on the 3n raw
   inputs, own signal variance and noise (init in :meth:`pdgp.kernels.RBFKernel.init_params`).
   M̂, ĉ, ĝ by inspection (M̂ not symmetric in general); no energies.
@@ -68,18 +72,25 @@ import numpy as np
 
 from pdgp import gp, operators
 from pdgp.errors import PdgpError
-from pdgp.kernels import LIPKernel, RBFKernel
+from pdgp.kernels import ChainLIPKernel, LIPKernel, RBFKernel
 from pdgp.kernels.lip import features
 
 FORMAT_NAME = "pdgp-model"
 #: current version of the model file format written by :meth:`GPInverseDynamics.save`
 FORMAT_VERSION = 2
-KERNELS = ("lip", "rbf")
+KERNELS = ("lip", "lip-chain", "rbf")
+#: the kernels with energy priors (LIP's θ layout, M̂ by the operator route)
+LIP_KERNELS = ("lip", "lip-chain")
 _ARRAYS = ("params", "X_train", "y_train", "alpha", "alpha_unconstrained", "q_lower", "q_upper",
            "subset_index", "nll_trace")
 
 
 # --------------------------------------------------------------------------- input validation
+def _kernel_object(name: str, n: int):
+    """The kernel object of a kernel name for n joints."""
+    return {"lip": LIPKernel, "lip-chain": ChainLIPKernel, "rbf": RBFKernel}[name](n)
+
+
 def _as_states(name: str, x, n: int | None):
     """float64 (Q, n) array from (n,) or (Q, n); PdgpError naming ``name`` otherwise.
     Returns (array, was_single)."""
@@ -374,7 +385,7 @@ class GPInverseDynamics:
 
     Parameters
     ----------
-    kernel : "lip" or "rbf"
+    kernel : "lip", "lip-chain" or "rbf"
     optimizer : "lbfgs" (full batch on the subset, default) or "adam" (mini-batches)
     n_steps : L-BFGS iterations or Adam epochs (default 200 for L-BFGS, 300 for Adam); small
         values (e.g. 5) give a quick end-to-end run; 0 keeps the initial hyper-parameters.
@@ -460,7 +471,7 @@ class GPInverseDynamics:
 
     def _kernel_obj(self):
         n = self.X_train_.shape[1] // 3
-        return LIPKernel(n) if self.kernel == "lip" else RBFKernel(n)
+        return _kernel_object(self.kernel, n)
 
     # ------------------------------------------------------------------ fitting
     def fit(self, dataset, subset=250, seed: int | None = None, n_steps: int | None = None):
@@ -505,7 +516,7 @@ class GPInverseDynamics:
         Y = arrays["tau"][idx]
         m = X.shape[0]
         y = Y.T.reshape(-1)  # joint-major
-        kern = LIPKernel(n) if self.kernel == "lip" else RBFKernel(n)
+        kern = _kernel_object(self.kernel, n)
         Xj = jnp.asarray(X)
         Yj = jnp.asarray(Y)
         shared = isinstance(self.noise_std, str)  # "shared" is the only string __init__ accepts
@@ -515,7 +526,7 @@ class GPInverseDynamics:
                 raise PdgpError(f"noise_std: expected a number or {n} values (one per joint), "
                                 f"got {np.size(self.noise_std)}")
             fixed_log_noise = np.log(np.broadcast_to(np.asarray(self.noise_std, dtype=np.float64), (n,)))
-        if self.kernel == "lip":
+        if self.kernel in LIP_KERNELS:
             params0 = lip_init_params(kern, X, Y, log_noise=fixed_log_noise)
 
             def loss(p, sel):
@@ -573,7 +584,7 @@ class GPInverseDynamics:
                            learning_rate=self.learning_rate, batch_size=self.batch_size, seed=seed,
                            progress=self.progress, desc=f"fit {self.kernel}", value_and_grad=vg)
             params, trace, used = res.params, list(res.trace), res.n_steps
-            if self.kernel == "lip":
+            if self.kernel in LIP_KERNELS:
                 params, trace, used, revived = self._revive(kern, loss, expand, params, trace, used, X, m, steps,
                                                             seed, vg)
         else:
@@ -639,12 +650,12 @@ class GPInverseDynamics:
 
     # ------------------------------------------------------------------ GP pieces (interface for constraints)
     def _theta(self):
-        return jnp.asarray(self.params_[:-self.n_joints]) if self.kernel == "lip" else jnp.asarray(self.params_)
+        return jnp.asarray(self.params_[:-self.n_joints]) if self.kernel in LIP_KERNELS else jnp.asarray(self.params_)
 
     def _compute_gram(self):
         X = jnp.asarray(self.X_train_)
         kern = self._kernel_obj()
-        if self.kernel == "lip":
+        if self.kernel in LIP_KERNELS:
             return jax.jit(lambda th, X: operators.torque_gram(kern, th, X))(self._theta(), X)
         n = kern.n_joints
         Ks = jax.vmap(lambda j: kern.gram_joint(self._theta(), j, X, X))(jnp.arange(n))
@@ -666,7 +677,7 @@ class GPInverseDynamics:
         """Per-output noise variance (P,): σ_j² repeated over joint j's block of m samples
         (joint-major; both kernels learn one noise per joint)."""
         m = self.X_train_.shape[0]
-        if self.kernel == "lip":
+        if self.kernel in LIP_KERNELS:
             return np.repeat(np.exp(2.0 * np.asarray(self.params_[-self.n_joints:])), m)
         _, _, log_noise = RBFKernel(self.n_joints).unpack(self.params_)
         return np.repeat(np.exp(2.0 * np.asarray(log_noise)), m)
@@ -681,7 +692,7 @@ class GPInverseDynamics:
         """Learned hyper-parameters as a dict of numpy arrays (positive values, not logs)."""
         self._require_fit()
         n = self.n_joints
-        if self.kernel == "lip":
+        if self.kernel in LIP_KERNELS:
             W = LIPKernel(n).weights(self.params_[:-n])
             return {"a": np.asarray(W.a), "b": np.asarray(W.b), "p": np.asarray(W.p),
                     "noise_std": np.exp(np.asarray(self.params_[-n:]))}
@@ -723,7 +734,7 @@ class GPInverseDynamics:
         alpha = jnp.asarray(self.alpha_)
         theta = self._theta()
         self._L = None
-        if self.kernel == "lip":
+        if self.kernel in LIP_KERNELS:
             pre = _lip_dynamics_constants(kern, theta, X, alpha)
             self._kinetic = functools.partial(_lip_kinetic, kern, theta, X, alpha)
             self._potential = functools.partial(_lip_potential, kern, theta, X, alpha)
@@ -840,7 +851,7 @@ class GPInverseDynamics:
         self._require_fit()
         q, _ = _as_states("q", q, self.n_joints)
         n = self.n_joints
-        if self.kernel == "lip":
+        if self.kernel in LIP_KERNELS:
             return np.asarray(_lip_inertia_maps(self._kernel_obj(), self._theta(), jnp.asarray(self.X_train_),
                                                 jnp.asarray(q)))
         A = self._torque_maps(operators.inspection_inputs(jnp.asarray(q)))
@@ -927,7 +938,7 @@ def load_model(path) -> GPInverseDynamics:
     for name in ("y_train", "alpha", "alpha_unconstrained"):
         if arrays[name].shape != (P,):
             raise PdgpError(f"{path}: {name} must have shape ({P},), got {arrays[name].shape}")
-    n_params = LIPKernel(n).n_params + (1 if version < 2 else n) if kernel == "lip" else RBFKernel(n).n_params
+    n_params = LIPKernel(n).n_params + (1 if version < 2 else n) if kernel in LIP_KERNELS else RBFKernel(n).n_params
     if arrays["params"].shape != (n_params,):
         raise PdgpError(f"{path}: params must have shape ({n_params},), got {arrays['params'].shape}")
     settings = header.get("settings", {})
@@ -938,7 +949,7 @@ def load_model(path) -> GPInverseDynamics:
     _set_arrays(model, arrays)
     if model._checksum() != header.get("data_sha256"):
         raise PdgpError(f"{path}: data checksum mismatch — the file is corrupt or was modified")
-    if kernel == "lip" and version < 2:  # version 1: one shared noise → repeat it per joint
+    if kernel in LIP_KERNELS and version < 2:  # version 1: one shared noise → repeat it per joint
         model.params_ = np.concatenate([model.params_[:-1], np.repeat(model.params_[-1:], n)])
     model.constraints_ = header.get("constraints", {}) or {}
     model.fit_info_ = header.get("fit", {}) or {}

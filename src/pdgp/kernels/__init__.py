@@ -5,7 +5,7 @@ Energy kernels (``LIPKernel``, ``RBFEnergyKernel``) are priors on the Lagrangian
 paper's single-output torque baseline.
 """
 
-from pdgp.kernels.lip import Features, LIPKernel, LIPWeights, features
+from pdgp.kernels.lip import ChainLIPKernel, Features, LIPKernel, LIPWeights, features
 from pdgp.kernels.rbf import RBFEnergyKernel, RBFKernel, rbf
 
-__all__ = ["LIPKernel", "LIPWeights", "Features", "features", "RBFKernel", "RBFEnergyKernel", "rbf"]
+__all__ = ["LIPKernel", "ChainLIPKernel", "LIPWeights", "Features", "features", "RBFKernel", "RBFEnergyKernel", "rbf"]

@@ -34,6 +34,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -442,3 +443,249 @@ class LIPKernel:
             t4 = u * u * h * rq * rpa
             c = c.at[:d].add(jnp.sum(t1 + t2 + t3 + t4, axis=1))
         return 0.5 * (M + M.T), c, g
+
+
+# ---------------------------------------------------------------------------------------------
+# LIP with the kinematic chain's invariance
+def _suffix_sum(x):
+    """(d, …) → (d+1, …): out[t] = Σ_{m≥t} x[m], out[d] = 0."""
+    c = jnp.cumsum(x[::-1], axis=0)[::-1]
+    return jnp.concatenate([c, jnp.zeros_like(x[:1])], axis=0)
+
+
+def _suffix_prod(x):
+    """(d, …) → (d+1, …): out[t] = Π_{m≥t} x[m], out[d] = 1 (no division, so zeros are exact)."""
+    c = jnp.cumprod(x[::-1], axis=0)[::-1]
+    return jnp.concatenate([c, jnp.ones_like(x[:1])], axis=0)
+
+
+def _prefix_sum(x):
+    """(d, …) indexed by t = 1..d → (d+1, …): out[μ] = Σ_{t=1..μ} x[t−1], out[0] = 0."""
+    return jnp.concatenate([jnp.zeros_like(x[:1]), jnp.cumsum(x, axis=0)], axis=0)
+
+
+class _ChainTerm(NamedTuple):
+    """Suffix quantities of one chain kinetic term on its d joints, for one pair (or a batch):
+    S[t] = Π_{m≥t} φ_m and its weighted derivative sums, t = 0..d (see :class:`ChainLIPKernel`)."""
+
+    rho: jnp.ndarray
+    rhop: jnp.ndarray
+    kap: jnp.ndarray
+    S: jnp.ndarray
+    Qp: jnp.ndarray
+
+
+def _chain_factors(W, i, s1, c1, s2, c2, nb):
+    """(f, f_q, f_p, f_qp) of kinetic term i on its d = i + 1 joints, f floored like LIP's."""
+    d = i + 1
+    bs, bc, b0 = (_bw(W.b[i, :d, col], nb) for col in range(3))
+    s1, c1, s2, c2 = s1[:d], c1[:d], s2[:d], c2[:d]
+    f = _floor(bs * (s1 * s2) + bc * (c1 * c2) + b0)
+    return f, bs * (c1 * s2) - bc * (s1 * c2), bs * (s1 * c2) - bc * (c1 * s2), bs * (c1 * c2) + bc * (s1 * s2)
+
+
+@dataclass(frozen=True)
+class ChainLIPKernel(LIPKernel):
+    """LIP with the invariance of a serial chain built in (not in the paper; an option of pdgp).
+
+    The kinetic energy of link i is ½ q̇ᵀ M⁽ⁱ⁾(q) q̇ with M⁽ⁱ⁾_kl = m_i J_vkᵀJ_vl + J_ωkᵀ I_i J_ωl.
+    Turning any joint m ≤ min(k, l) moves joints k, l and link i rigidly, which leaves those dot
+    products unchanged: **M⁽ⁱ⁾_kl depends on q_{min(k,l)+1}, …, q_i only** (for every serial chain of
+    revolute joints, whatever its geometry; gravity breaks the invariance, so k_V is LIP's). LIP's
+    kinetic kernel gives every velocity pair of term i the same position kernel over q_1..q_i;
+    this one gives the pair (k, l) only the factors its coefficient can depend on:
+
+        k_T(x, x') = Σ_i Σ_{k,l≤i} a_ik a_il q̇_k q̇'_k q̇_l q̇'_l · Π_{min(k,l) < m ≤ i} f_im(q_m, q'_m)²
+
+    with LIP's f_im = bs_im s_m s'_m + bc_im c_m c'_m + b0_im and the same 133 log-weights θ (the
+    b weights of joint 1 never enter: no coefficient depends on q_1, so they get no gradient).
+    Its span is a subspace of LIP's that still contains every rigid serial arm's kinetic energy,
+    e.g. the constant M_ii of the last joint of term i and no q_1-dependence at all.
+
+    Writing u_s = Σ_{l≥s} a_il q̇_l q̇'_l and S_t = Π_{m≥t} f_im² (0-based, joints 0..i), the term is
+    Σ_{t=1}^{i+1} S_t (u_{t−1}² − u_t²): a telescoping sum of LIP-like pieces u² h. Every closed
+    form below is LIP's applied piece by piece and summed; the sums over pieces collapse to
+    prefix sums over t read at min(j, l) or min(j, l + 1), so a torque block still costs O(n²)
+    per term and pair. The tests check each closed form against autodiff of :meth:`kinetic`."""
+
+    # ------------------------------------------------------------------ scalar energy kernel
+    def kinetic(self, theta, q1, qd1, q2, qd2):
+        """k_T for one pair of points (scalar), in the Horner form of the telescoping sum."""
+        W = self.weights(theta)
+        s1, c1, s2, c2 = jnp.sin(q1), jnp.cos(q1), jnp.sin(q2), jnp.cos(q2)
+        f = W.b[..., 0] * (s1 * s2) + W.b[..., 1] * (c1 * c2) + W.b[..., 2]
+        phi = f * f
+        r = qd1 * qd2
+        total = 0.0
+        for i in range(self.n_joints):
+            ar = W.a[i, : i + 1] * r[: i + 1]
+            u = _suffix_sum(ar)  # u[k] = Σ_{l≥k} a_l r_l
+            acc = ar[0] * (ar[0] + 2.0 * u[1])  # pairs with min(k, l) = 0
+            for k in range(1, i + 1):
+                acc = ar[k] * (ar[k] + 2.0 * u[k + 1]) + phi[i, k] * acc
+            total = total + acc
+        return total
+
+    # ------------------------------------------------------------------ closed forms
+    def _term(self, W, i, s1, c1, f2: Features, nb) -> tuple:
+        f, f_q, f_p, f_qp = _chain_factors(W, i, s1, c1, f2.s, f2.c, nb)
+        rho, rhop = 2.0 * f_q / f, 2.0 * f_p / f
+        kap = 2.0 * f_qp / f - 0.5 * rho * rhop
+        S = _suffix_prod(f * f)
+        Qp = _suffix_sum(rhop * f2.qd[: i + 1])
+        return _ChainTerm(rho, rhop, kap, S, Qp)
+
+    def _potential_block(self, W, f1: Features, f2: Features, nb):
+        ps, pc, p0 = (_bw(W.p[:, col], nb) for col in range(3))
+        s1, c1, s2, c2 = f1.s, f1.c, f2.s, f2.c
+        g = _floor(ps * s1 * s2 + pc * c1 * c2 + p0)
+        rq = (ps * c1 * s2 - pc * s1 * c2) / g
+        rp = (ps * s1 * c2 - pc * c1 * s2) / g
+        kV = jnp.prod(g, axis=0)
+        n = self.n_joints
+        eye = np.eye(n).reshape(n, n, *([1] * nb))
+        return kV * (rq[:, None] * rp[None, :] + eye * ((ps * c1 * c2 + pc * s1 * s2) / g - rq * rp)[None])
+
+    def torque_block(self, theta, f1: Features, f2: Features):
+        """K_jl = G_j G'_l k_L in closed form, shape (n, n, *batch), as :meth:`LIPKernel.torque_block`.
+
+        Per term, with lo/hi the pieces of velocity start t − 1 and t (see the class docstring),
+        LIP's five kinds of contribution become: the diagonal, read at l + 1 and l; the two
+        products with ã q̈ and ã q̇, where the piece sum telescopes to the factor S_{μ+1} of the
+        pair, μ = min(j, l); the two with ∂h and ∂'h, prefix sums read at min(j, l + 1) (or
+        min(l, j + 1)) minus min(j, l); and ũ² H, a prefix sum read at min(j, l)."""
+        W = self.weights(theta)
+        n = self.n_joints
+        nb = f1.s.ndim - 1
+        batch = jnp.broadcast_shapes(f1.s.shape[1:], f2.s.shape[1:])
+        K = jnp.broadcast_to(self._potential_block(W, f1, f2, nb), (n, n) + batch)
+        for i in range(n):
+            d = i + 1
+            a = _bw(W.a[i, :d], nb)
+            T = self._term(W, i, f1.s, f1.c, f2, nb)
+            qd1, qdd1, qd2, qdd2 = f1.qd[:d], f1.qdd[:d], f2.qd[:d], f2.qdd[:d]
+            Q, R = _suffix_sum(T.rho * qd1), _suffix_sum(T.kap * qd1 * qd2)
+            U, V, Wv, Z = (_suffix_sum(a * x * y) for x, y in ((qd1, qd2), (qd1, qdd2), (qdd1, qdd2), (qdd1, qd2)))
+            St, Qt, Qpt, Rt = T.S[1:], Q[1:], T.Qp[1:], R[1:]
+            lo, hi = slice(None, -1), slice(1, None)  # velocity start s = t − 1 and s = t, t = 1..d
+            DQ = Qt * Qpt + Rt
+
+            def e(s):  # h w̃ + z̃ D'h + Dh ṽ + ũ DD'h of the pieces with velocity start s
+                return St * (Wv[s] + Z[s] * Qpt + Qt * V[s] + U[s] * DQ)
+
+            C5 = _prefix_sum(St * (U[lo] ** 2 - U[hi] ** 2))
+            idx = np.arange(d)
+            diag = 2.0 * a * (_prefix_sum(e(lo))[idx + 1] - _prefix_sum(e(hi))[idx]) + T.kap * C5[idx]
+            jj, ll = np.meshgrid(idx, idx, indexing="ij")
+            mn, mj, ml = np.minimum(jj, ll), np.minimum(jj, ll + 1), np.minimum(ll, jj + 1)
+
+            def diff(x_lo, x_hi, at_lo):  # Σ_{t ≤ at_lo} x_lo − Σ_{t ≤ min(j, l)} x_hi
+                return _prefix_sum(x_lo)[at_lo] - _prefix_sum(x_hi)[mn]
+
+            S1, Q1, Qp1, R1 = T.S[mn + 1], Q[mn + 1], T.Qp[mn + 1], R[mn + 1]
+            row = lambda x: x[:, None]  # noqa: E731  indexed by j
+            col = lambda x: x[None]  # noqa: E731  indexed by l
+            Kt = 2.0 * row(a) * col(a * qdd1) * S1 * (row(qdd2) + Qp1 * row(qd2))
+            Kt = Kt + 2.0 * row(a) * col(a * qd1) * S1 * (Q1 * row(qdd2) + (Q1 * Qp1 + R1) * row(qd2))
+            Kt = Kt - 2.0 * col(a * qd1) * (row(T.rho) * (diff(St * V[lo], St * V[hi], mj)
+                                                        + diff(U[lo] * St * Qpt, U[hi] * St * Qpt, mj))
+                                            + row(T.kap * qd2) * diff(U[lo] * St, U[hi] * St, mj))
+            Kt = Kt - 2.0 * row(a * qd2) * (col(T.rhop) * (diff(Z[lo] * St, Z[hi] * St, ml)
+                                                        + diff(U[lo] * St * Qt, U[hi] * St * Qt, ml))
+                                            + col(T.kap * qd1) * diff(U[lo] * St, U[hi] * St, ml))
+            Kt = Kt + row(T.rho) * col(T.rhop) * C5[mn] + np.eye(d).reshape(d, d, *([1] * nb)) * diag[None]
+            Kt = jnp.broadcast_to(Kt, (d, d) + batch)
+            K = K + (Kt if d == n else jnp.pad(Kt, [(0, n - d), (0, n - d)] + [(0, 0)] * len(batch)))
+        return K
+
+    def kinetic_cov(self, theta, q1, qd1, f2: Features):
+        """Cov(T(q1, q̇1), τ_l(x2)) = G'_l k_T, shape (n, *batch); per piece LIP's
+        2 ã_l q̇_l (h ṽ' + ũ D'h) − ũ² ∂'_l h, summed over pieces."""
+        W = self.weights(theta)
+        n = self.n_joints
+        nb = f2.s.ndim - 1
+        s1, c1, qd1 = (_bw(v, nb) for v in (jnp.sin(q1), jnp.cos(q1), qd1))
+        out = jnp.zeros((n,) + f2.s.shape[1:])
+        for i in range(n):
+            d = i + 1
+            a = _bw(W.a[i, :d], nb)
+            T = self._term(W, i, s1, c1, f2, nb)
+            U = _suffix_sum(a * qd1[:d] * f2.qd[:d])
+            V = _suffix_sum(a * qd1[:d] * f2.qdd[:d])
+            St, Qpt = T.S[1:], T.Qp[1:]
+            idx = np.arange(d)
+            Jp = _prefix_sum(St * (V[:-1] + U[:-1] * Qpt))
+            Jm = _prefix_sum(St * (V[1:] + U[1:] * Qpt))
+            C5 = _prefix_sum(St * (U[:-1] ** 2 - U[1:] ** 2))
+            out = out.at[:d].add(2.0 * a * qd1[:d] * (Jp[idx + 1] - Jm[idx]) - T.rhop * C5[idx])
+        return out
+
+    def _inertia_pieces(self, W, i, q1, f2: Features):
+        """Of term i: (T, a, Y, aq) with Y[l, k] = 2 a_l a_k S_{μ+1} (q̈'_k + Q'_{μ+1} q̇'_k),
+        μ = min(l, k), and aq = a ⊙ q̇' — what Cov(M̂, τ) is made of (see :meth:`inertia_cov`)."""
+        d = i + 1
+        nb = f2.s.ndim - 1
+        a = _bw(W.a[i, :d], nb)
+        T = self._term(W, i, _bw(jnp.sin(q1), nb), _bw(jnp.cos(q1), nb), f2, nb)
+        idx = np.arange(d)
+        mn = np.minimum.outer(idx, idx)
+        Y = 2.0 * a[:, None] * a[None] * T.S[mn + 1] * (f2.qdd[:d][None] + T.Qp[mn + 1] * f2.qd[:d][None])
+        return T, a, Y, a * f2.qd[:d], mn
+
+    def inertia_cov(self, theta, q1, f2: Features):
+        """Cov(M_jk(q1), τ_l(x2)), shape (n, n, n, *batch) indexed [j, k, l], symmetric in (j, k).
+
+        Per term, summed over pieces: δ_lj Y_lk + δ_lk Y_lj − 2 (a q̇')_j (a q̇')_k ∂'_l h over the
+        pieces with velocity start ≤ μ = min(j, k) and factor start ≤ l, which telescopes to
+        S_{μ+1} ρ'_l for l > μ and to 0 for l ≤ μ (Y from :meth:`_inertia_pieces`)."""
+        W = self.weights(theta)
+        n = self.n_joints
+        out = jnp.zeros((n, n, n) + f2.s.shape[1:])
+        for i in range(n):
+            d = i + 1
+            T, a, Y, aq, mn = self._inertia_pieces(W, i, q1, f2)
+            eye = np.eye(d)
+            A = jnp.einsum("jl,lk...->jkl...", eye, Y) + jnp.einsum("kl,lj...->jkl...", eye, Y)
+            idx = np.arange(d)
+            above = (idx[None, None, :] > mn[:, :, None]).reshape((d, d, d) + (1,) * (f2.s.ndim - 1))
+            tail = jnp.where(above, T.S[mn + 1][:, :, None] * T.rhop[None, None, :], 0.0)
+            A = A - 2.0 * aq[:, None, None] * aq[None, :, None] * tail
+            out = out.at[:d, :d, :d].add(A)
+        return out
+
+    def posterior_inertia(self, theta, q, f2: Features, alpha):
+        """M̂(q) = Σ_{l,b} Cov(M(q), τ_l(x_b)) α_lb contracted term by term in O(n² m): B + Bᵀ − 2C
+        with B_jk = Σ_b α_jb Y_jk,b and C_jk = Σ_b (a q̇'_b)_j (a q̇'_b)_k S_{μ+1,b} (Σ_{l>μ} ρ'_l α_l)_b."""
+        W = self.weights(theta)
+        n = self.n_joints
+        M = jnp.zeros((n, n))
+        for i in range(n):
+            d = i + 1
+            T, a, Y, aq, mn = self._inertia_pieces(W, i, q, f2)
+            al = alpha[:d]
+            B = jnp.sum(al[:, None] * Y, axis=-1)
+            E = T.S[1:] * _suffix_sum(T.rhop * al)[1:]  # (μ, b): S_{μ+1} Σ_{l≥μ+1} ρ'_l α_l
+            C = jnp.sum(aq[:, None] * aq[None] * E[mn], axis=-1)
+            M = M.at[:d, :d].add(B + B.T - 2.0 * C)
+        return M
+
+    def dynamics_constants(self, theta, f2: Features, alpha):
+        """What :meth:`posterior_dynamics` needs: the training features and α (n, m)."""
+        return {"f2": f2, "alpha": alpha}
+
+    def posterior_dynamics(self, theta, q, qd, pre):
+        """(M̂(q), ĉ(q, q̇), ĝ(q)) for one state: M̂ from :meth:`posterior_inertia`, ĝ = ∇V̂ and
+        ĉ = G T̂ at q̈ = 0 by autodiff of the closed-form posterior energies (O(n² m) each)."""
+        f2, A = pre["f2"], pre["alpha"]
+        M = self.posterior_inertia(theta, q, f2, A)
+
+        def T_hat(q_, qd_):
+            return jnp.sum(self.kinetic_cov(theta, q_, qd_, f2) * A)
+
+        def V_hat(q_):
+            return jnp.sum(self.potential_cov(theta, q_, f2) * A)
+
+        dT_dqd = jax.grad(T_hat, argnums=1)
+        _, ddt = jax.jvp(dT_dqd, (q, qd), (qd, jnp.zeros_like(qd)))
+        c = ddt - jax.grad(T_hat, argnums=0)(q, qd)
+        return 0.5 * (M + M.T), c, jax.grad(V_hat)(q)
