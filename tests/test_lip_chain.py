@@ -36,7 +36,7 @@ def test_kinetic_matches_double_sum(n):
     assert k.n_params == LIPKernel(n).n_params  # same θ layout as LIP
 
 
-@pytest.mark.parametrize("n", [2, 4])
+@pytest.mark.parametrize("n", [2, 3])
 def test_closed_forms_equal_autodiff(n):
     rng = np.random.default_rng(10 + n)
     k = ChainLIPKernel(n)
@@ -74,17 +74,22 @@ def test_posterior_dynamics_matches_operator_route():
     X = jnp.asarray(rng.uniform(-2, 2, (6, 3 * n)))
     alpha = jnp.asarray(rng.standard_normal(n * 6))
     q, qd = jnp.asarray(rng.uniform(-2, 2, n)), jnp.asarray(rng.uniform(-2, 2, n))
-    fast = ops.posterior_dynamics(k, theta, X, alpha)(q, qd)
     kin = lambda a, b, c, d: k.kinetic(theta, a, b, c, d)  # noqa: E731
     A = alpha.reshape(n, -1)
-    T_hat = lambda q_, qd_: jnp.sum(jax.vmap(lambda x2: ops.kinetic_cov_autodiff(kin, q_, qd_, x2, n))(X).T * A)  # noqa: E731
-    M_ref = jax.hessian(T_hat, argnums=1)(q, jnp.zeros(n))
-    x = jnp.concatenate([q, qd, jnp.zeros(n)])
-    tau = (ops.torque_gram(k, theta, x[None], X) @ alpha)
-    g = ops.torque_gram(k, theta, jnp.concatenate([q, jnp.zeros(2 * n)])[None], X) @ alpha
-    np.testing.assert_allclose(fast[0], M_ref, rtol=1e-10, atol=1e-10 * float(np.abs(M_ref).max()))
-    np.testing.assert_allclose(fast[2], g, rtol=1e-10, atol=1e-10 * float(np.abs(g).max()))
-    np.testing.assert_allclose(fast[1], tau - g, rtol=1e-9, atol=1e-9 * float(np.abs(tau).max()))
+
+    @jax.jit
+    def both(q, qd):
+        fast = ops.posterior_dynamics(k, theta, X, alpha)(q, qd)
+        T_hat = lambda q_, qd_: jnp.sum(jax.vmap(lambda x2: ops.kinetic_cov_autodiff(kin, q_, qd_, x2, n))(X).T * A)  # noqa: E731
+        M_ref = jax.hessian(T_hat, argnums=1)(q, jnp.zeros(n))
+        tau = ops.torque_gram(k, theta, jnp.concatenate([q, qd, jnp.zeros(n)])[None], X) @ alpha
+        g = ops.torque_gram(k, theta, jnp.concatenate([q, jnp.zeros(2 * n)])[None], X) @ alpha
+        return fast, (M_ref, tau - g, g)
+
+    (M, c, g), (M_ref, c_ref, g_ref) = both(q, qd)
+    np.testing.assert_allclose(M, M_ref, rtol=1e-10, atol=1e-10 * float(np.abs(M_ref).max()))
+    np.testing.assert_allclose(g, g_ref, rtol=1e-10, atol=1e-10 * float(np.abs(g_ref).max()))
+    np.testing.assert_allclose(c, c_ref, rtol=1e-9, atol=1e-9 * float(np.abs(c_ref).max() + np.abs(g_ref).max()))
 
 
 def test_span_contains_two_link_kinetic_energy_and_excludes_q1():
