@@ -145,8 +145,8 @@ def main(argv=None) -> int:
     res["gram_compile_s"] = time.perf_counter() - t
     res["gram_s"], res["gram_runs_s"] = _median_time(lambda: jax.block_until_ready(gram(params[:-1], X)), args.repeats)
 
-    def loss(p, X, y, n_tiles=None, chunk_pairs=None):
-        K = operators.torque_gram(kern, p[:-1], X, n_tiles=n_tiles, chunk_pairs=chunk_pairs)
+    def loss(p, X, y, n_tiles=None, chunk_pairs=None, kernel=kern):
+        K = operators.torque_gram(kernel, p[:-1], X, n_tiles=n_tiles, chunk_pairs=chunk_pairs)
         return gp.nll(K, y, jnp.exp(2.0 * p[-1]))
 
     vg = jax.jit(jax.value_and_grad(loss))
@@ -180,11 +180,7 @@ def main(argv=None) -> int:
     # gradient, interleaved with LIP's so that the ratio is measured under the same conditions.
     chain = ChainLIPKernel(n)
     gram_c = jax.jit(lambda th, X: operators.torque_gram(chain, th, X))
-
-    def loss_c(p, X, y):
-        return gp.nll(operators.torque_gram(chain, p[:-1], X), y, jnp.exp(2.0 * p[-1]))
-
-    vg_c = jax.jit(jax.value_and_grad(loss_c))
+    vg_c = jax.jit(jax.value_and_grad(functools.partial(loss, kernel=chain)))
     jax.block_until_ready((gram_c(params[:-1], X), vg_c(params, X, y)))
     g_lip, g_ch, v_lip, v_ch = [], [], [], []
     for _ in range(args.repeats):

@@ -120,26 +120,13 @@ def test_span_contains_two_link_kinetic_energy_and_excludes_q1():
 
 
 # ----------------------------------------------------------------------------- the estimator
+# (its accuracy on the two-link arm is tests/test_model.py's, parametrised over both kernels)
 @pytest.fixture(scope="module")
 def chain_model():
     from twolink import make_dataset
 
     train, test = make_dataset(60, seed=0), make_dataset(200, seed=1)
     return pdgp.GPInverseDynamics("lip-chain", n_steps=15, progress=False).fit(train, subset="all"), test
-
-
-def test_chain_model_is_essentially_exact_on_two_link_arm(chain_model):
-    model, test = chain_model
-    arm = TwoLinkArm()
-    tau = test.tau_true
-    err = 100 * np.mean((model.predict(test.q, test.qd, test.qdd) - tau) ** 2, axis=0) / np.var(tau, axis=0)
-    assert np.all(err < 0.01), err
-    q, qd = test.q[:20], test.qd[:20]
-    M, c, g = model.dynamics(q, qd)
-    np.testing.assert_allclose(M, arm.inertia(q), atol=1e-3 * np.abs(arm.inertia(q)).max())
-    np.testing.assert_allclose(g, arm.gravity_torque(q), atol=1e-3 * np.abs(arm.gravity_torque(q)).max())
-    np.testing.assert_allclose(c, arm.coriolis(q, qd), atol=1e-3 * np.abs(arm.gravity_torque(q)).max())
-    np.testing.assert_allclose(model.kinetic_energy(q, qd), arm.kinetic_energy(q, qd), atol=1e-3)
 
 
 def test_chain_model_operators_are_consistent_and_round_trip(chain_model, tmp_path):

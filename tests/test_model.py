@@ -32,7 +32,14 @@ def rbf(data):
     return GPInverseDynamics("rbf", n_steps=10, progress=False).fit(data[0], subset=40)
 
 
-def test_lip_is_essentially_exact_on_two_link_arm(lip, data):
+@pytest.fixture(scope="module")
+def lip_chain(data):
+    return GPInverseDynamics("lip-chain", n_steps=15, progress=False).fit(data[0], subset="all")
+
+
+@pytest.mark.parametrize("kernel", ["lip", "lip-chain"])
+def test_lip_is_essentially_exact_on_two_link_arm(kernel, request, data):
+    lip = request.getfixturevalue(kernel.replace("-", "_"))
     test = data[1]
     arm = TwoLinkArm()
     err = nmse(lip.predict(test.q, test.qd, test.qdd), test.tau_true)

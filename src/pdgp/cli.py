@@ -152,7 +152,9 @@ def cmd_fit(args) -> int:
     from pdgp.errors import PdgpError
 
     _check_output_file(args.out, "--out")
-    if args.constraints != "none" and args.model == "rbf":
+    from pdgp.model import LIP_KERNELS
+
+    if args.constraints != "none" and args.model not in LIP_KERNELS:
         raise PdgpError("--constraints needs --model lip or lip-chain (the RBF inertia is not symmetric)")
     data = load_dataset(args.data)
     if isinstance(args.subset, int) and args.subset > len(data):
@@ -271,6 +273,8 @@ OMEGA_HELP = "control bandwidth ω in rad/s: gains K_P = ω², K_D = 2ω on ever
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from pdgp.model import KERNELS, LIP_KERNELS  # jax is imported with the pdgp package anyway
+
     parser = _Parser(prog="pdgp", description="Physically consistent GP inverse dynamics for robot arms.")
     parser.add_argument("--debug", action="store_true", help="show tracebacks on error")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
@@ -303,7 +307,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("fit", help="fit a GP inverse-dynamics model, optionally constrained")
     p.add_argument("--data", required=True, help="training dataset (.npz)")
-    p.add_argument("--model", choices=["lip", "lip-chain", "rbf"], default="lip")
+    p.add_argument("--model", choices=list(KERNELS), default="lip")
     p.add_argument("--subset", type=_subset, default=250, help="number of informative samples, or 'all'")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=_positive_int, default=None, help="hyper-parameter optimisation steps")
@@ -362,7 +366,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--subset", type=_positive_int, default=None,
                    help="informative training samples (default 250; 80 with --quick)")
     p.add_argument("--omega", type=_positive_float, default=None, help=OMEGA_HELP)
-    p.add_argument("--kernel", choices=["lip", "lip-chain"], default="lip",
+    p.add_argument("--kernel", choices=list(LIP_KERNELS), default="lip",
                    help="energy kernel of the LIP-family models: lip (the paper's, default) or lip-chain "
                         "(LIP with the serial chain's invariance); its models are named after it")
     p.set_defaults(func=cmd_reproduce)

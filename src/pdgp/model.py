@@ -78,7 +78,8 @@ from pdgp.kernels.lip import features
 FORMAT_NAME = "pdgp-model"
 #: current version of the model file format written by :meth:`GPInverseDynamics.save`
 FORMAT_VERSION = 2
-KERNELS = ("lip", "lip-chain", "rbf")
+_KERNEL_CLASSES = {"lip": LIPKernel, "lip-chain": ChainLIPKernel, "rbf": RBFKernel}
+KERNELS = tuple(_KERNEL_CLASSES)
 #: the kernels with energy priors (LIP's θ layout, M̂ by the operator route)
 LIP_KERNELS = ("lip", "lip-chain")
 _ARRAYS = ("params", "X_train", "y_train", "alpha", "alpha_unconstrained", "q_lower", "q_upper",
@@ -88,7 +89,7 @@ _ARRAYS = ("params", "X_train", "y_train", "alpha", "alpha_unconstrained", "q_lo
 # --------------------------------------------------------------------------- input validation
 def _kernel_object(name: str, n: int):
     """The kernel object of a kernel name for n joints."""
-    return {"lip": LIPKernel, "lip-chain": ChainLIPKernel, "rbf": RBFKernel}[name](n)
+    return _KERNEL_CLASSES[name](n)
 
 
 def _as_states(name: str, x, n: int | None):
@@ -693,7 +694,7 @@ class GPInverseDynamics:
         self._require_fit()
         n = self.n_joints
         if self.kernel in LIP_KERNELS:
-            W = LIPKernel(n).weights(self.params_[:-n])
+            W = self._kernel_obj().weights(self.params_[:-n])
             return {"a": np.asarray(W.a), "b": np.asarray(W.b), "p": np.asarray(W.p),
                     "noise_std": np.exp(np.asarray(self.params_[-n:]))}
         log_ls, log_var, log_noise = RBFKernel(n).unpack(self.params_)

@@ -125,6 +125,15 @@ def _bw(w, nb):
     return jnp.reshape(w, w.shape + (1,) * nb)
 
 
+def _term_factors(W, i, s1, c1, s2, c2, nb):
+    """(f, f_q, f_p, f_qp) of kinetic term i on its d = i + 1 joints, f floored (``_floor``)."""
+    d = i + 1
+    bs, bc, b0 = (_bw(W.b[i, :d, col], nb) for col in range(3))
+    s1, c1, s2, c2 = s1[:d], c1[:d], s2[:d], c2[:d]
+    f = _floor(bs * (s1 * s2) + bc * (c1 * c2) + b0)
+    return f, bs * (c1 * s2) - bc * (s1 * c2), bs * (s1 * c2) - bc * (c1 * s2), bs * (c1 * c2) + bc * (s1 * s2)
+
+
 @dataclass(frozen=True)
 class LIPKernel:
     """LIP energy kernel for ``n_joints`` revolute joints (see module docstring).
@@ -280,13 +289,8 @@ class LIPKernel:
         for i in range(n):
             d = i + 1
             a = _bw(W.a[i, :d], nb)
-            bs, bc, b0 = (_bw(W.b[i, :d, col], nb) for col in range(3))
-            s1, c1, s2, c2 = f1.s[:d], f1.c[:d], f2.s[:d], f2.c[:d]
             qd1, qdd1, qd2, qdd2 = f1.qd[:d], f1.qdd[:d], f2.qd[:d], f2.qdd[:d]
-            f = _floor(bs * (s1 * s2) + bc * (c1 * c2) + b0)
-            f_q = bs * (c1 * s2) - bc * (s1 * c2)
-            f_p = bs * (s1 * c2) - bc * (c1 * s2)
-            f_qp = bs * (c1 * c2) + bc * (s1 * s2)
+            f, f_q, f_p, f_qp = _term_factors(W, i, f1.s, f1.c, f2.s, f2.c, nb)
             h = jnp.prod(f * f, axis=0)  # φ = f², so ρ = 2 f_q / f, κ = 2 f_qp / f − ρ ρ' / 2
             rq = 2.0 * f_q / f
             rp = 2.0 * f_p / f
@@ -475,15 +479,6 @@ class _ChainTerm(NamedTuple):
     Qp: jnp.ndarray
 
 
-def _chain_factors(W, i, s1, c1, s2, c2, nb):
-    """(f, f_q, f_p, f_qp) of kinetic term i on its d = i + 1 joints, f floored like LIP's."""
-    d = i + 1
-    bs, bc, b0 = (_bw(W.b[i, :d, col], nb) for col in range(3))
-    s1, c1, s2, c2 = s1[:d], c1[:d], s2[:d], c2[:d]
-    f = _floor(bs * (s1 * s2) + bc * (c1 * c2) + b0)
-    return f, bs * (c1 * s2) - bc * (s1 * c2), bs * (s1 * c2) - bc * (c1 * s2), bs * (c1 * c2) + bc * (s1 * s2)
-
-
 @dataclass(frozen=True)
 class ChainLIPKernel(LIPKernel):
     """LIP with the invariance of a serial chain built in (not in the paper; an option of pdgp).
@@ -528,7 +523,7 @@ class ChainLIPKernel(LIPKernel):
 
     # ------------------------------------------------------------------ closed forms
     def _term(self, W, i, s1, c1, f2: Features, nb) -> tuple:
-        f, f_q, f_p, f_qp = _chain_factors(W, i, s1, c1, f2.s, f2.c, nb)
+        f, f_q, f_p, f_qp = _term_factors(W, i, s1, c1, f2.s, f2.c, nb)
         rho, rhop = 2.0 * f_q / f, 2.0 * f_p / f
         kap = 2.0 * f_qp / f - 0.5 * rho * rhop
         S = _suffix_prod(f * f)
