@@ -22,7 +22,10 @@ Measured here (median of ``--repeats`` ≥ 5 runs after compilation unless state
   read after the Gram and NLL+gradient benchmarks and again at the end; the baseline after
   imports and the current RSS (/proc/self/status VmRSS) after the Gram and NLL runs too; the
   peak before and after compiling the NLL + gradient, and XLA's buffer assignment of that
-  program (temporaries + arguments + outputs: one evaluation's working memory) and code size.
+  program (temporaries + arguments + outputs: one evaluation's working memory) and code size;
+* the compile memory of pdgp's emitter choice (``pdgp/_xla.py``): the NLL + gradient compiled
+  with XLA's loop emitters (pdgp's) and with its default fusion emitters, each in a fresh process
+  (``benchmarks/compile_memory.py``), peak RSS, compile and evaluation time, checked to agree.
 
 The published implementation's numbers (sympy-generated PyTorch, float64, 2 CPU threads: Gram
 1.0 s, NLL+gradient 4 s, peak about 5 GB) are QUOTED from shared/reference/README.md, not measured
@@ -31,7 +34,7 @@ here; the ratios compare against those quoted values.
 Checks and goals: the run exits 1, naming the check, when what it timed computes a wrong answer
 (the two Gram chunkings give different NLLs or gradients, the Gram is not exactly symmetric,
 ``dynamics()`` disagrees with ``inertia()`` or with ``predict()`` through τ = M̂q̈ + ĉ + ĝ, the
-closed form with the generic route). It
+closed form with the generic route, the two emitters' NLL and gradient). It
 prints, and writes under ``goals``, whether each of issue 3's goals was met (≥ 5× the published
 Gram and NLL + gradient, ≤ 100 µs one-state latency, < 1 GB peak memory); a miss is reported, not
 a failure.
@@ -123,6 +126,17 @@ def _one_core_latency_us(model, q0, qd0, reps: int):
     return float(json.loads(out.stdout.strip().splitlines()[-1])["median_us"])
 
 
+def _compile_memory(data_path: Path, emitters: str) -> dict:
+    """benchmarks/compile_memory.py in a fresh process: the peak RSS of compiling the NLL +
+    gradient with XLA's loop (pdgp's) or fusion (XLA's default) emitters, and what it computed."""
+    import subprocess
+
+    script = Path(__file__).resolve().parent / "compile_memory.py"
+    out = subprocess.run([sys.executable, str(script), str(data_path), emitters], capture_output=True, text=True,
+                         check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def _program_kernels(compiled) -> int:
     """Kernels (fusions, dots, custom calls …) the compiled program's entry computation runs."""
     text = compiled.as_text()
@@ -175,7 +189,7 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
 
     import pdgp
-    from pdgp import gp, operators
+    from pdgp import _xla, gp, operators
     from pdgp.kernels import ChainLIPKernel, LIPKernel
 
     baseline_mb = _maxrss_mb()
@@ -190,7 +204,7 @@ def main(argv=None) -> int:
                  "cpu_count": os.cpu_count(), "affinity": len(os.sched_getaffinity(0)), "n_joints": n,
                  "n_train": len(train), "repeats": args.repeats, "jax": jax.__version__, "pdgp": pdgp.__version__}
 
-    gram = jax.jit(lambda th, X: operators.torque_gram(kern, th, X))
+    gram = _xla.jit(lambda th, X: operators.torque_gram(kern, th, X))
     t = time.perf_counter()
     jax.block_until_ready(gram(params[:-1], X))
     res["gram_compile_s"] = time.perf_counter() - t
@@ -204,7 +218,7 @@ def main(argv=None) -> int:
     # told apart: the peak RSS below includes XLA's compilation, the buffer sizes do not
     res["peak_memory_before_nll_compile_mb"] = _maxrss_mb()
     t = time.perf_counter()
-    vg = jax.jit(jax.value_and_grad(loss)).lower(params, X, y).compile()
+    vg = _xla.jit(jax.value_and_grad(loss)).lower(params, X, y).compile()
     res["peak_memory_after_nll_compile_mb"] = _maxrss_mb()
     jax.block_until_ready(vg(params, X, y))
     res["nll_grad_compile_s"] = time.perf_counter() - t
@@ -215,7 +229,7 @@ def main(argv=None) -> int:
 
     # The previous default chunking of the training Gram (8 × 8 tiles, 8192 pairs a chunk), in
     # the same run and interleaved with the current one, so that machine drift hits both alike.
-    vg_prev = jax.jit(jax.value_and_grad(functools.partial(loss, n_tiles=8, chunk_pairs=8192)))
+    vg_prev = _xla.jit(jax.value_and_grad(functools.partial(loss, n_tiles=8, chunk_pairs=8192)))
     jax.block_until_ready(vg_prev(params, X, y))
     now, prev = [], []
     for _ in range(args.repeats):
@@ -235,8 +249,8 @@ def main(argv=None) -> int:
     # The chain-invariant LIP kernel (pdgp.kernels.ChainLIPKernel, same θ): its Gram and NLL +
     # gradient, interleaved with LIP's so that the ratio is measured under the same conditions.
     chain = ChainLIPKernel(n)
-    gram_c = jax.jit(lambda th, X: operators.torque_gram(chain, th, X))
-    vg_c = jax.jit(jax.value_and_grad(functools.partial(loss, kernel=chain)))
+    gram_c = _xla.jit(lambda th, X: operators.torque_gram(chain, th, X))
+    vg_c = _xla.jit(jax.value_and_grad(functools.partial(loss, kernel=chain)))
     jax.block_until_ready((gram_c(params[:-1], X), vg_c(params, X, y)))
     g_lip, g_ch, v_lip, v_ch = [], [], [], []
     for _ in range(args.repeats):
@@ -282,12 +296,12 @@ def main(argv=None) -> int:
     res["latency_compiled_only_us"] = 1e6 * _median_time(lambda: jax.block_until_ready(raw(qj, qdj)), reps)[0]
     th_j, X_j, al_j = jnp.asarray(model.params_[:-n]), jnp.asarray(model.X_train_), jnp.asarray(model.alpha_)
     q0j, qd0j = jnp.asarray(q0), jnp.asarray(qd0)
-    one_state = jax.jit(operators.posterior_dynamics(kern, th_j, X_j, al_j)).lower(q0j, qd0j).compile()
+    one_state = _xla.jit(operators.posterior_dynamics(kern, th_j, X_j, al_j)).lower(q0j, qd0j).compile()
     res["one_state_program_kernels"] = _program_kernels(one_state)
     # the reference route, timed in the same run: any energy kernel's M̂, ĉ, ĝ by autodiff of the
     # posterior energies (operators.dynamics_from_energies), against LIP's written-out closed form
     T_hat, V_hat = operators.posterior_energies(kern, th_j, X_j, al_j)
-    generic = jax.jit(operators.dynamics_from_energies(T_hat, V_hat, operators.posterior_inertia(kern, th_j, X_j, al_j)))
+    generic = _xla.jit(operators.dynamics_from_energies(T_hat, V_hat, operators.posterior_inertia(kern, th_j, X_j, al_j)))
     ref_out = jax.block_until_ready(generic(q0j, qd0j))
     res["latency_generic_route_us"] = 1e6 * _median_time(lambda: jax.block_until_ready(generic(q0j, qd0j)), reps)[0]
     closed_out = one_state(q0j, qd0j)
@@ -308,10 +322,22 @@ def main(argv=None) -> int:
     checks["dynamics_matches_predict"] = float(np.abs(M0 @ qdd0 + c0 + g0 - tau0).max()) <= 1e-8 * scale
     # the chain kernel's one-state M̂, ĉ, ĝ on the same training set and α (timing only)
     theta_c = jnp.asarray(model.params_[:-n])
-    dyn_c = jax.jit(operators.posterior_dynamics(chain, theta_c, jnp.asarray(model.X_train_), jnp.asarray(model.alpha_)))
+    dyn_c = _xla.jit(operators.posterior_dynamics(chain, theta_c, jnp.asarray(model.X_train_), jnp.asarray(model.alpha_)))
     jax.block_until_ready(dyn_c(jnp.asarray(q0), jnp.asarray(qd0)))
     res["chain_latency_compiled_only_us"] = 1e6 * _median_time(
         lambda: jax.block_until_ready(dyn_c(jnp.asarray(q0), jnp.asarray(qd0))), reps)[0]
+    # the compile-memory A/B of pdgp's emitter choice (pdgp/_xla.py), each in a fresh process
+    lean, default = (_compile_memory(Path(args.data) / "train.npz", e) for e in ("loop", "fusion"))
+    for tag, r in (("loop", lean), ("fusion", default)):
+        res[f"compile_{tag}_emitters_peak_mb"] = r["peak_after_compile_mb"]
+        res[f"compile_{tag}_emitters_added_mb"] = r["peak_after_compile_mb"] - r["peak_before_compile_mb"]
+        res[f"compile_{tag}_emitters_s"] = r["compile_s"]
+        res[f"nll_grad_{tag}_emitters_s"] = r["nll_grad_s"]
+    res["compile_memory_fusion_over_loop"] = (res["compile_fusion_emitters_added_mb"]
+                                              / max(res["compile_loop_emitters_added_mb"], 1.0))
+    g_lean, g_default = np.asarray(lean["grad"]), np.asarray(default["grad"])
+    checks["emitters_agree"] = bool(abs(lean["nll"] - default["nll"]) <= 1e-10 * max(1.0, abs(default["nll"]))
+                                    and np.abs(g_lean - g_default).max() <= 1e-9 * max(1.0, np.abs(g_default).max()))
     res["checks"] = checks
     res["peak_memory_end_mb"] = _maxrss_mb()
     res["baseline_memory_mb"] = baseline_mb
@@ -345,6 +371,13 @@ def main(argv=None) -> int:
         ("NLL + gradient's XLA buffers", f"{res.get('nll_grad_xla_buffers_mb', float('nan')):.0f} MB", "", "one evaluation's working memory"),
         ("RSS after Gram + NLL (current)", f"{res['rss_after_gram_nll_mb'] or float('nan'):.0f} MB", "", ""),
         ("peak RSS at the end", f"{res['peak_memory_end_mb']:.0f} MB", "", ""),
+        ("compiling NLL + grad, loop emitters", f"+{res['compile_loop_emitters_added_mb']:.0f} MB",
+         f"+{res['compile_fusion_emitters_added_mb']:.0f} MB (fusion)",
+         f"{res['compile_memory_fusion_over_loop']:.1f}× less (fresh processes)"),
+        ("  peak RSS of that process", f"{res['compile_loop_emitters_peak_mb']:.0f} MB",
+         f"{res['compile_fusion_emitters_peak_mb']:.0f} MB", ""),
+        ("  compile / one evaluation", f"{res['compile_loop_emitters_s']:.1f} s / {res['nll_grad_loop_emitters_s']:.3f} s",
+         f"{res['compile_fusion_emitters_s']:.1f} s / {res['nll_grad_fusion_emitters_s']:.3f} s", ""),
     ]
     print(f"device: {res['device']} ({res['backend']}), {res['affinity']} usable CPU cores; baseline RSS {baseline_mb:.0f} MB")
     w = max(len(r[0]) for r in rows)

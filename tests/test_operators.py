@@ -78,6 +78,24 @@ def test_gram_chunking_and_symmetric_tiling_agree(lip3):
     np.testing.assert_allclose(np.asarray(full), np.asarray(chunked), rtol=1e-13, atol=1e-13 * float(np.abs(full).max()))
 
 
+def test_pdgp_compile_options_keep_the_gram_and_its_gradient(lip3):
+    """pdgp compiles with XLA's loop emitters (pdgp/_xla.py, for the compile memory); the training
+    Gram, the NLL and its gradient agree with XLA's default code generation to rounding."""
+    from pdgp import _xla, gp
+
+    n, k, theta, X, _ = lip3
+    y = jnp.asarray(np.random.default_rng(7).standard_normal(n * 12))
+
+    def nll(th):
+        return gp.nll(ops.torque_gram(k, th, X), y, 0.01)
+
+    for f, tol in ((lambda th: ops.torque_gram(k, th, X), 1e-13), (jax.value_and_grad(nll), 1e-11)):
+        ours, default = _xla.jit(f)(theta), jax.jit(f)(theta)
+        for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(default)):
+            np.testing.assert_allclose(a, b, rtol=tol, atol=tol * float(jnp.abs(b).max()))
+    assert _xla.COMPILER_OPTIONS == {"xla_cpu_use_fusion_emitters": False}
+
+
 @pytest.fixture(scope="module")
 def lip3_posterior(lip3):
     n, k, theta, X, alpha = lip3

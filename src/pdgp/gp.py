@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from pdgp import _xla
 from pdgp.errors import PdgpError
 
 #: relative jitter (× mean diagonal) added inside the differentiable NLL for round-off safety
@@ -190,7 +191,7 @@ def train(
         # Python, so only the NLL and its gradient are compiled (once), not an unrolled search.
         import scipy.optimize
 
-        vg = value_and_grad if value_and_grad is not None else jax.jit(jax.value_and_grad(lambda p: loss(p, full)))
+        vg = value_and_grad if value_and_grad is not None else _xla.jit(jax.value_and_grad(lambda p: loss(p, full)))
         bar = tqdm(total=max_steps, desc=f"{desc} (L-BFGS)", disable=not progress, leave=False)
         evals = {"n": 0, "bad": 0, "last": None}
 
@@ -230,9 +231,9 @@ def train(
         raise PdgpError(f"optimizer must be 'lbfgs' or 'adam', got {method!r}")
     opt = optax.adam(learning_rate)
     state = opt.init(params)
-    grad_fn = jax.jit(jax.value_and_grad(loss))
+    grad_fn = _xla.jit(jax.value_and_grad(loss))
 
-    @jax.jit
+    @_xla.jit
     def apply(p, g, state):
         upd, state = opt.update(g, state, p)
         return optax.apply_updates(p, upd), state

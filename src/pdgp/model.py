@@ -70,7 +70,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pdgp import gp, operators
+from pdgp import _xla, gp, operators
 from pdgp.errors import PdgpError
 from pdgp.kernels import ChainLIPKernel, LIPKernel, RBFKernel
 from pdgp.kernels.lip import features
@@ -191,7 +191,7 @@ def lip_init_params(kern: LIPKernel, X, Y, log_noise=None) -> np.ndarray:
     def theta(s_t, s_v):
         return base + s_t * mask_a + s_v * mask_p
 
-    f = jax.jit(lambda s_t, s_v: gp.nll(operators.torque_gram(kern, theta(s_t, s_v), X), y, noise))
+    f = _xla.jit(lambda s_t, s_v: gp.nll(operators.torque_gram(kern, theta(s_t, s_v), X), y, noise))
 
     def value(s_t, s_v):
         v = float(f(s_t, s_v))
@@ -277,7 +277,7 @@ def lip_revive_dead_terms(kern: LIPKernel, theta, X, noise_var, nll_of_theta, cu
 # --------------------------------------------------------------------------- compiled predictors
 # Pure functions of (kernel, θ, training X, α or its dynamics constants, inputs), compiled once per
 # kernel and shapes; the kernel is a frozen dataclass, hashable by value, so it is a static argument.
-_static_kernel = functools.partial(jax.jit, static_argnums=0)
+_static_kernel = functools.partial(_xla.jit, static_argnums=0)
 
 
 @_static_kernel
@@ -580,7 +580,7 @@ class GPInverseDynamics:
         revived = []
         if steps > 0:
             # compiled once for every round of this fit (the first and any after a revival)
-            vg = jax.jit(jax.value_and_grad(lambda p: loss(p, jnp.arange(m)))) if self.optimizer == "lbfgs" else None
+            vg = _xla.jit(jax.value_and_grad(lambda p: loss(p, jnp.arange(m)))) if self.optimizer == "lbfgs" else None
             res = gp.train(loss, params0, m, method=self.optimizer, max_steps=steps,
                            learning_rate=self.learning_rate, batch_size=self.batch_size, seed=seed,
                            progress=self.progress, desc=f"fit {self.kernel}", value_and_grad=vg)
@@ -628,7 +628,7 @@ class GPInverseDynamics:
         def nll_k(th, tail):
             # the forward NLL is compiled only when a dead term needs its restart grid searched
             if "f" not in compiled:
-                compiled["f"] = jax.jit(lambda th, tail: loss(jnp.concatenate([th, tail]), full))
+                compiled["f"] = _xla.jit(lambda th, tail: loss(jnp.concatenate([th, tail]), full))
             return compiled["f"](th, tail)
 
         revived = []
@@ -657,7 +657,7 @@ class GPInverseDynamics:
         X = jnp.asarray(self.X_train_)
         kern = self._kernel_obj()
         if self.kernel in LIP_KERNELS:
-            return jax.jit(lambda th, X: operators.torque_gram(kern, th, X))(self._theta(), X)
+            return _xla.jit(lambda th, X: operators.torque_gram(kern, th, X))(self._theta(), X)
         n = kern.n_joints
         Ks = jax.vmap(lambda j: kern.gram_joint(self._theta(), j, X, X))(jnp.arange(n))
         return jax.scipy.linalg.block_diag(*[Ks[j] for j in range(n)])

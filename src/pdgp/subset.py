@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pdgp import _xla
 from pdgp.errors import PdgpError
 
 
@@ -57,7 +58,7 @@ def _block_fns(kernel, theta):
         def diag(X):
             return jax.vmap(lambda xa: block(xa, xa))(X)
 
-    return jax.jit(diag), jax.jit(cross)
+    return _xla.jit(diag), _xla.jit(cross)
 
 
 def informative_subset(X, m: int, kernel, theta, *, noise_var: float | None = None, relative_noise: float = 1e-4):

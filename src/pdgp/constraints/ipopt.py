@@ -43,6 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pdgp import _xla
 from pdgp.constraints._linalg import smat, svec, svec_maps, svec_to_vec
 from pdgp.constraints.problem import Problem, block_min_eigs, max_violation, objective, whiten
 from pdgp.constraints.result import ConstraintResult
@@ -122,9 +123,9 @@ def _constraint_kernels(kind: str, scaling: str, n: int, hessian: bool = True):
     def weighted(v, ref, mu):
         return jnp.dot(mu, cons(v, ref))
 
-    f = jax.jit(jax.vmap(cons))
-    jac = jax.jit(jax.vmap(jax.jacfwd(cons)))
-    hess = jax.jit(jax.vmap(jax.hessian(weighted))) if hessian else None
+    f = _xla.jit(jax.vmap(cons))
+    jac = _xla.jit(jax.vmap(jax.jacfwd(cons)))
+    hess = _xla.jit(jax.vmap(jax.hessian(weighted))) if hessian else None
     return f, jac, hess
 
 
