@@ -5,7 +5,8 @@
 
 For each constraint set -- the training configurations ("train"), 200 and 400 random points in the
 training range (seed 0) -- every solver is run on the same problem (same K, y, σ², maps) and the
-table reports wall time, iterations, objective (paper scaling ‖y − Kα‖² + σ²αᵀKα), the verified
+table reports wall time, iterations, objective (the paper's scaling ‖y − Kα‖² + σ²αᵀKα when
+the model has one noise variance, else the noise-whitened J; each row names it), the verified
 max violation max(0, ε − λ_min) over the constraint points, and the SDP's speed-up over
 Ipopt-minors. Building the maps (the model's inertia_maps) is not timed; every solver's time starts
 from the arrays.
@@ -119,6 +120,7 @@ def run(args, on_rows=None) -> list[dict]:
                 "iterations": res.iterations,
                 "objective": res.objective_after,
                 "objective_before": res.objective_before,
+                "objective_scaling": problem.objective_scaling,
                 "max_violation": res.max_violation,
                 "min_eig": res.min_eig,
                 "min_eig_before": res.min_eig_before,
@@ -170,7 +172,7 @@ def print_table(rows: list[dict]) -> None:
               f"{r['objective']:16.10g} {r['max_violation']:9.2e} {r['n_active']:6d} {sp:>22s}")
     print("(time: median over runs, whitening included; shared: median with the model's whitening computed once; "
           "+ : lower bound, that Ipopt route stopped at its cap; "
-          "objective in paper scaling)")
+          f"objective: {rows[0].get('objective_scaling', '-') if rows else '-'})")
 
 
 #: goals of issue 4 for the SDP route, checked on every run (reported, not enforced)

@@ -301,7 +301,8 @@ def main(argv=None) -> int:
     # the reference route, timed in the same run: any energy kernel's M̂, ĉ, ĝ by autodiff of the
     # posterior energies (operators.dynamics_from_energies), against LIP's written-out closed form
     T_hat, V_hat = operators.posterior_energies(kern, th_j, X_j, al_j)
-    generic = _xla.jit(operators.dynamics_from_energies(T_hat, V_hat, operators.posterior_inertia(kern, th_j, X_j, al_j)))
+    # the reference route at XLA's defaults, which run nested autodiff faster (see pdgp/_xla.py)
+    generic = jax.jit(operators.dynamics_from_energies(T_hat, V_hat, operators.posterior_inertia(kern, th_j, X_j, al_j)))
     ref_out = jax.block_until_ready(generic(q0j, qd0j))
     res["latency_generic_route_us"] = 1e6 * _median_time(lambda: jax.block_until_ready(generic(q0j, qd0j)), reps)[0]
     closed_out = one_state(q0j, qd0j)

@@ -96,6 +96,20 @@ def test_pdgp_compile_options_keep_the_gram_and_its_gradient(lip3):
     assert _xla.COMPILER_OPTIONS == {"xla_cpu_use_fusion_emitters": False}
 
 
+def test_pdgp_jit_nests_and_chooses_options_per_call():
+    """JAX refuses compiler options on a nested jit: pdgp's jit inlines a plain one when traced,
+    and ``lean`` picks the options per call (XLA's defaults where it says no)."""
+    from pdgp import _xla
+
+    f = _xla.jit(lambda k, x: jnp.sin(x) * k, static_argnums=0, lean=lambda args: args[0] > 1)
+    x = jnp.linspace(0.0, 1.0, 5)
+    outer = jax.jit(lambda x: f(2, x) + f(1, x))  # both calls nested: no compiler options there
+    np.testing.assert_allclose(outer(x), 3.0 * np.sin(np.asarray(x)), rtol=1e-15)
+    assert f._pick((2, x), {}) is f._top and f._pick((1, x), {}) is f._plain
+    np.testing.assert_allclose(f(2, x), 2.0 * np.sin(np.asarray(x)), rtol=1e-15)
+    np.testing.assert_allclose(f(1, x), np.sin(np.asarray(x)), rtol=1e-15)
+
+
 @pytest.fixture(scope="module")
 def lip3_posterior(lip3):
     n, k, theta, X, alpha = lip3

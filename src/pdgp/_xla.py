@@ -8,13 +8,20 @@ the LIP kernel's programs both run equally fast (interleaved A/B in one process,
 the fusion emitters and by ~200 MB with the loop emitters (the Gram's backward pass alone:
 +691 MB against +162 MB). The results agree to rounding (relative 6e-15 on the gradient), not
 bit for bit. ``xla_cpu_*`` options are read by the CPU backend only; other backends ignore them.
+
+Programs that are mostly nested autodiff run slower with the loop emitters (the generic
+operator route's M̂ + ĉ + ĝ: 2.8× for one state, 19× for 500; RBF's evaluation 23 s against
+17 s; the Ipopt callbacks 10–20 %), so those keep XLA's defaults: the RBF model's predictors
+(:mod:`pdgp.model`), the Ipopt callbacks, and the benchmarks' reference routes.
 """
 
 import functools
+import os
 
 import jax
 
-COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+#: ``PDGP_XLA_FUSION_EMITTERS=1`` in the environment (read on import) restores XLA's default
+COMPILER_OPTIONS = {} if os.environ.get("PDGP_XLA_FUSION_EMITTERS") == "1" else {"xla_cpu_use_fusion_emitters": False}
 
 
 def _traced(args, kwargs) -> bool:
@@ -29,22 +36,31 @@ def _traced(args, kwargs) -> bool:
 class _Jitted:
     """A function compiled with :data:`COMPILER_OPTIONS` when called on its own; called inside
     another traced function it is inlined there (JAX takes compiler options on the outermost jit
-    only), so the outer program's options apply."""
+    only), so the outer program's options apply. ``lean(args)`` may decide per call (e.g. by the
+    static kernel argument) whether the options apply; where it says no, XLA's defaults do."""
 
-    def __init__(self, fun, kwargs):
-        self._top = jax.jit(fun, compiler_options=COMPILER_OPTIONS, **kwargs)
-        self._nested = jax.jit(fun, **kwargs)
+    def __init__(self, fun, kwargs, lean):
+        self._top = jax.jit(fun, compiler_options=COMPILER_OPTIONS or None, **kwargs)
+        self._plain = jax.jit(fun, **kwargs)
+        self._lean = lean
         functools.update_wrapper(self, fun)
 
+    def _pick(self, args, kwargs):
+        if _traced(args, kwargs) or (self._lean is not True and not self._lean(args)):
+            return self._plain
+        return self._top
+
     def __call__(self, *args, **kwargs):
-        return (self._nested if _traced(args, kwargs) else self._top)(*args, **kwargs)
+        return self._pick(args, kwargs)(*args, **kwargs)
 
     def lower(self, *args, **kwargs):
-        return self._top.lower(*args, **kwargs)
+        return self._pick(args, kwargs).lower(*args, **kwargs)
 
 
-def jit(fun=None, **kwargs):
-    """``jax.jit(fun, **kwargs)`` compiled with :data:`COMPILER_OPTIONS`; usable as a decorator."""
+def jit(fun=None, *, lean=True, **kwargs):
+    """``jax.jit(fun, **kwargs)`` compiled with :data:`COMPILER_OPTIONS`; usable as a decorator.
+    ``lean``: True, or a function of the call's positional arguments that says whether the
+    options apply to that call (False: XLA's defaults)."""
     if fun is None:
-        return lambda f: jit(f, **kwargs)
-    return _Jitted(fun, kwargs)
+        return lambda f: jit(f, lean=lean, **kwargs)
+    return _Jitted(fun, kwargs, lean)

@@ -277,7 +277,13 @@ def lip_revive_dead_terms(kern: LIPKernel, theta, X, noise_var, nll_of_theta, cu
 # --------------------------------------------------------------------------- compiled predictors
 # Pure functions of (kernel, θ, training X, α or its dynamics constants, inputs), compiled once per
 # kernel and shapes; the kernel is a frozen dataclass, hashable by value, so it is a static argument.
-_static_kernel = functools.partial(_xla.jit, static_argnums=0)
+def _lip_family(args) -> bool:
+    return isinstance(args[0], LIPKernel)
+
+
+# The LIP family's closed forms compile with pdgp's options; the RBF model's predictors are
+# nested autodiff (inspection, Christoffel), which XLA's default emitters run faster (pdgp._xla).
+_static_kernel = functools.partial(_xla.jit, static_argnums=0, lean=_lip_family)
 
 
 @_static_kernel

@@ -43,7 +43,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pdgp import _xla
 from pdgp.constraints._linalg import smat, svec, svec_maps, svec_to_vec
 from pdgp.constraints.problem import Problem, block_min_eigs, max_violation, objective, whiten
 from pdgp.constraints.result import ConstraintResult
@@ -123,9 +122,11 @@ def _constraint_kernels(kind: str, scaling: str, n: int, hessian: bool = True):
     def weighted(v, ref, mu):
         return jnp.dot(mu, cons(v, ref))
 
-    f = _xla.jit(jax.vmap(cons))
-    jac = _xla.jit(jax.vmap(jax.jacfwd(cons)))
-    hess = _xla.jit(jax.vmap(jax.hessian(weighted))) if hessian else None
+    # XLA's default emitters: these nested-autodiff programs run 10–20 % slower with pdgp's
+    # (see pdgp._xla), and the paper's route is the reference the SDP is measured against
+    f = jax.jit(jax.vmap(cons))
+    jac = jax.jit(jax.vmap(jax.jacfwd(cons)))
+    hess = jax.jit(jax.vmap(jax.hessian(weighted))) if hessian else None
     return f, jac, hess
 
 
