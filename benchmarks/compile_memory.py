@@ -23,27 +23,20 @@ if __name__ == "__main__":
     from pdgp import _xla, gp, operators
     from pdgp.kernels import LIPKernel
 
+    from gp import _nll_inputs, _proc_status_mb  # benchmarks/gp.py, this script's directory
+
     def peak_mb():
         # VmHWM is this address space's own peak; ru_maxrss would carry over the parent's peak
         # across fork + exec
-        try:
-            with open("/proc/self/status") as f:
-                for line in f:
-                    if line.startswith("VmHWM:"):
-                        return int(line.split()[1]) / 1024.0
-        except OSError:
-            pass
-        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+        hwm = _proc_status_mb("VmHWM")
+        return hwm if hwm is not None else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
     path, emitters = sys.argv[1], sys.argv[2]
     if emitters not in ("loop", "fusion"):
         sys.exit("emitters must be 'loop' or 'fusion'")
     train = pdgp.load_dataset(path)
     kern = LIPKernel(train.n_joints)
-    idx = np.arange(0, len(train), max(1, len(train) // 250))[:250]  # as benchmarks/gp.py
-    X = jnp.asarray(train.inputs()[idx])
-    y = jnp.asarray(train.tau[idx].T.reshape(-1))
-    params = jnp.concatenate([jnp.asarray(kern.init_params()), jnp.array([np.log(0.1)])])
+    _, X, y, params = _nll_inputs(train, kern)
 
     def loss(p, X, y):
         return gp.nll(operators.torque_gram(kern, p[:-1], X), y, jnp.exp(2.0 * p[-1]))

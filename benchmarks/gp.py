@@ -66,16 +66,33 @@ def _maxrss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
 
 
-def _rss_now_mb() -> float:
-    """Current resident set size (VmRSS) in MB, Linux only (None elsewhere)."""
+def _proc_status_mb(field: str):
+    """A memory line of /proc/self/status (e.g. VmRSS, VmHWM) in MB, Linux only (None elsewhere)."""
     try:
         with open("/proc/self/status") as fh:
             for line in fh:
-                if line.startswith("VmRSS:"):
+                if line.startswith(field + ":"):
                     return float(line.split()[1]) / 1024.0
     except OSError:
         pass
     return None
+
+
+def _rss_now_mb() -> float:
+    """Current resident set size (VmRSS) in MB, Linux only (None elsewhere)."""
+    return _proc_status_mb("VmRSS")
+
+
+def _nll_inputs(train, kern):
+    """The Gram and NLL benchmarks' problem: every 20th training sample (250; the cost does not
+    depend on which), joint-major targets, and the kernel's initial θ with log σ = log 0.1."""
+    import jax.numpy as jnp
+
+    idx = np.arange(0, len(train), max(1, len(train) // 250))[:250]
+    X = jnp.asarray(train.inputs()[idx])
+    y = jnp.asarray(train.tau[idx].T.reshape(-1))
+    params = jnp.concatenate([jnp.asarray(kern.init_params()), jnp.array([np.log(0.1)])])
+    return idx, X, y, params
 
 
 #: issue 3's goals: (result key, comparison, target)
@@ -196,10 +213,7 @@ def main(argv=None) -> int:
     train, test = _load_train(Path(args.data))
     n = train.n_joints
     kern = LIPKernel(n)
-    idx_even = np.arange(0, len(train), max(1, len(train) // 250))[:250]
-    X = jnp.asarray(train.inputs()[idx_even])
-    y = jnp.asarray(train.tau[idx_even].T.reshape(-1))
-    params = jnp.concatenate([jnp.asarray(kern.init_params()), jnp.array([np.log(0.1)])])
+    idx_even, X, y, params = _nll_inputs(train, kern)
     res: dict = {"device": str(jax.devices()[0]), "backend": jax.default_backend(), "platform": platform.platform(),
                  "cpu_count": os.cpu_count(), "affinity": len(os.sched_getaffinity(0)), "n_joints": n,
                  "n_train": len(train), "repeats": args.repeats, "jax": jax.__version__, "pdgp": pdgp.__version__}
