@@ -108,6 +108,7 @@ def _cases(d: Path):
         ["fit", "--data", good, "--solver", "cplex", "--out", out_model],
         ["fit", "--data", good, "--margin", "-1", "--out", out_model],
         ["fit", "--data", good, "--steps", "0", "--out", out_model],
+        ["fit", "--data", good, "--optimizer", "sgd", "--out", out_model],
         ["fit", "--data", good, "--noise-std", "0", "--out", out_model],
         ["fit", "--data", good, "--noise-std", "nan", "--out", out_model],
         ["fit", "--data", good, "--model", "rbf", "--constraints", "train", "--steps", "1", "--out", out_model],
@@ -133,6 +134,8 @@ def _cases(d: Path):
         ["control", "--model", f("garbage.npz"), "--data", good],
         # reproduce
         ["reproduce", "--out", f("a_file")],
+        ["reproduce", "--out", f("out/rep"), "--optimizer", "sgd"],
+        ["reproduce", "--out", f("out/rep"), "--steps", "0"],
         ["reproduce", "--out", f("out/rep"), "--jobs", "0"],
         ["reproduce", "--out", f("out/rep"), "--margin", "-1"],
         ["reproduce", "--out", f("out/rep"), "--margin", "nan"],
@@ -228,3 +231,17 @@ def test_fit_adaptive_reports_its_probe(files, tmp_path, capsys):
     assert report["rounds"] <= 2 and report["probe_size"] <= 500
     verdict = "passed" if report["passed"] else "did NOT pass"
     assert f"adaptive placement {verdict} its probe: {report['rounds']} rounds" in capsys.readouterr().out
+
+
+def test_fit_takes_the_optimizer(files, tmp_path):
+    """`pdgp fit --optimizer adam --steps K` trains with Adam for K epochs (the default is L-BFGS)."""
+    from pdgp.model import load_model
+
+    data = str(files / "good.npz")
+    for extra, optimizer in (([], "lbfgs"), (["--optimizer", "adam"], "adam")):
+        out = tmp_path / f"{optimizer}.npz"
+        assert main(["fit", "--data", data, "--steps", "2", "--subset", "20", "--out", str(out), *extra]) == 0
+        info = load_model(out).fit_info_
+        assert info["optimizer"] == optimizer and info["requested_steps"] == 2
+    # 20 samples in mini-batches of 100: one batch of 20 per epoch, so Adam took 2 steps
+    assert load_model(tmp_path / "adam.npz").fit_info_["n_steps"] == 2

@@ -205,3 +205,29 @@ def test_protocol_defaults_are_the_libraries():
     assert ReproduceConfig().adaptive_rounds == DEFAULT_MAX_ROUNDS
     assert ReproduceConfig().control_omega == DEFAULT_BANDWIDTH
     assert ControlConfig.from_bandwidth(ReproduceConfig().control_omega) == ControlConfig()
+
+
+def test_cli_passes_the_optimizer_and_its_steps_to_the_protocol(monkeypatch, tmp_path):
+    import pdgp.experiments as experiments
+    from pdgp.experiments import ADAM_EPOCHS, ADAM_EPOCHS_QUICK
+
+    seen = {}
+
+    def fake(config, out, **_):
+        seen["config"] = config
+        return {"timings": {"total": 0.0}}
+
+    monkeypatch.setattr(experiments, "reproduce", fake)
+    assert main(["reproduce", "--out", str(tmp_path)]) == 0
+    assert (seen["config"].optimizer, seen["config"].train_steps) == ("lbfgs", 100)
+    assert main(["reproduce", "--out", str(tmp_path), "--optimizer", "adam"]) == 0
+    assert (seen["config"].optimizer, seen["config"].train_steps) == ("adam", ADAM_EPOCHS)
+    assert main(["reproduce", "--quick", "--out", str(tmp_path), "--optimizer", "adam"]) == 0
+    assert (seen["config"].optimizer, seen["config"].train_steps) == ("adam", ADAM_EPOCHS_QUICK)
+    assert main(["reproduce", "--quick", "--out", str(tmp_path), "--optimizer", "adam", "--steps", "7"]) == 0
+    assert seen["config"].train_steps == 7
+    assert main(["reproduce", "--quick", "--out", str(tmp_path), "--steps", "3"]) == 0
+    assert (seen["config"].optimizer, seen["config"].train_steps) == ("lbfgs", 3)
+    with pytest.raises(PdgpError, match="optimizer"):
+        ReproduceConfig().with_optimizer("sgd")
+

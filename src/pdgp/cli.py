@@ -164,7 +164,8 @@ def cmd_fit(args) -> int:
         opts["noise_std"] = args.noise_std
     if args.noise_floor is not None:
         opts["noise_floor"] = args.noise_floor
-    model = GPInverseDynamics(kernel=args.model, seed=args.seed, **opts).fit(data, subset=args.subset)
+    model = GPInverseDynamics(kernel=args.model, optimizer=args.optimizer, seed=args.seed, **opts).fit(
+        data, subset=args.subset)
     status = 0
     if args.constraints != "none":
         margin = args.margin
@@ -256,7 +257,7 @@ def cmd_reproduce(args) -> int:
     # unset options keep ReproduceConfig's (or quick mode's) values
     overrides = {k: v for k, v in (("subset", args.subset), ("control_omega", args.omega)) if v is not None}
     config = make(seed=args.seed, jobs=args.jobs, robot=args.robot, margin=args.margin, n_train=args.n_train,
-                  kernel=args.kernel, **overrides)
+                  kernel=args.kernel, **overrides).with_optimizer(args.optimizer, args.steps)
     results = reproduce(config, args.out)
     print(f"wrote {args.out}/results.json, report.md, nmse.png, min_eig.png, tracking.png "
           f"in {results['timings']['total']:.0f} s")
@@ -268,6 +269,10 @@ def cmd_reproduce(args) -> int:
 
 N_TRAIN_HELP = ("training trajectories (default 1, the paper's protocol); K > 1 spreads the same 5000 "
                 "training samples over K trajectories, each downsampled by K")
+
+
+OPTIMIZER_HELP = ("hyper-parameter optimiser: lbfgs (full batch on the subset, default) or adam (the authors' "
+                  "recipe: lr 0.01, mini-batches of 100 samples treated as exact GPs)")
 
 
 OMEGA_HELP = "control bandwidth ω in rad/s: gains K_P = ω², K_D = 2ω on every joint (default 10)"
@@ -311,7 +316,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", choices=list(KERNELS), default="lip")
     p.add_argument("--subset", type=_subset, default=250, help="number of informative samples, or 'all'")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--steps", type=_positive_int, default=None, help="hyper-parameter optimisation steps")
+    p.add_argument("--steps", type=_positive_int, default=None,
+                   help="hyper-parameter optimisation steps: L-BFGS iterations (default 200) or Adam epochs (default 300)")
+    p.add_argument("--optimizer", choices=["lbfgs", "adam"], default="lbfgs", help=OPTIMIZER_HELP)
     p.add_argument("--noise-std", type=_noise_std, default=None,
                    help="known torque noise std in N·m, held fixed, or 'shared' (one learned std for "
                         "all joints); default: one learned std per joint")
@@ -370,6 +377,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--kernel", choices=list(LIP_KERNELS), default="lip",
                    help="energy kernel of the LIP-family models: lip (the paper's, default) or lip-chain "
                         "(LIP with the serial chain's invariance); its models are named after it")
+    p.add_argument("--optimizer", choices=["lbfgs", "adam"], default="lbfgs", help=OPTIMIZER_HELP)
+    p.add_argument("--steps", type=_positive_int, default=None,
+                   help="hyper-parameter optimisation steps per round: L-BFGS iterations (default 100; 20 with "
+                        "--quick) or Adam epochs (default 1000; 50 with --quick)")
     p.set_defaults(func=cmd_reproduce)
 
     return parser

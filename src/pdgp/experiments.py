@@ -23,6 +23,11 @@ from pdgp.errors import PdgpError
 LIP_FAMILY_KERNELS = ("lip", "lip-chain")
 
 
+#: Adam epochs of the authors' recipe ("about 1000 epochs"), and of quick mode's shrunk version
+ADAM_EPOCHS = 1000
+ADAM_EPOCHS_QUICK = 50
+
+
 @dataclass(frozen=True)
 class ReproduceConfig:
     """The protocol. `full()` is the paper's; `quick()` keeps its shape and shrinks its sizes."""
@@ -45,6 +50,10 @@ class ReproduceConfig:
     # optimiser steps per round; LIP runs another round only after reviving a switched-off
     # kinetic term (pdgp.model.lip_revive_dead_terms, at most LIP_REVIVE_ROUNDS more rounds)
     train_steps: int | None = 100
+    # hyper-parameter optimiser of both models: "lbfgs" (full batch on the subset, pdgp's default)
+    # or "adam" (the authors' recipe: lr 0.01, mini-batches of 100 samples as exact GPs);
+    # train_steps counts L-BFGS iterations or Adam epochs (see `with_optimizer`)
+    optimizer: str = "lbfgs"
     constraint_sets: tuple = ("train", "random:200", "random:400", "adaptive")
     solver: str = "sdp"
     # None: the robot's inertia_margin (about a fifth of its true λ_min(M)), else the solver's default
@@ -80,6 +89,15 @@ class ReproduceConfig:
             adaptive_probe=10_000, adaptive_rounds=3, solver_time_limit=None, solver_max_rounds=10, quick=True,
         )
         return replace(base, **overrides)
+
+    def with_optimizer(self, optimizer: str, train_steps: int | None = None) -> "ReproduceConfig":
+        """This protocol with another hyper-parameter optimiser. Unless ``train_steps`` is given,
+        Adam runs the authors' ADAM_EPOCHS epochs (ADAM_EPOCHS_QUICK in quick mode)."""
+        if optimizer not in ("lbfgs", "adam"):
+            raise PdgpError(f"optimizer must be 'lbfgs' or 'adam', got {optimizer!r}")
+        if train_steps is None:
+            train_steps = self.train_steps if optimizer == "lbfgs" else (ADAM_EPOCHS_QUICK if self.quick else ADAM_EPOCHS)
+        return replace(self, optimizer=optimizer, train_steps=train_steps)
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -231,7 +249,8 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
     for kind in ("rbf", config.kernel):
         with clock.stage(f"fit_{kind}"):
             log(f"fitting {kind}: hyper-parameters by marginal likelihood")
-            models[kind] = GPInverseDynamics(kernel=kind, seed=config.seed, progress=progress, **fit_opts).fit(
+            models[kind] = GPInverseDynamics(kernel=kind, optimizer=config.optimizer, seed=config.seed,
+                                             progress=progress, **fit_opts).fit(
                 train, subset=subset_index
             )
 
