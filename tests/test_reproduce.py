@@ -231,3 +231,40 @@ def test_cli_passes_the_optimizer_and_its_steps_to_the_protocol(monkeypatch, tmp
     with pytest.raises(PdgpError, match="optimizer"):
         ReproduceConfig().with_optimizer("sgd")
 
+
+
+def test_known_noise_reaches_both_models_and_needs_a_noise(monkeypatch, tmp_path):
+    import pdgp.experiments as experiments
+    import pdgp.model as model
+
+    seen = {}
+
+    def fake(config, out, **_):
+        seen["config"] = config
+        return {"timings": {"total": 0.0}}
+
+    monkeypatch.setattr(experiments, "reproduce", fake)
+    assert main(["reproduce", "--quick", "--out", str(tmp_path)]) == 0
+    assert not seen["config"].known_noise
+    assert main(["reproduce", "--quick", "--out", str(tmp_path), "--known-noise"]) == 0
+    assert seen["config"].known_noise
+    monkeypatch.undo()
+
+    # the fits receive the simulated σ as a fixed noise (stopped at the first fit: the rest is tested above)
+    kwargs = []
+
+    class Stop(Exception):
+        pass
+
+    def init(self, kernel="lip", **kw):
+        kwargs.append((kernel, kw))
+        raise Stop
+
+    monkeypatch.setattr(model.GPInverseDynamics, "__init__", init)
+    with pytest.raises(Stop):
+        reproduce(ReproduceConfig.quick_mode(**TINY, known_noise=True), tmp_path / "k", progress=False, log=lambda *_: None)
+    assert kwargs and kwargs[0][1]["noise_std"] == ReproduceConfig().noise
+    out = tmp_path / "never"
+    with pytest.raises(PdgpError, match="known_noise"):
+        reproduce(ReproduceConfig.quick_mode(known_noise=True, noise=0.0), out, progress=False, log=lambda *_: None)
+    assert not out.exists()

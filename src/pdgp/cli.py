@@ -257,7 +257,7 @@ def cmd_reproduce(args) -> int:
     # unset options keep ReproduceConfig's (or quick mode's) values
     overrides = {k: v for k, v in (("subset", args.subset), ("control_omega", args.omega)) if v is not None}
     config = make(seed=args.seed, jobs=args.jobs, robot=args.robot, margin=args.margin, n_train=args.n_train,
-                  kernel=args.kernel, **overrides).with_optimizer(args.optimizer, args.steps)
+                  kernel=args.kernel, known_noise=args.known_noise, **overrides).with_optimizer(args.optimizer, args.steps)
     results = reproduce(config, args.out)
     print(f"wrote {args.out}/results.json, report.md, nmse.png, min_eig.png, tracking.png "
           f"in {results['timings']['total']:.0f} s")
@@ -378,6 +378,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="energy kernel of the LIP-family models: lip (the paper's, default) or lip-chain "
                         "(LIP with the serial chain's invariance); its models are named after it")
     p.add_argument("--optimizer", choices=["lbfgs", "adam"], default="lbfgs", help=OPTIMIZER_HELP)
+    p.add_argument("--known-noise", action="store_true",
+                   help="hold the models' torque-noise std at the simulated 0.01 N·m instead of learning it")
     p.add_argument("--steps", type=_positive_int, default=None,
                    help="hyper-parameter optimisation steps per round: L-BFGS iterations (default 100; 20 with "
                         "--quick) or Adam epochs (default 1000; 50 with --quick)")

@@ -54,6 +54,9 @@ class ReproduceConfig:
     # or "adam" (the authors' recipe: lr 0.01, mini-batches of 100 samples as exact GPs);
     # train_steps counts L-BFGS iterations or Adam epochs (see `with_optimizer`)
     optimizer: str = "lbfgs"
+    # hold both models' torque-noise std at the simulated `noise` (a known sensor noise) instead of
+    # learning it by marginal likelihood
+    known_noise: bool = False
     constraint_sets: tuple = ("train", "random:200", "random:400", "adaptive")
     solver: str = "sdp"
     # None: the robot's inertia_margin (about a fifth of its true λ_min(M)), else the solver's default
@@ -221,6 +224,8 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
     if config.kernel not in LIP_FAMILY_KERNELS:
         raise PdgpError(f"kernel must be one of {LIP_FAMILY_KERNELS}, got {config.kernel!r}")
     ccfg = ControlConfig.from_bandwidth(config.control_omega, n_joints=robot.n_joints)  # so does a bad ω
+    if config.known_noise and not config.noise > 0:
+        raise PdgpError(f"known_noise needs a positive simulated noise, got noise={config.noise!r}")
     if config.margin is None and robot.inertia_margin is not None:
         config = replace(config, margin=robot.inertia_margin)  # recorded in results.json's config
     out = Path(out_dir)
@@ -246,6 +251,8 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
         subset_index = select_informative(train, config.subset)
 
     fit_opts = {} if config.train_steps is None else {"n_steps": config.train_steps}
+    if config.known_noise:
+        fit_opts["noise_std"] = config.noise
     for kind in ("rbf", config.kernel):
         with clock.stage(f"fit_{kind}"):
             log(f"fitting {kind}: hyper-parameters by marginal likelihood")
