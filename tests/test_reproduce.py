@@ -209,7 +209,7 @@ def test_protocol_defaults_are_the_libraries():
 
 def test_cli_passes_the_optimizer_and_its_steps_to_the_protocol(monkeypatch, tmp_path):
     import pdgp.experiments as experiments
-    from pdgp.experiments import ADAM_EPOCHS, ADAM_EPOCHS_QUICK
+    from pdgp.experiments import ADAM_EPOCHS
 
     seen = {}
 
@@ -223,7 +223,7 @@ def test_cli_passes_the_optimizer_and_its_steps_to_the_protocol(monkeypatch, tmp
     assert main(["reproduce", "--out", str(tmp_path), "--optimizer", "adam"]) == 0
     assert (seen["config"].optimizer, seen["config"].train_steps) == ("adam", ADAM_EPOCHS)
     assert main(["reproduce", "--quick", "--out", str(tmp_path), "--optimizer", "adam"]) == 0
-    assert (seen["config"].optimizer, seen["config"].train_steps) == ("adam", ADAM_EPOCHS_QUICK)
+    assert (seen["config"].optimizer, seen["config"].train_steps) == ("adam", ADAM_EPOCHS)
     assert main(["reproduce", "--quick", "--out", str(tmp_path), "--optimizer", "adam", "--steps", "7"]) == 0
     assert seen["config"].train_steps == 7
     assert main(["reproduce", "--quick", "--out", str(tmp_path), "--steps", "3"]) == 0

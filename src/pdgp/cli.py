@@ -382,7 +382,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="hold the models' torque-noise std at the simulated 0.01 N·m instead of learning it")
     p.add_argument("--steps", type=_positive_int, default=None,
                    help="hyper-parameter optimisation steps per round: L-BFGS iterations (default 100; 20 with "
-                        "--quick) or Adam epochs (default 1000; 50 with --quick)")
+                        "--quick) or Adam epochs (default 1000)")
     p.set_defaults(func=cmd_reproduce)
 
     return parser

@@ -23,9 +23,10 @@ from pdgp.errors import PdgpError
 LIP_FAMILY_KERNELS = ("lip", "lip-chain")
 
 
-#: Adam epochs of the authors' recipe ("about 1000 epochs"), and of quick mode's shrunk version
+#: Adam epochs of the authors' recipe ("about 1000 epochs"), quick mode included: its 80-sample
+#: subset is one mini-batch, so an epoch is one step; with 50 epochs the quick model was far from
+#: trained (joint 7 at 1e5 % nMSE) and a constrained solve failed, with 1000 every solve converged
 ADAM_EPOCHS = 1000
-ADAM_EPOCHS_QUICK = 50
 
 
 @dataclass(frozen=True)
@@ -95,11 +96,11 @@ class ReproduceConfig:
 
     def with_optimizer(self, optimizer: str, train_steps: int | None = None) -> "ReproduceConfig":
         """This protocol with another hyper-parameter optimiser. Unless ``train_steps`` is given,
-        Adam runs the authors' ADAM_EPOCHS epochs (ADAM_EPOCHS_QUICK in quick mode)."""
+        Adam runs the authors' ADAM_EPOCHS epochs (in quick mode too)."""
         if optimizer not in ("lbfgs", "adam"):
             raise PdgpError(f"optimizer must be 'lbfgs' or 'adam', got {optimizer!r}")
         if train_steps is None:
-            train_steps = self.train_steps if optimizer == "lbfgs" else (ADAM_EPOCHS_QUICK if self.quick else ADAM_EPOCHS)
+            train_steps = self.train_steps if optimizer == "lbfgs" else ADAM_EPOCHS
         return replace(self, optimizer=optimizer, train_steps=train_steps)
 
     def to_dict(self) -> dict:
