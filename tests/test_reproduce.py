@@ -233,7 +233,7 @@ def test_cli_passes_the_optimizer_and_its_steps_to_the_protocol(monkeypatch, tmp
 
 
 
-def test_known_noise_reaches_both_models_and_needs_a_noise(monkeypatch, tmp_path):
+def test_known_noise_and_optimizer_reach_the_fits(monkeypatch, tmp_path):
     import pdgp.experiments as experiments
     import pdgp.model as model
 
@@ -261,9 +261,11 @@ def test_known_noise_reaches_both_models_and_needs_a_noise(monkeypatch, tmp_path
         raise Stop
 
     monkeypatch.setattr(model.GPInverseDynamics, "__init__", init)
+    config = ReproduceConfig.quick_mode(**TINY, known_noise=True).with_optimizer("adam", 4)
     with pytest.raises(Stop):
-        reproduce(ReproduceConfig.quick_mode(**TINY, known_noise=True), tmp_path / "k", progress=False, log=lambda *_: None)
+        reproduce(config, tmp_path / "k", progress=False, log=lambda *_: None)
     assert kwargs and kwargs[0][1]["noise_std"] == ReproduceConfig().noise
+    assert kwargs[0][1]["optimizer"] == "adam" and kwargs[0][1]["n_steps"] == 4
     out = tmp_path / "never"
     with pytest.raises(PdgpError, match="known_noise"):
         reproduce(ReproduceConfig.quick_mode(known_noise=True, noise=0.0), out, progress=False, log=lambda *_: None)
