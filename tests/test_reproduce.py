@@ -269,4 +269,6 @@ def test_known_noise_and_optimizer_reach_the_fits(monkeypatch, tmp_path):
     out = tmp_path / "never"
     with pytest.raises(PdgpError, match="known_noise"):
         reproduce(ReproduceConfig.quick_mode(known_noise=True, noise=0.0), out, progress=False, log=lambda *_: None)
+    with pytest.raises(PdgpError, match="optimizer"):
+        reproduce(ReproduceConfig.quick_mode(optimizer="sgd"), out, progress=False, log=lambda *_: None)
     assert not out.exists()

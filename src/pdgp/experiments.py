@@ -225,6 +225,8 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
     if config.kernel not in LIP_FAMILY_KERNELS:
         raise PdgpError(f"kernel must be one of {LIP_FAMILY_KERNELS}, got {config.kernel!r}")
     ccfg = ControlConfig.from_bandwidth(config.control_omega, n_joints=robot.n_joints)  # so does a bad ω
+    if config.optimizer not in ("lbfgs", "adam"):
+        raise PdgpError(f"optimizer must be 'lbfgs' or 'adam', got {config.optimizer!r}")
     if config.known_noise and not config.noise > 0:
         raise PdgpError(f"known_noise needs a positive simulated noise, got noise={config.noise!r}")
     if config.margin is None and robot.inertia_margin is not None:
