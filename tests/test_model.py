@@ -332,3 +332,22 @@ def test_dead_kinetic_term_is_detected_and_revived(lip):
     assert lip_term_variances(kern, revived, X, noise_var)[1].max() > 1e-6
     if 1 not in terms:  # (term 1 is off in this fit and may come back once term 2 is gone)
         np.testing.assert_array_equal(revived[[0] + list(range(3, 6))], killed[[0] + list(range(3, 6))])
+
+
+def test_holdout_noise_std_recovers_the_noise_of_the_unused_samples(lip, data):
+    from pdgp.evaluation import holdout_noise_std
+
+    noisy = make_dataset(300, seed=3, noise=0.05)
+    model = GPInverseDynamics("lip", n_steps=15, progress=False).fit(noisy, subset=60)
+    sigma = holdout_noise_std(model, noisy)
+    # 240 unused samples: the std estimate alone is good to ~5 %; LIP is nearly exact on this arm
+    assert sigma.shape == (2,) and np.all(np.abs(sigma / 0.05 - 1.0) < 0.2), sigma
+    # held at the estimate, the refit keeps it and stays accurate on held-out states
+    held = GPInverseDynamics("lip", n_steps=15, noise_std=sigma, progress=False).fit(noisy, subset=60)
+    assert np.allclose(np.sqrt(held.noise_variances()[::60]), sigma)
+    test = data[1]
+    assert np.all(nmse(held.predict(test.q, test.qd, test.qdd), test.tau_true) < 1.0)
+    with pytest.raises(PdgpError, match="none are left"):
+        holdout_noise_std(lip, data[0])  # fitted on every sample
+    with pytest.raises(PdgpError, match="training set"):
+        holdout_noise_std(model, data[1])

@@ -91,3 +91,25 @@ def evaluate(model, dataset: Dataset) -> dict:
         "n_samples": int(len(dataset)),
         "n_trajectories": int(per_traj.shape[0]),
     }
+
+
+def holdout_noise_std(model, dataset: Dataset) -> np.ndarray:
+    """Per-joint std of the torque residuals τ − τ̂ on the samples of ``dataset`` (the one the
+    model was fitted on) that the fit did not use: those outside its informative subset.
+
+    Why: the marginal likelihood of the LIP kernel on 250 samples can drive the learned noise
+    down to its floor (the kernel fits part of the noise), and then constraints on M̂ cost accuracy.
+    The unused samples of the training trajectory give an estimate from the data, the noise plus the
+    model's error along that trajectory (an upper estimate); ``GPInverseDynamics(noise_std=...)``
+    can then hold it (README, "The authors' training recipe and a known noise")."""
+    n_fit = (getattr(model, "fit_info_", None) or {}).get("n_dataset")
+    if getattr(model, "subset_index_", None) is None or n_fit is None:
+        raise PdgpError("holdout_noise_std needs a model fitted by pdgp (its subset of the training set)")
+    if len(dataset) != n_fit or dataset.n_joints != model.n_joints:
+        raise PdgpError(f"dataset: expected the model's training set ({n_fit} samples, {model.n_joints} joints), "
+                        f"got {len(dataset)} samples, {dataset.n_joints} joints")
+    rest = np.setdiff1d(np.arange(len(dataset)), np.asarray(model.subset_index_))
+    if rest.size < 2:
+        raise PdgpError("holdout_noise_std: the fit used (nearly) every sample; none are left to estimate the noise")
+    tau_hat = np.asarray(model.predict(dataset.q[rest], dataset.qd[rest], dataset.qdd[rest]))
+    return np.std(dataset.tau[rest] - tau_hat, axis=0, ddof=1)
