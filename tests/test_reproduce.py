@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 
 from pdgp.cli import main
@@ -272,3 +273,37 @@ def test_known_noise_and_optimizer_reach_the_fits(monkeypatch, tmp_path):
     with pytest.raises(PdgpError, match="optimizer"):
         reproduce(ReproduceConfig.quick_mode(optimizer="sgd"), out, progress=False, log=lambda *_: None)
     assert not out.exists()
+
+
+def test_holdout_noise_refits_the_lip_model_with_the_data_s_noise(monkeypatch, tmp_path):
+    import pdgp.experiments as experiments
+
+    seen = {}
+
+    def fake(config, out, **_):
+        seen["config"] = config
+        return {"timings": {"total": 0.0}}
+
+    monkeypatch.setattr(experiments, "reproduce", fake)
+    assert main(["reproduce", "--quick", "--out", str(tmp_path), "--holdout-noise"]) == 0
+    assert seen["config"].holdout_noise and not seen["config"].known_noise
+    monkeypatch.undo()
+    out = tmp_path / "never"
+    with pytest.raises(PdgpError, match="exclude"):
+        reproduce(ReproduceConfig.quick_mode(known_noise=True, holdout_noise=True), out, progress=False,
+                  log=lambda *_: None)
+    assert not out.exists()
+
+    tiny = {**TINY, "constraint_sets": (), "control_models": ("lip",), "n_control": 1}
+    out = tmp_path / "holdout"
+    results = reproduce(ReproduceConfig.quick_mode(**tiny, holdout_noise=True), out, progress=False,
+                        log=lambda *_: None)
+    validate_results(results)
+    sigma = results["data"]["noise_std_holdout"]
+    assert len(sigma) == 7 and all(np.isfinite(s) and s > 0.0 for s in sigma)
+    from pdgp.model import load_model
+
+    lip = load_model(out / "models" / "lip.npz")
+    assert lip.fit_info_["noise_fixed"]
+    assert np.allclose(np.sqrt(lip.noise_variances()[:: lip.X_train_.shape[0]]), sigma)
+    assert "refit_lip" in results["timings"]

@@ -257,7 +257,8 @@ def cmd_reproduce(args) -> int:
     # unset options keep ReproduceConfig's (or quick mode's) values
     overrides = {k: v for k, v in (("subset", args.subset), ("control_omega", args.omega)) if v is not None}
     config = make(seed=args.seed, jobs=args.jobs, robot=args.robot, margin=args.margin, n_train=args.n_train,
-                  kernel=args.kernel, known_noise=args.known_noise, **overrides).with_optimizer(args.optimizer, args.steps)
+                  kernel=args.kernel, known_noise=args.known_noise,
+                  holdout_noise=args.holdout_noise, **overrides).with_optimizer(args.optimizer, args.steps)
     results = reproduce(config, args.out)
     print(f"wrote {args.out}/results.json, report.md, nmse.png, min_eig.png, tracking.png "
           f"in {results['timings']['total']:.0f} s")
@@ -380,6 +381,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--optimizer", choices=["lbfgs", "adam"], default="lbfgs", help=OPTIMIZER_HELP)
     p.add_argument("--known-noise", action="store_true",
                    help="hold the models' torque-noise std at the simulated 0.01 N·m instead of learning it")
+    p.add_argument("--holdout-noise", action="store_true",
+                   help="refit the LIP-family model with its noise std held at the residual std on the "
+                        "training samples outside the subset (a noise estimate from the data)")
     p.add_argument("--steps", type=_positive_int, default=None,
                    help="hyper-parameter optimisation steps per round: L-BFGS iterations (default 100; 20 with "
                         "--quick) or Adam epochs (default 1000)")

@@ -58,6 +58,9 @@ class ReproduceConfig:
     # hold both models' torque-noise std at the simulated `noise` (a known sensor noise) instead of
     # learning it by marginal likelihood
     known_noise: bool = False
+    # refit the LIP-family model with its noise std held at the residual std on the training samples
+    # outside the subset (pdgp.evaluation.holdout_noise_std of the first fit): a noise from the data
+    holdout_noise: bool = False
     constraint_sets: tuple = ("train", "random:200", "random:400", "adaptive")
     solver: str = "sdp"
     # None: the robot's inertia_margin (about a fifth of its true λ_min(M)), else the solver's default
@@ -214,7 +217,7 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
     from pdgp.constraints import constrain
     from pdgp.control import ControlConfig
     from pdgp.data import load_dataset
-    from pdgp.evaluation import evaluate
+    from pdgp.evaluation import evaluate, holdout_noise_std
     from pdgp.model import GPInverseDynamics
     from pdgp.report import write_report
     from pdgp.robot import load_robot
@@ -227,6 +230,8 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
     ccfg = ControlConfig.from_bandwidth(config.control_omega, n_joints=robot.n_joints)  # so does a bad ω
     if config.optimizer not in ("lbfgs", "adam"):
         raise PdgpError(f"optimizer must be 'lbfgs' or 'adam', got {config.optimizer!r}")
+    if config.known_noise and config.holdout_noise:
+        raise PdgpError("known_noise and holdout_noise exclude each other (two sources for one noise)")
     if config.known_noise and not config.noise > 0:
         raise PdgpError(f"known_noise needs a positive simulated noise, got noise={config.noise!r}")
     if config.margin is None and robot.inertia_margin is not None:
@@ -261,6 +266,16 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
             log(f"fitting {kind}: hyper-parameters by marginal likelihood")
             models[kind] = GPInverseDynamics(kernel=kind, optimizer=config.optimizer, seed=config.seed,
                                              progress=progress, **fit_opts).fit(
+                train, subset=subset_index
+            )
+    noise_holdout = None
+    if config.holdout_noise:
+        with clock.stage(f"refit_{config.kernel}"):
+            noise_holdout = holdout_noise_std(models[config.kernel], train)
+            log(f"refitting {config.kernel} with its noise std held at the held-out residual std "
+                f"({', '.join(f'{s:.3g}' for s in noise_holdout)} N·m)")
+            models[config.kernel] = GPInverseDynamics(kernel=config.kernel, optimizer=config.optimizer, seed=config.seed,
+                                                      progress=progress, **{**fit_opts, "noise_std": noise_holdout}).fit(
                 train, subset=subset_index
             )
 
@@ -337,7 +352,8 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
         "constraints": constraint_results,
         "data": {"train_samples": len(train), "train_trajectories": train.n_trajectories,
                  "subset": int(len(subset_index)), "test_samples": len(test),
-                 "control_references": n_refs, "control_seconds": config.control_seconds},
+                 "control_references": n_refs, "control_seconds": config.control_seconds,
+                 "noise_std_holdout": None if noise_holdout is None else [float(s) for s in noise_holdout]},
     }
     with clock.stage("report"):
         write_report(results, errors_for_plot, out, min_eigs=min_eigs, markdown=False)
