@@ -145,7 +145,9 @@ def test_readme_documents_every_results_key(runs):
     assert not missing, f"README's results.json section misses {missing}"
 
 
-def test_cli_passes_robot_and_margin_to_the_protocol(monkeypatch, tmp_path):
+@pytest.fixture
+def captured_protocol(monkeypatch):
+    """`pdgp reproduce` with the protocol replaced by a stub: the dict gets the config it was given."""
     import pdgp.experiments as experiments
 
     seen = {}
@@ -155,6 +157,11 @@ def test_cli_passes_robot_and_margin_to_the_protocol(monkeypatch, tmp_path):
         return {"timings": {"total": 0.0}}
 
     monkeypatch.setattr(experiments, "reproduce", fake)
+    return seen
+
+
+def test_cli_passes_robot_and_margin_to_the_protocol(captured_protocol, monkeypatch, tmp_path):
+    seen = captured_protocol
     assert main(["reproduce", "--quick", "--out", str(tmp_path), "--robot", "panda-pybullet", "--margin", "0.02"]) == 0
     assert seen["config"].robot == "panda-pybullet" and seen["config"].margin == 0.02 and seen["config"].quick
     assert seen["config"].n_train == 1
@@ -199,26 +206,23 @@ def test_a_bad_control_bandwidth_fails_before_anything_is_written(tmp_path):
 
 
 def test_protocol_defaults_are_the_libraries():
-    """ReproduceConfig spells two library defaults out (it imports the pipeline lazily); they agree."""
+    """ReproduceConfig spells library values out (it imports the pipeline lazily); they agree."""
     from pdgp.constraints.points import DEFAULT_MAX_ROUNDS
     from pdgp.control import DEFAULT_BANDWIDTH, ControlConfig
 
     assert ReproduceConfig().adaptive_rounds == DEFAULT_MAX_ROUNDS
     assert ReproduceConfig().control_omega == DEFAULT_BANDWIDTH
     assert ControlConfig.from_bandwidth(ReproduceConfig().control_omega) == ControlConfig()
+    from pdgp.experiments import OPTIMIZERS
+    from pdgp.model import OPTIMIZERS as library_optimizers
+
+    assert OPTIMIZERS == library_optimizers
 
 
-def test_cli_passes_the_optimizer_and_its_steps_to_the_protocol(monkeypatch, tmp_path):
-    import pdgp.experiments as experiments
+def test_cli_passes_the_optimizer_and_its_steps_to_the_protocol(captured_protocol, monkeypatch, tmp_path):
     from pdgp.experiments import ADAM_EPOCHS
 
-    seen = {}
-
-    def fake(config, out, **_):
-        seen["config"] = config
-        return {"timings": {"total": 0.0}}
-
-    monkeypatch.setattr(experiments, "reproduce", fake)
+    seen = captured_protocol
     assert main(["reproduce", "--out", str(tmp_path)]) == 0
     assert (seen["config"].optimizer, seen["config"].train_steps) == ("lbfgs", 100)
     assert main(["reproduce", "--out", str(tmp_path), "--optimizer", "adam"]) == 0
@@ -234,17 +238,10 @@ def test_cli_passes_the_optimizer_and_its_steps_to_the_protocol(monkeypatch, tmp
 
 
 
-def test_known_noise_and_optimizer_reach_the_fits(monkeypatch, tmp_path):
-    import pdgp.experiments as experiments
+def test_known_noise_and_optimizer_reach_the_fits(captured_protocol, monkeypatch, tmp_path):
     import pdgp.model as model
 
-    seen = {}
-
-    def fake(config, out, **_):
-        seen["config"] = config
-        return {"timings": {"total": 0.0}}
-
-    monkeypatch.setattr(experiments, "reproduce", fake)
+    seen = captured_protocol
     assert main(["reproduce", "--quick", "--out", str(tmp_path)]) == 0
     assert not seen["config"].known_noise
     assert main(["reproduce", "--quick", "--out", str(tmp_path), "--known-noise"]) == 0
@@ -275,16 +272,8 @@ def test_known_noise_and_optimizer_reach_the_fits(monkeypatch, tmp_path):
     assert not out.exists()
 
 
-def test_holdout_noise_refits_the_lip_model_with_the_data_s_noise(monkeypatch, tmp_path):
-    import pdgp.experiments as experiments
-
-    seen = {}
-
-    def fake(config, out, **_):
-        seen["config"] = config
-        return {"timings": {"total": 0.0}}
-
-    monkeypatch.setattr(experiments, "reproduce", fake)
+def test_holdout_noise_refits_the_lip_model_with_the_data_s_noise(captured_protocol, monkeypatch, tmp_path):
+    seen = captured_protocol
     assert main(["reproduce", "--quick", "--out", str(tmp_path), "--holdout-noise"]) == 0
     assert seen["config"].holdout_noise and not seen["config"].known_noise
     monkeypatch.undo()

@@ -280,7 +280,7 @@ OMEGA_HELP = "control bandwidth ω in rad/s: gains K_P = ω², K_D = 2ω on ever
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from pdgp.model import KERNELS, LIP_KERNELS  # jax is imported with the pdgp package anyway
+    from pdgp.model import KERNELS, LIP_KERNELS, OPTIMIZERS  # jax is imported with the pdgp package anyway
 
     parser = _Parser(prog="pdgp", description="Physically consistent GP inverse dynamics for robot arms.")
     parser.add_argument("--debug", action="store_true", help="show tracebacks on error")
@@ -319,7 +319,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=_positive_int, default=None,
                    help="hyper-parameter optimisation steps: L-BFGS iterations (default 200) or Adam epochs (default 300)")
-    p.add_argument("--optimizer", choices=["lbfgs", "adam"], default="lbfgs", help=OPTIMIZER_HELP)
+    p.add_argument("--optimizer", choices=list(OPTIMIZERS), default="lbfgs", help=OPTIMIZER_HELP)
     p.add_argument("--noise-std", type=_noise_std, default=None,
                    help="known torque noise std in N·m, held fixed, or 'shared' (one learned std for "
                         "all joints); default: one learned std per joint")
@@ -378,7 +378,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--kernel", choices=list(LIP_KERNELS), default="lip",
                    help="energy kernel of the LIP-family models: lip (the paper's, default) or lip-chain "
                         "(LIP with the serial chain's invariance); its models are named after it")
-    p.add_argument("--optimizer", choices=["lbfgs", "adam"], default="lbfgs", help=OPTIMIZER_HELP)
+    p.add_argument("--optimizer", choices=list(OPTIMIZERS), default="lbfgs", help=OPTIMIZER_HELP)
     p.add_argument("--known-noise", action="store_true",
                    help="hold the models' torque-noise std at the simulated 0.01 N·m instead of learning it")
     p.add_argument("--holdout-noise", action="store_true",

@@ -22,6 +22,14 @@ from pdgp.errors import PdgpError
 #: this module imports the pipeline's modules only inside `reproduce`)
 LIP_FAMILY_KERNELS = ("lip", "lip-chain")
 
+#: hyper-parameter optimisers (pdgp.model.OPTIMIZERS, spelled out for the same reason)
+OPTIMIZERS = ("lbfgs", "adam")
+
+
+def _check_optimizer(optimizer: str) -> None:
+    if optimizer not in OPTIMIZERS:
+        raise PdgpError(f"optimizer must be one of {OPTIMIZERS}, got {optimizer!r}")
+
 
 #: Adam epochs of the authors' recipe ("about 1000 epochs"), quick mode included: its 80-sample
 #: subset is one mini-batch, so an epoch is one step; with 50 epochs the quick model was far from
@@ -100,8 +108,7 @@ class ReproduceConfig:
     def with_optimizer(self, optimizer: str, train_steps: int | None = None) -> "ReproduceConfig":
         """This protocol with another hyper-parameter optimiser. Unless ``train_steps`` is given,
         Adam runs the authors' ADAM_EPOCHS epochs (in quick mode too)."""
-        if optimizer not in ("lbfgs", "adam"):
-            raise PdgpError(f"optimizer must be 'lbfgs' or 'adam', got {optimizer!r}")
+        _check_optimizer(optimizer)
         if train_steps is None:
             train_steps = self.train_steps if optimizer == "lbfgs" else ADAM_EPOCHS
         return replace(self, optimizer=optimizer, train_steps=train_steps)
@@ -228,8 +235,7 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
     if config.kernel not in LIP_FAMILY_KERNELS:
         raise PdgpError(f"kernel must be one of {LIP_FAMILY_KERNELS}, got {config.kernel!r}")
     ccfg = ControlConfig.from_bandwidth(config.control_omega, n_joints=robot.n_joints)  # so does a bad ω
-    if config.optimizer not in ("lbfgs", "adam"):
-        raise PdgpError(f"optimizer must be 'lbfgs' or 'adam', got {config.optimizer!r}")
+    _check_optimizer(config.optimizer)
     if config.known_noise and config.holdout_noise:
         raise PdgpError("known_noise and holdout_noise exclude each other (two sources for one noise)")
     if config.known_noise and not config.noise > 0:
@@ -261,23 +267,22 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
     fit_opts = {} if config.train_steps is None else {"n_steps": config.train_steps}
     if config.known_noise:
         fit_opts["noise_std"] = config.noise
+
+    def fit(kind, **extra):
+        return GPInverseDynamics(kernel=kind, optimizer=config.optimizer, seed=config.seed, progress=progress,
+                                 **{**fit_opts, **extra}).fit(train, subset=subset_index)
+
     for kind in ("rbf", config.kernel):
         with clock.stage(f"fit_{kind}"):
             log(f"fitting {kind}: hyper-parameters by marginal likelihood")
-            models[kind] = GPInverseDynamics(kernel=kind, optimizer=config.optimizer, seed=config.seed,
-                                             progress=progress, **fit_opts).fit(
-                train, subset=subset_index
-            )
+            models[kind] = fit(kind)
     noise_holdout = None
     if config.holdout_noise:
         with clock.stage(f"refit_{config.kernel}"):
             noise_holdout = holdout_noise_std(models[config.kernel], train)
             log(f"refitting {config.kernel} with its noise std held at the held-out residual std "
                 f"({', '.join(f'{s:.3g}' for s in noise_holdout)} N·m)")
-            models[config.kernel] = GPInverseDynamics(kernel=config.kernel, optimizer=config.optimizer, seed=config.seed,
-                                                      progress=progress, **{**fit_opts, "noise_std": noise_holdout}).fit(
-                train, subset=subset_index
-            )
+            models[config.kernel] = fit(config.kernel, noise_std=noise_holdout)
 
     for points in config.constraint_sets:
         name = constrained_name(points, config.kernel)

@@ -82,6 +82,8 @@ _KERNEL_CLASSES = {"lip": LIPKernel, "lip-chain": ChainLIPKernel, "rbf": RBFKern
 KERNELS = tuple(_KERNEL_CLASSES)
 #: the kernels with energy priors (LIP's θ layout, M̂ by the operator route)
 LIP_KERNELS = ("lip", "lip-chain")
+#: hyper-parameter optimisers of `GPInverseDynamics` (pdgp.gp.train's methods)
+OPTIMIZERS = ("lbfgs", "adam")
 _ARRAYS = ("params", "X_train", "y_train", "alpha", "alpha_unconstrained", "q_lower", "q_upper",
            "subset_index", "nll_trace")
 
@@ -430,8 +432,8 @@ class GPInverseDynamics:
                  subset_kernel: str = "lip", noise_std=None, noise_floor=None):
         if kernel not in KERNELS:
             raise PdgpError(f"kernel must be one of {KERNELS}, got {kernel!r}")
-        if optimizer not in ("lbfgs", "adam"):
-            raise PdgpError(f"optimizer must be 'lbfgs' or 'adam', got {optimizer!r}")
+        if optimizer not in OPTIMIZERS:
+            raise PdgpError(f"optimizer must be one of {OPTIMIZERS}, got {optimizer!r}")
         if n_steps is not None and (not isinstance(n_steps, (int, np.integer)) or n_steps < 0):
             raise PdgpError(f"n_steps must be a non-negative integer, got {n_steps!r}")
         self.kernel = kernel
