@@ -111,6 +111,8 @@ def _cases(d: Path):
         ["fit", "--data", good, "--optimizer", "sgd", "--out", out_model],
         ["fit", "--data", good, "--noise-std", "0", "--out", out_model],
         ["fit", "--data", good, "--noise-std", "nan", "--out", out_model],
+        ["fit", "--data", good, "--noise-std", "holdout", "--subset", "all", "--out", out_model],
+        ["fit", "--data", good, "--noise-std", "sometimes", "--out", out_model],
         ["fit", "--data", good, "--model", "rbf", "--constraints", "train", "--steps", "1", "--out", out_model],
         # evaluate
         ["evaluate", "--model", f("nope.npz"), "--data", good],
@@ -246,3 +248,24 @@ def test_fit_takes_the_optimizer(files, tmp_path):
         assert info["optimizer"] == optimizer and info["requested_steps"] == 2
     # 20 samples in mini-batches of 100: one batch of 20 per epoch, so Adam took 2 steps
     assert load_model(tmp_path / "adam.npz").fit_info_["n_steps"] == 2
+
+
+def test_fit_holdout_noise_refits_with_the_residual_std(files, tmp_path, capsys):
+    """`pdgp fit --noise-std holdout`: the written model holds, on the same subset, the noise std
+    that `holdout_noise_std` gives for a plain fit (the residual std outside the subset)."""
+    from pdgp.data import load_dataset
+    from pdgp.evaluation import holdout_noise_std
+    from pdgp.model import load_model
+
+    data = str(files / "good.npz")
+    common = ["fit", "--data", data, "--steps", "2", "--subset", "20"]
+    assert main([*common, "--out", str(tmp_path / "plain.npz")]) == 0
+    assert main([*common, "--noise-std", "holdout", "--out", str(tmp_path / "held.npz")]) == 0
+    plain, held = load_model(tmp_path / "plain.npz"), load_model(tmp_path / "held.npz")
+    expected = holdout_noise_std(plain, load_dataset(data))
+    np.testing.assert_allclose(held.hyperparameters["noise_std"], expected, rtol=1e-12)
+    np.testing.assert_array_equal(held.subset_index_, plain.subset_index_)
+    assert "residual std outside the subset" in capsys.readouterr().out
+    # with every sample in the fit there is nothing left to estimate the noise from
+    assert main([*common[:-2], "--subset", "all", "--noise-std", "holdout", "--out", str(tmp_path / "x.npz")]) == 2
+    assert not (tmp_path / "x.npz").exists()

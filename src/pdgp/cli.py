@@ -54,7 +54,7 @@ def _positive_float(text: str) -> float:
 
 
 def _noise_std(text: str):
-    return "shared" if text == "shared" else _positive_float(text)
+    return text if text in ("shared", "holdout") else _positive_float(text)
 
 
 def _subset(text: str):
@@ -160,12 +160,25 @@ def cmd_fit(args) -> int:
     if isinstance(args.subset, int) and args.subset > len(data):
         raise PdgpError(f"--subset {args.subset} is larger than the dataset ({len(data)} samples)")
     opts = {} if args.steps is None else {"n_steps": args.steps}
-    if args.noise_std is not None:
+    holdout = args.noise_std == "holdout"
+    if holdout and args.subset == "all":
+        raise PdgpError("--noise-std holdout needs samples outside the subset; --subset all leaves none")
+    if args.noise_std is not None and not holdout:
         opts["noise_std"] = args.noise_std
     if args.noise_floor is not None:
         opts["noise_floor"] = args.noise_floor
-    model = GPInverseDynamics(kernel=args.model, optimizer=args.optimizer, seed=args.seed, **opts).fit(
-        data, subset=args.subset)
+
+    def fit(subset, **extra):
+        return GPInverseDynamics(kernel=args.model, optimizer=args.optimizer, seed=args.seed,
+                                 **{**opts, **extra}).fit(data, subset=subset)
+
+    model = fit(args.subset)
+    if holdout:
+        from pdgp.evaluation import holdout_noise_std
+
+        noise = holdout_noise_std(model, data)
+        print("noise std held at the residual std outside the subset [N·m]: " + " ".join(f"{s:.3g}" for s in noise))
+        model = fit(model.subset_index_, noise_std=noise)
     status = 0
     if args.constraints != "none":
         margin = args.margin
@@ -321,8 +334,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="hyper-parameter optimisation steps: L-BFGS iterations (default 200) or Adam epochs (default 300)")
     p.add_argument("--optimizer", choices=list(OPTIMIZERS), default="lbfgs", help=OPTIMIZER_HELP)
     p.add_argument("--noise-std", type=_noise_std, default=None,
-                   help="known torque noise std in N·m, held fixed, or 'shared' (one learned std for "
-                        "all joints); default: one learned std per joint")
+                   help="known torque noise std in N·m, held fixed; 'shared' (one learned std for "
+                        "all joints); or 'holdout' (fit, then refit with each joint's std held at the "
+                        "residual std on the samples outside the subset); default: one learned std per joint")
     p.add_argument("--noise-floor", type=_nonnegative_float, default=None,
                    help="lower bound on a learned noise std in N·m (0: none); default: 1e-4 × the "
                         "largest per-joint torque std of the subset")
