@@ -1,6 +1,7 @@
 """Malformed inputs to every sub-command: exit code 2, one line on stderr, no traceback, and no
 partial output left behind."""
 
+import json
 import os
 import subprocess
 import sys
@@ -113,6 +114,10 @@ def _cases(d: Path):
         ["fit", "--data", good, "--noise-std", "nan", "--out", out_model],
         ["fit", "--data", good, "--noise-std", "holdout", "--subset", "all", "--out", out_model],
         ["fit", "--data", good, "--noise-std", "sometimes", "--out", out_model],
+        ["fit", "--data", good, "--constraints", "random:5", "--constraint-box", "limits", "--out", out_model],
+        ["fit", "--data", good, "--constraints", "random:5", "--constraint-box", "joints", "--out", out_model],
+        ["fit", "--data", f("three_joints.npz"), "--steps", "1", "--subset", "10", "--constraints", "random:5",
+         "--constraint-box", "limits", "--robot", "panda", "--out", out_model],
         ["fit", "--data", good, "--model", "rbf", "--constraints", "train", "--steps", "1", "--out", out_model],
         # evaluate
         ["evaluate", "--model", f("nope.npz"), "--data", good],
@@ -127,6 +132,7 @@ def _cases(d: Path):
         # verify
         ["verify", "--model", f("nope.npz")],
         ["verify", "--model", f("model.npz"), "--probe", "0"],
+        ["verify", "--model", f("model.npz"), "--box", "limits"],
         ["verify", "--model", good],
         # control
         ["control", "--model", f("nope.npz"), "--data", good],
@@ -269,3 +275,28 @@ def test_fit_holdout_noise_refits_with_the_residual_std(files, tmp_path, capsys)
     # with every sample in the fit there is nothing left to estimate the noise from
     assert main([*common[:-2], "--subset", "all", "--noise-std", "holdout", "--out", str(tmp_path / "x.npz")]) == 2
     assert not (tmp_path / "x.npz").exists()
+
+
+def test_fit_places_constraints_within_the_robot_limits(files, tmp_path, capsys):
+    """`--constraint-box limits --robot panda` draws the random constraint points over the Panda's
+    joint limits (beyond the training range), and `verify` then probes that box."""
+    from pdgp.model import load_model
+    from pdgp.robot import load_robot
+
+    out = tmp_path / "limits.npz"
+    # (with 20 samples M̂ ⪰ 1e-3·I over the Panda's whole range is infeasible: the solve says so)
+    assert main(["fit", "--data", str(files / "good.npz"), "--steps", "1", "--subset", "40", "--constraints",
+                 "random:30", "--constraint-box", "limits", "--robot", "panda", "--out", str(out)]) == 0
+    model, panda = load_model(out), load_robot("panda")
+    q = np.asarray(model.constraints_["q_points"])
+    assert np.all(q >= panda.lower) and np.all(q <= panda.upper)
+    lo, hi = model.training_range()
+    assert np.any((q < lo) | (q > hi))
+    np.testing.assert_array_equal(model.constraints_["box"]["upper"], panda.upper)
+    capsys.readouterr()
+    assert main(["verify", "--model", str(out), "--probe", "500", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    np.testing.assert_array_equal(report["probe_box"]["lower"], panda.lower)
+    assert report["constraint_points"] == 30
+    assert main(["verify", "--model", str(out), "--probe", "500", "--box", "train", "--json"]) == 0
+    np.testing.assert_array_equal(json.loads(capsys.readouterr().out)["probe_box"]["lower"], lo)

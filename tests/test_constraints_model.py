@@ -251,3 +251,47 @@ def test_adaptive_rejects_an_add_below_under_the_margin(model, below):
     with pytest.raises(PdgpError, match="add_below"):
         solve_adaptive(base, sm.maps_at, sm.lower, sm.upper, lambda pr, act: solve_sdp(pr), n_initial=2,
                        probe=100, max_rounds=1, add_below=below)
+
+
+def test_constraints_follow_the_box_they_are_given(model):
+    """`box` replaces the training range for random:N and adaptive, is recorded, and is what
+    `verify_model` probes by default."""
+    lo, hi = model.training_range()
+    half = (np.zeros(3), np.full(3, np.pi))
+    new, res = constrain(model, points="random:40", seed=3, box=half)
+    assert res.succeeded
+    q = np.asarray(new.constraints_["q_points"])
+    assert np.all(q >= 0) and np.all(q <= np.pi)
+    assert new.constraints_["box"] == {"lower": [0.0] * 3, "upper": [np.pi] * 3, "source": "given"}
+    plain, _ = constrain(model, points="random:40", seed=3)
+    assert plain.constraints_["box"]["source"] == "training range"
+    assert plain.constraints_["box"]["lower"] == list(lo)
+
+    wide = (lo - 1.0, hi + 1.0)
+    adaptive, res = constrain(model, points="adaptive", seed=0, box=wide,
+                              adaptive={"n_initial": 5, "probe": 20_000, "max_rounds": 15, "add_per_round": 5})
+    assert res.succeeded and adaptive.constraints_["adaptive"]["passed"]
+    qa = np.asarray(adaptive.constraints_["q_points"])
+    assert np.all(qa >= wide[0]) and np.all(qa <= wide[1])
+    assert np.any((qa < lo) | (qa > hi)), "points outside the training range, where the box reaches"
+    # an independent probe of the wide box agrees, and verify probes the recorded box
+    qs = random_points(20_000, *wide, seed=99)
+    assert np.min(probe_min_eigs(model.inertia_maps, adaptive.alpha_, qs)) > 0
+    rep = verify_model(adaptive, probe=2_000, seed=1)
+    np.testing.assert_allclose(rep["probe_box"]["lower"], wide[0])
+    assert rep["probe_min_eig"] > 0
+    narrow = verify_model(adaptive, probe=2_000, seed=1, box=half)
+    assert narrow["probe_box"]["upper"] == [np.pi] * 3
+
+
+@pytest.mark.parametrize("box", [
+    (np.zeros(2), np.ones(2)),                       # wrong joint count
+    (np.ones(3), np.ones(3)),                        # empty
+    (np.zeros(3), np.array([1.0, np.inf, 1.0])),    # not finite
+    np.zeros(3),                                     # not a pair
+])
+def test_constrain_rejects_a_bad_box(model, box):
+    with pytest.raises(PdgpError, match="box|lower"):
+        constrain(model, points="random:10", box=box)
+    with pytest.raises(PdgpError, match="box|lower"):
+        verify_model(model, probe=10, box=box)

@@ -296,3 +296,37 @@ def test_holdout_noise_refits_the_lip_model_with_the_data_s_noise(captured_proto
     assert lip.fit_info_["noise_fixed"]
     assert np.allclose(np.sqrt(lip.noise_variances()[:: lip.X_train_.shape[0]]), sigma)
     assert "refit_lip" in results["timings"]
+
+
+def test_constraint_box_limits_places_the_points_within_the_joint_limits(captured_protocol, monkeypatch, tmp_path):
+    import pdgp.constraints as constraints
+    from pdgp.robot import load_robot
+
+    seen = captured_protocol
+    assert main(["reproduce", "--quick", "--out", str(tmp_path)]) == 0
+    assert seen["config"].constraint_box == "train"
+    assert main(["reproduce", "--quick", "--out", str(tmp_path), "--constraint-box", "limits"]) == 0
+    assert seen["config"].constraint_box == "limits"
+    monkeypatch.undo()
+    out = tmp_path / "never"
+    with pytest.raises(PdgpError, match="constraint_box"):
+        reproduce(ReproduceConfig.quick_mode(constraint_box="joints"), out, progress=False, log=lambda *_: None)
+    assert not out.exists()
+
+    # the constrained fits get the robot's joint limits as their box (stopped at the first one)
+    boxes = []
+
+    class Stop(Exception):
+        pass
+
+    def fake_constrain(model, points, box=None, **_):
+        boxes.append(box)
+        raise Stop
+
+    monkeypatch.setattr(constraints, "constrain", fake_constrain)
+    tiny = {**TINY, "n_control": 1, "constraint_box": "limits"}
+    with pytest.raises(Stop):
+        reproduce(ReproduceConfig.quick_mode(**tiny), tmp_path / "limits", progress=False, log=lambda *_: None)
+    panda = load_robot("panda")
+    np.testing.assert_array_equal(boxes[0][0], panda.lower)
+    np.testing.assert_array_equal(boxes[0][1], panda.upper)

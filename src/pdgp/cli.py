@@ -144,6 +144,27 @@ def _write_json_atomic(path, obj) -> None:
     write_atomically(path, lambda fh: fh.write(json.dumps(obj, indent=1).encode("utf-8")))
 
 
+BOX_HELP = ("train: the training range of each joint; limits: the joint limits of --robot (M ⪰ margin·I "
+            "asked over the robot's whole range)")
+
+
+def _check_box_choice(choice, robot, flag: str) -> None:
+    from pdgp.errors import PdgpError
+
+    if choice == "limits" and robot is None:
+        raise PdgpError(f"{flag} limits needs --robot (the robot whose joint limits bound the box)")
+
+
+def _box_of_choice(choice, robot):
+    """None (the model's training range) or the (lower, upper) joint limits of the named robot."""
+    if choice != "limits":
+        return None
+    from pdgp.robot import load_robot
+
+    r = load_robot(robot)
+    return r.lower.copy(), r.upper.copy()
+
+
 def cmd_fit(args) -> int:
     from pdgp.constraints import constrain
     from pdgp.data import load_dataset
@@ -156,7 +177,11 @@ def cmd_fit(args) -> int:
 
     if args.constraints != "none" and args.model not in LIP_KERNELS:
         raise PdgpError("--constraints needs --model lip or lip-chain (the RBF inertia is not symmetric)")
+    _check_box_choice(args.constraint_box, args.robot, "--constraint-box")
     data = load_dataset(args.data)
+    box = _box_of_choice(args.constraint_box, args.robot)
+    if box is not None and box[0].size != data.n_joints:
+        raise PdgpError(f"--constraint-box limits: --robot {args.robot} has {box[0].size} joints, the data {data.n_joints}")
     if isinstance(args.subset, int) and args.subset > len(data):
         raise PdgpError(f"--subset {args.subset} is larger than the dataset ({len(data)} samples)")
     opts = {} if args.steps is None else {"n_steps": args.steps}
@@ -191,7 +216,8 @@ def cmd_fit(args) -> int:
             # unset options keep the library's defaults (pdgp.constraints.points)
             copts.update({k: v for k, v in (("adaptive_rounds", args.adaptive_rounds), ("probe", args.probe))
                           if v is not None})
-        model, result = constrain(model, points=args.constraints, solver=args.solver, seed=args.seed, **copts)
+        model, result = constrain(model, points=args.constraints, solver=args.solver, seed=args.seed,
+                                  box=box, **copts)
         info = result.to_dict()
         print(f"constraints {args.constraints} ({args.solver}): {info['status']}, objective {info['objective_before']:.6g} -> "
               f"{info['objective_after']:.6g}, max violation {info['max_violation']:.3g}, {info['wall_time_s']:.2f} s")
@@ -231,7 +257,11 @@ def cmd_verify(args) -> int:
     from pdgp.constraints import verify_model
     from pdgp.model import load_model
 
-    report = verify_model(load_model(args.model), probe=args.probe, seed=args.seed)
+    _check_box_choice(args.box, args.robot, "--box")
+    model = load_model(args.model)
+    # --box train means the training range even for a model constrained over another box
+    box = model.training_range() if args.box == "train" else _box_of_choice(args.box, args.robot)
+    report = verify_model(model, probe=args.probe, seed=args.seed, box=box)
     _print_json(report) if args.json else print("\n".join(f"{k}: {v}" for k, v in report.items()))
     return 0
 
@@ -270,7 +300,7 @@ def cmd_reproduce(args) -> int:
     # unset options keep ReproduceConfig's (or quick mode's) values
     overrides = {k: v for k, v in (("subset", args.subset), ("control_omega", args.omega)) if v is not None}
     config = make(seed=args.seed, jobs=args.jobs, robot=args.robot, margin=args.margin, n_train=args.n_train,
-                  kernel=args.kernel, known_noise=args.known_noise,
+                  kernel=args.kernel, known_noise=args.known_noise, constraint_box=args.constraint_box,
                   holdout_noise=args.holdout_noise, **overrides).with_optimizer(args.optimizer, args.steps)
     results = reproduce(config, args.out)
     print(f"wrote {args.out}/results.json, report.md, nmse.png, min_eig.png, tracking.png "
@@ -293,6 +323,7 @@ OMEGA_HELP = "control bandwidth ω in rad/s: gains K_P = ω², K_D = 2ω on ever
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from pdgp.experiments import CONSTRAINT_BOXES
     from pdgp.model import KERNELS, LIP_KERNELS, OPTIMIZERS  # jax is imported with the pdgp package anyway
 
     parser = _Parser(prog="pdgp", description="Physically consistent GP inverse dynamics for robot arms.")
@@ -348,8 +379,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --constraints adaptive: placement rounds at most (default 40, as pdgp reproduce)")
     p.add_argument("--probe", type=_positive_int, default=None,
                    help="with --constraints adaptive: random configurations a pass is claimed on (default 100000)")
+    p.add_argument("--constraint-box", choices=list(CONSTRAINT_BOXES), default="train",
+                   help="where random:N draws and adaptive searches; " + BOX_HELP + " (default train)")
     p.add_argument("--robot", choices=list(ROBOT_NAMES), default=None,
-                   help="the robot the data come from; sets the default --margin")
+                   help="the robot the data come from; sets the default --margin and the limits of "
+                        "--constraint-box limits")
     p.add_argument("--out", required=True, help="model file to write")
     p.set_defaults(func=cmd_fit)
 
@@ -363,6 +397,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", required=True)
     p.add_argument("--probe", type=_positive_int, default=100_000)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--box", choices=list(CONSTRAINT_BOXES), default=None,
+                   help="the box to probe; " + BOX_HELP + " (default: the box the model's constraints were "
+                        "placed in, else train)")
+    p.add_argument("--robot", choices=list(ROBOT_NAMES), default=None, help="the robot of --box limits")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_verify)
 
@@ -398,6 +436,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--holdout-noise", action="store_true",
                    help="refit the LIP-family model with its noise std held at the residual std on the "
                         "training samples outside the subset (a noise estimate from the data)")
+    p.add_argument("--constraint-box", choices=list(CONSTRAINT_BOXES), default="train",
+                   help="where random:N draws and adaptive searches; train: the training range of each "
+                        "joint (default); limits: the robot's joint limits")
     p.add_argument("--steps", type=_positive_int, default=None,
                    help="hyper-parameter optimisation steps per round: L-BFGS iterations (default 100; 20 with "
                         "--quick) or Adam epochs (default 1000)")

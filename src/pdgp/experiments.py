@@ -25,6 +25,9 @@ LIP_FAMILY_KERNELS = ("lip", "lip-chain")
 #: hyper-parameter optimisers (pdgp.model.OPTIMIZERS, spelled out for the same reason)
 OPTIMIZERS = ("lbfgs", "adam")
 
+#: where constraint points are drawn and searched: the training range or the robot's joint limits
+CONSTRAINT_BOXES = ("train", "limits")
+
 
 def _check_optimizer(optimizer: str) -> None:
     if optimizer not in OPTIMIZERS:
@@ -70,6 +73,9 @@ class ReproduceConfig:
     # outside the subset (pdgp.evaluation.holdout_noise_std of the first fit): a noise from the data
     holdout_noise: bool = False
     constraint_sets: tuple = ("train", "random:200", "random:400", "adaptive")
+    # where random:N draws and adaptive searches: "train" (the training range of each joint, the
+    # paper's region) or "limits" (the robot's joint limits: M̂ ⪰ εI asked over its whole range)
+    constraint_box: str = "train"
     solver: str = "sdp"
     # None: the robot's inertia_margin (about a fifth of its true λ_min(M)), else the solver's default
     margin: float | None = None
@@ -236,6 +242,9 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
         raise PdgpError(f"kernel must be one of {LIP_FAMILY_KERNELS}, got {config.kernel!r}")
     ccfg = ControlConfig.from_bandwidth(config.control_omega, n_joints=robot.n_joints)  # so does a bad ω
     _check_optimizer(config.optimizer)
+    if config.constraint_box not in CONSTRAINT_BOXES:
+        raise PdgpError(f"constraint_box must be one of {CONSTRAINT_BOXES}, got {config.constraint_box!r}")
+    box = (robot.lower.copy(), robot.upper.copy()) if config.constraint_box == "limits" else None
     if config.known_noise and config.holdout_noise:
         raise PdgpError("known_noise and holdout_noise exclude each other (two sources for one noise)")
     if config.known_noise and not config.noise > 0:
@@ -296,7 +305,8 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
             if config.margin is not None:
                 opts["margin"] = config.margin
             try:
-                model_c, result = constrain(models[config.kernel], points=points, solver=config.solver, seed=config.seed, **opts)
+                model_c, result = constrain(models[config.kernel], points=points, solver=config.solver, seed=config.seed,
+                                            box=box, **opts)
             except PdgpError as exc:
                 # Recorded, and the experiment goes on without this model.
                 constraint_results[name] = {"status": "failed", "succeeded": False, "solver": config.solver,

@@ -8,7 +8,7 @@ import numpy as np
 import scipy.linalg
 
 from pdgp.constraints.ipopt import solve_ipopt
-from pdgp.constraints.points import AdaptiveReport, random_points, solve_adaptive
+from pdgp.constraints.points import AdaptiveReport, constraint_box, random_points, solve_adaptive
 from pdgp.constraints.problem import DEFAULT_MARGIN, Problem, make_problem
 from pdgp.constraints.result import ConstraintResult
 from pdgp.constraints.sdp import solve_sdp
@@ -54,11 +54,12 @@ def _failed_result(problem: Problem, solver: str, message: str, wall_time: float
     )
 
 
-def parse_points(points, model_or_box, seed: int = 0):
+def parse_points(points, model_or_box, seed: int = 0, box=None):
     """Resolve a points spec to an array (N, n), or the string "adaptive".
 
     ``points``: "train", "random:N", "adaptive" or an array (N, n). ``model_or_box``: a model
-    (training configurations and range) or a tuple (train_q, lower, upper).
+    (training configurations and range) or a tuple (train_q, lower, upper). ``box``: (lower,
+    upper) for "random:N" instead of the training range.
     """
     if isinstance(points, str):
         if points == "adaptive":
@@ -73,7 +74,7 @@ def parse_points(points, model_or_box, seed: int = 0):
                 raise PdgpError(f"points: expected 'random:N' with an integer N, got {points!r}") from None
             if count <= 0:
                 raise PdgpError(f"points: expected N > 0 in 'random:N', got {points!r}")
-            lower, upper = _box_of(model_or_box)
+            lower, upper = _box_of(model_or_box) if box is None else box
             return random_points(count, lower, upper, seed)
         raise PdgpError(f"points: expected 'train', 'random:N', 'adaptive' or an array (N, n), got {points!r}")
     arr = np.asarray(points, dtype=float)
@@ -109,6 +110,7 @@ def constrain(
     solver: str = "sdp",
     margin: float = DEFAULT_MARGIN,
     seed: int = 0,
+    box=None,
     **opts,
 ):
     """Constrained coefficients for a fitted GP model: M̂(q_r) ⪰ εI at the constraint points.
@@ -129,6 +131,10 @@ def constrain(
         solver: "sdp" (exact, default), "ipopt-minors" or "ipopt-eig".
         margin: ε in M̂ ⪰ εI (inertia units; default `DEFAULT_MARGIN`).
         seed: seed for random and adaptive points.
+        box: (lower (n,), upper (n,)), the configurations "random:N" draws from and "adaptive"
+            searches; default the model's training range. A robot's joint limits
+            (``(robot.lower, robot.upper)``) ask for M̂ ⪰ εI over its whole range. Recorded in the
+            info dict under ``box``; `verify_model` probes it.
         opts: solver options (see `solve_sdp` / `solve_ipopt`).
 
     Returns:
@@ -145,8 +151,9 @@ def constrain(
             adaptive_opts[key] = opts.pop(key)
     if "adaptive_rounds" in opts:
         adaptive_opts["max_rounds"] = opts.pop("adaptive_rounds")
-    spec = parse_points(points, model, seed)
     n = int(model.n_joints)
+    lower, upper = constraint_box(model, box)
+    spec = parse_points(points, model, seed, box=(lower, upper))
     base = make_problem(
         model.gram(), model.targets(), model.noise_variances(),
         np.zeros((0, n, n, np.asarray(model.alpha_unconstrained_).size)), margin,
@@ -161,8 +168,6 @@ def constrain(
     report: AdaptiveReport | None = None
     asymmetry = 0.0
     if isinstance(spec, str):
-        lower, upper = model.training_range()
-
         def run(problem, active):
             return solve(problem, solver, initial_active=active, **opts)
 
@@ -185,6 +190,8 @@ def constrain(
         "solver": solver,
         "margin": float(margin),
         "seed": int(seed),
+        "box": {"lower": lower.tolist(), "upper": upper.tolist(),
+                "source": "training range" if box is None else "given"},
         "result": result.to_dict(),
     }
     if report is not None:

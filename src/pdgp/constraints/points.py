@@ -325,18 +325,42 @@ def _dedupe(cands: np.ndarray, existing: np.ndarray, tol: float) -> np.ndarray:
     return cands[keep]
 
 
-def verify_model(model, probe: int = 100_000, seed: int = 0, chunk: int = 4096) -> dict[str, Any]:
-    """λ_min of a model's M̂ over a seeded random probe of its training range and over its
-    constraint points (``model.constraints_["q_points"]`` when constrained).
+def constraint_box(model, box=None) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) of a box of configurations for `model`: ``box`` checked against the model's
+    joint count, or the model's training range when ``box`` is None."""
+    if box is None:
+        lower, upper = model.training_range()
+        return np.asarray(lower, dtype=float), np.asarray(upper, dtype=float)
+    try:
+        lower, upper = box
+    except (TypeError, ValueError):
+        raise PdgpError("box: expected a pair (lower, upper) of arrays (n,)") from None
+    lo, hi = _box(lower, upper)
+    n = int(model.n_joints)
+    if lo.shape != (n,):
+        raise PdgpError(f"box: expected lower and upper of shape ({n},), got {lo.shape}")
+    if not np.all(hi > lo):
+        raise PdgpError("box: expected lower < upper in every joint")
+    return lo, hi
 
-    Uses ``model.inertia(q)`` (Q, n, n). Returns a JSON-serialisable dict.
+
+def verify_model(model, probe: int = 100_000, seed: int = 0, chunk: int = 4096, box=None) -> dict[str, Any]:
+    """λ_min of a model's M̂ over a seeded random probe of a box and over its constraint points
+    (``model.constraints_["q_points"]`` when constrained).
+
+    The box is ``box`` (lower, upper) when given, else the one the model's constraints were
+    placed in (``constraints_["box"]``), else its training range. Uses ``model.inertia(q)``
+    (Q, n, n). Returns a JSON-serialisable dict.
     """
     if not isinstance(probe, (int, np.integer)) or probe <= 0:
         raise PdgpError(f"probe: expected a positive integer, got {probe!r}")
-    lower, upper = model.training_range()
+    info = dict(getattr(model, "constraints_", None) or {})
+    recorded = info.get("box")
+    if box is None and recorded:
+        box = (recorded["lower"], recorded["upper"])
+    lower, upper = constraint_box(model, box)
     qs = random_points(int(probe), lower, upper, seed)
     vals = probe_min_eigs(None, None, qs, chunk, inertia=model.inertia)
-    info = dict(getattr(model, "constraints_", None) or {})
     margin = float(info.get("margin", 0.0))
     worst = int(np.argmin(vals))
     report: dict[str, Any] = {
@@ -344,6 +368,7 @@ def verify_model(model, probe: int = 100_000, seed: int = 0, chunk: int = 4096) 
         "probe_seed": int(seed),
         "probe_min_eig": float(vals[worst]),
         "probe_worst_q": [float(v) for v in qs[worst]],
+        "probe_box": {"lower": lower.tolist(), "upper": upper.tolist()},
         "probe_nonpositive": int(np.count_nonzero(vals <= 0)),
         "probe_below_margin": int(np.count_nonzero(vals < margin)),
         "margin": margin,
