@@ -58,6 +58,7 @@ def test_reproduce_writes_report_and_figures(runs):
     assert on_disk["control"]["true"]["succeeded"] == on_disk["control"]["true"]["total"] == 2
     report = (out / "report.md").read_text()
     assert "| lip-c-20 |" in report and "Software versions" in report
+    assert "adaptive points searched, in the training range of each joint" in report
     for name, c in on_disk["constraints"].items():
         assert (f"| {name} | not evaluated" in report) != c["succeeded"]
     assert all(v >= 0 for v in on_disk["timings"].values())
