@@ -293,7 +293,7 @@ def test_fit_places_constraints_within_the_robot_limits(files, tmp_path, capsys)
     lo, hi = model.training_range()
     assert np.any((q < lo) | (q > hi))
     np.testing.assert_array_equal(model.constraints_["box"]["upper"], panda.upper)
-    capsys.readouterr()
+    assert "constraints random:30 within panda's joint limits (sdp): converged" in capsys.readouterr().out
     assert main(["verify", "--model", str(out), "--probe", "500", "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     np.testing.assert_array_equal(report["probe_box"]["lower"], panda.lower)

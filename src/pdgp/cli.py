@@ -219,7 +219,9 @@ def cmd_fit(args) -> int:
         model, result = constrain(model, points=args.constraints, solver=args.solver, seed=args.seed,
                                   box=box, **copts)
         info = result.to_dict()
-        print(f"constraints {args.constraints} ({args.solver}): {info['status']}, objective {info['objective_before']:.6g} -> "
+        where = "" if args.constraints == "train" else (
+            f" within {args.robot}'s joint limits" if box is not None else " in the training range")
+        print(f"constraints {args.constraints}{where} ({args.solver}): {info['status']}, objective {info['objective_before']:.6g} -> "
               f"{info['objective_after']:.6g}, max violation {info['max_violation']:.3g}, {info['wall_time_s']:.2f} s")
         if not result.succeeded:
             print(f"pdgp: constrained solve did not converge (status {info['status']}); no model written", file=sys.stderr)
