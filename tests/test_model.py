@@ -351,3 +351,17 @@ def test_holdout_noise_std_recovers_the_noise_of_the_unused_samples(lip, data):
         holdout_noise_std(lip, data[0])  # fitted on every sample
     with pytest.raises(PdgpError, match="training set"):
         holdout_noise_std(model, data[1])
+
+
+def test_refit_keeps_the_settings_and_the_subset(data):
+    """`refit` with no change repeats the fit exactly; with a change it applies only that."""
+    model = GPInverseDynamics("lip", n_steps=3, progress=False, seed=2).fit(data[0], subset=30)
+    again = model.refit(data[0])
+    np.testing.assert_array_equal(again.subset_index_, model.subset_index_)
+    np.testing.assert_array_equal(again.params_, model.params_)
+    held = model.refit(data[0], noise_std=[0.02, 0.05])
+    np.testing.assert_array_equal(held.subset_index_, model.subset_index_)
+    np.testing.assert_allclose(held.hyperparameters["noise_std"], [0.02, 0.05], rtol=1e-12)
+    assert (held.n_steps, held.seed, held.optimizer) == (3, 2, "lbfgs")
+    with pytest.raises(PdgpError, match="fit"):
+        GPInverseDynamics("lip").refit(data[0])

@@ -148,21 +148,15 @@ BOX_HELP = ("train: the training range of each joint; limits: the joint limits o
             "asked over the robot's whole range)")
 
 
-def _check_box_choice(choice, robot, flag: str) -> None:
+def _box_of_choice(choice, robot, flag: str):
+    """None (the model's training range) or the (lower, upper) joint limits of the named robot."""
     from pdgp.errors import PdgpError
+    from pdgp.experiments import constraint_box_of
+    from pdgp.robot import load_robot
 
     if choice == "limits" and robot is None:
         raise PdgpError(f"{flag} limits needs --robot (the robot whose joint limits bound the box)")
-
-
-def _box_of_choice(choice, robot):
-    """None (the model's training range) or the (lower, upper) joint limits of the named robot."""
-    if choice != "limits":
-        return None
-    from pdgp.robot import load_robot
-
-    r = load_robot(robot)
-    return r.lower.copy(), r.upper.copy()
+    return constraint_box_of(choice, load_robot(robot)) if choice == "limits" else None
 
 
 def cmd_fit(args) -> int:
@@ -177,9 +171,8 @@ def cmd_fit(args) -> int:
 
     if args.constraints != "none" and args.model not in LIP_KERNELS:
         raise PdgpError("--constraints needs --model lip or lip-chain (the RBF inertia is not symmetric)")
-    _check_box_choice(args.constraint_box, args.robot, "--constraint-box")
+    box = _box_of_choice(args.constraint_box, args.robot, "--constraint-box")
     data = load_dataset(args.data)
-    box = _box_of_choice(args.constraint_box, args.robot)
     if box is not None and box[0].size != data.n_joints:
         raise PdgpError(f"--constraint-box limits: --robot {args.robot} has {box[0].size} joints, the data {data.n_joints}")
     if isinstance(args.subset, int) and args.subset > len(data):
@@ -192,18 +185,14 @@ def cmd_fit(args) -> int:
         opts["noise_std"] = args.noise_std
     if args.noise_floor is not None:
         opts["noise_floor"] = args.noise_floor
-
-    def fit(subset, **extra):
-        return GPInverseDynamics(kernel=args.model, optimizer=args.optimizer, seed=args.seed,
-                                 **{**opts, **extra}).fit(data, subset=subset)
-
-    model = fit(args.subset)
+    model = GPInverseDynamics(kernel=args.model, optimizer=args.optimizer, seed=args.seed, **opts).fit(
+        data, subset=args.subset)
     if holdout:
         from pdgp.evaluation import holdout_noise_std
 
         noise = holdout_noise_std(model, data)
         print("noise std held at the residual std outside the subset [N·m]: " + " ".join(f"{s:.3g}" for s in noise))
-        model = fit(model.subset_index_, noise_std=noise)
+        model = model.refit(data, noise_std=noise)
     status = 0
     if args.constraints != "none":
         margin = args.margin
@@ -259,10 +248,10 @@ def cmd_verify(args) -> int:
     from pdgp.constraints import verify_model
     from pdgp.model import load_model
 
-    _check_box_choice(args.box, args.robot, "--box")
+    box = _box_of_choice(args.box, args.robot, "--box")
     model = load_model(args.model)
-    # --box train means the training range even for a model constrained over another box
-    box = model.training_range() if args.box == "train" else _box_of_choice(args.box, args.robot)
+    if args.box == "train":  # the training range even for a model constrained over another box
+        box = model.training_range()
     report = verify_model(model, probe=args.probe, seed=args.seed, box=box)
     _print_json(report) if args.json else print("\n".join(f"{k}: {v}" for k, v in report.items()))
     return 0

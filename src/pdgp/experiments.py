@@ -29,6 +29,14 @@ OPTIMIZERS = ("lbfgs", "adam")
 CONSTRAINT_BOXES = ("train", "limits")
 
 
+def constraint_box_of(choice: str, robot):
+    """The box of a CONSTRAINT_BOXES choice for `pdgp.constraints.constrain`: None for "train"
+    (the model's training range), the robot's (lower, upper) joint limits for "limits"."""
+    if choice not in CONSTRAINT_BOXES:
+        raise PdgpError(f"constraint_box must be one of {CONSTRAINT_BOXES}, got {choice!r}")
+    return (robot.lower.copy(), robot.upper.copy()) if choice == "limits" else None
+
+
 def _check_optimizer(optimizer: str) -> None:
     if optimizer not in OPTIMIZERS:
         raise PdgpError(f"optimizer must be one of {OPTIMIZERS}, got {optimizer!r}")
@@ -242,9 +250,7 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
         raise PdgpError(f"kernel must be one of {LIP_FAMILY_KERNELS}, got {config.kernel!r}")
     ccfg = ControlConfig.from_bandwidth(config.control_omega, n_joints=robot.n_joints)  # so does a bad ω
     _check_optimizer(config.optimizer)
-    if config.constraint_box not in CONSTRAINT_BOXES:
-        raise PdgpError(f"constraint_box must be one of {CONSTRAINT_BOXES}, got {config.constraint_box!r}")
-    box = (robot.lower.copy(), robot.upper.copy()) if config.constraint_box == "limits" else None
+    box = constraint_box_of(config.constraint_box, robot)
     if config.known_noise and config.holdout_noise:
         raise PdgpError("known_noise and holdout_noise exclude each other (two sources for one noise)")
     if config.known_noise and not config.noise > 0:
@@ -276,22 +282,18 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
     fit_opts = {} if config.train_steps is None else {"n_steps": config.train_steps}
     if config.known_noise:
         fit_opts["noise_std"] = config.noise
-
-    def fit(kind, **extra):
-        return GPInverseDynamics(kernel=kind, optimizer=config.optimizer, seed=config.seed, progress=progress,
-                                 **{**fit_opts, **extra}).fit(train, subset=subset_index)
-
     for kind in ("rbf", config.kernel):
         with clock.stage(f"fit_{kind}"):
             log(f"fitting {kind}: hyper-parameters by marginal likelihood")
-            models[kind] = fit(kind)
+            models[kind] = GPInverseDynamics(kernel=kind, optimizer=config.optimizer, seed=config.seed,
+                                             progress=progress, **fit_opts).fit(train, subset=subset_index)
     noise_holdout = None
     if config.holdout_noise:
         with clock.stage(f"refit_{config.kernel}"):
             noise_holdout = holdout_noise_std(models[config.kernel], train)
             log(f"refitting {config.kernel} with its noise std held at the held-out residual std "
                 f"({', '.join(f'{s:.3g}' for s in noise_holdout)} N·m)")
-            models[config.kernel] = fit(config.kernel, noise_std=noise_holdout)
+            models[config.kernel] = models[config.kernel].refit(train, noise_std=noise_holdout)
 
     for points in config.constraint_sets:
         name = constrained_name(points, config.kernel)

@@ -709,6 +709,16 @@ class GPInverseDynamics:
         return {"lengthscales": np.exp(np.asarray(log_ls)), "signal_variance": np.exp(np.asarray(log_var)),
                 "noise_std": np.exp(np.asarray(log_noise))}
 
+    def refit(self, dataset, **changes) -> "GPInverseDynamics":
+        """A new estimator with this one's settings, ``changes`` applied (e.g. ``noise_std=``),
+        fitted on ``dataset`` with this fit's subset (``subset_index_``): the same samples, so
+        only the changed settings differ between the two fits."""
+        self._require_fit()
+        settings = {"optimizer": self.optimizer, "n_steps": self.n_steps, "learning_rate": self.learning_rate,
+                    "batch_size": self.batch_size, "seed": self.seed, "progress": self.progress,
+                    "subset_kernel": self.subset_kernel, "noise_std": self.noise_std, "noise_floor": self.noise_floor}
+        return GPInverseDynamics(self.kernel, **{**settings, **changes}).fit(dataset, subset=self.subset_index_)
+
     def with_alpha(self, alpha, constraints_info: dict):
         """A NEW fitted estimator with the same hyper-parameters and training set that uses
         ``alpha`` (P,) for every prediction, and records ``constraints_info`` (saved in the file)."""
