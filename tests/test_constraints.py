@@ -24,7 +24,7 @@ from pdgp.constraints import (
     solve_sdp,
 )
 from pdgp.constraints._linalg import apply_maps, quadratic_forms, smat, svec, svec_congruence, sym_kron
-from pdgp.constraints.problem import objective_increment, whiten
+from pdgp.constraints.problem import MapStore, objective_increment, whiten
 from pdgp.constraints.synthetic import make_synthetic
 from pdgp.errors import PdgpError
 
@@ -279,6 +279,38 @@ def test_asymmetric_maps_are_symmetrised_and_reported():
     asym = make_problem(pr.gram, pr.targets, pr.noise, pr.maps + skew, pr.margin)
     assert asym.asymmetry > 0
     np.testing.assert_allclose(asym.maps, pr.maps, atol=1e-15)
+
+
+def test_map_store_appends_what_make_problem_would_build():
+    """Adaptive placement grows its maps in a MapStore: block by block it must give the same
+    problem as validating the concatenation at once, and views handed out must survive growth."""
+    sm, pr = _problem()
+    rng = np.random.default_rng(6)
+    skew = rng.standard_normal(pr.maps.shape) * 1e-3
+    skew[:30] = 0.0  # only the last blocks asymmetric: the store's running maxima must find them
+    raw = pr.maps + skew - np.swapaxes(skew, 1, 2)
+    whole = make_problem(pr.gram, pr.targets, pr.noise, raw, pr.margin)
+    store = MapStore(raw[:3])
+    first = store.maps
+    kept = first.copy()
+    for start in range(3, raw.shape[0], 7):  # several growths of the storage
+        store.append(raw[start:start + 7])
+    np.testing.assert_array_equal(first, kept)
+    grown = pr.with_maps(store)
+    np.testing.assert_array_equal(grown.maps, whole.maps)
+    assert grown.asymmetry == whole.asymmetry > 0
+    assert grown.cache is pr.cache
+    np.testing.assert_array_equal(solve_sdp(grown).alpha, solve_sdp(whole.with_cache(pr.cache)).alpha)
+    with pytest.raises(PdgpError, match="finite"):
+        store.append(np.full((1,) + raw.shape[1:], np.nan))
+    with pytest.raises(PdgpError, match="shape"):
+        store.append(raw[:1, ..., :-1])
+    with pytest.raises(PdgpError, match="joints"):
+        MapStore(raw[:2, :2, :2]).append(raw[:1])
+    other = make_problem(pr.gram[:-1, :-1], pr.targets[:-1], pr.noise[:-1], raw[:0, ..., :-1])
+    with pytest.raises(PdgpError, match="blocks"):
+        other.with_maps(store)
+    assert store.maps.shape == raw.shape  # a refused block leaves the store as it was
 
 
 # ---------------------------------------------------------------- failures are never successes

@@ -44,7 +44,7 @@ import numpy as np
 import scipy.optimize
 
 from pdgp.constraints._linalg import apply_maps, min_eigs
-from pdgp.constraints.problem import Problem
+from pdgp.constraints.problem import MapStore, Problem
 from pdgp.constraints.result import ConstraintResult
 from pdgp.errors import PdgpError
 
@@ -233,7 +233,7 @@ def solve_adaptive(
     passed = False
     same_point = 1e-9 * float(np.max(hi - lo) or 1.0)  # max-norm distance of a duplicate
     # a round adds a few dozen points to hundreds: only the new points' maps are computed
-    maps = np.asarray(maps_at(pts))
+    maps = MapStore(np.asarray(maps_at(pts)))
     while True:
         rounds += 1
         t0 = time.perf_counter()
@@ -288,7 +288,7 @@ def solve_adaptive(
         if new.shape[0] == 0:
             break
         pts = np.concatenate([pts, new])
-        maps = np.concatenate([maps, np.asarray(maps_at(new))])
+        maps.append(np.asarray(maps_at(new)))
         added += new.shape[0]
     report = AdaptiveReport(passed, rounds, added, int(pts.shape[0]), int(probed), final_min, accept, history)
     return result, pts, report

@@ -100,12 +100,88 @@ class Problem:
         owns: pass a model's, to share its whitening; pass ``{}`` for a cold start)."""
         return dataclasses.replace(self, cache=cache)
 
-    def with_maps(self, maps: np.ndarray) -> "Problem":
-        """The same objective with other constraint maps (new points); α* is reused."""
+    def with_maps(self, maps) -> "Problem":
+        """The same objective with other constraint maps (new points); α* is reused.
+
+        ``maps`` is an array (validated here) or a `MapStore`, whose blocks were validated as
+        they were appended: adaptive placement grows its maps round by round, and re-checking
+        every block each round cost more than its solves (135 s of 337 s on the Panda model).
+        """
+        if isinstance(maps, MapStore):
+            if (maps.n_joints, maps.n_params) != (self.n_joints, self.n_params):
+                raise PdgpError(f"maps: expected blocks (n, n, {self.n_params}) of this problem, "
+                                f"got ({maps.n_joints}, {maps.n_joints}, {maps.n_params})")
+            return dataclasses.replace(self, maps=maps.maps, asymmetry=maps.asymmetry)
         new = make_problem(self.gram, self.targets, self.noise, maps, self.margin, self.alpha_star,
                            _validated=True)
         object.__setattr__(new, "cache", self.cache)
         return new
+
+
+def _symmetric_maps(a: np.ndarray, p: int) -> tuple[np.ndarray, float, float]:
+    """Checked, symmetrised maps: (0.5 (A + Aᵀ), max |A|, max |A − Aᵀ|), a chunk of blocks at a
+    time so that no temporary is as large as the maps (650 MB for 950 Panda blocks)."""
+    if a.ndim != 4 or a.shape[1] != a.shape[2] or a.shape[3] != p:
+        raise PdgpError(f"maps: expected shape (N_c, n, n, {p}), got {a.shape}")
+    top = 0.0
+    diff = 0.0
+    out = a
+    step = max(1, (1 << 22) // max(1, int(np.prod(a.shape[1:]))))
+    for start in range(0, a.shape[0], step):
+        blk = a[start:start + step]
+        if not np.all(np.isfinite(blk)):
+            raise PdgpError("gram, targets and maps must be finite")
+        blk_t = np.swapaxes(blk, 1, 2)
+        top = max(top, float(np.max(np.abs(blk))))
+        d = float(np.max(np.abs(blk - blk_t)))
+        if d > 0:
+            if out is a:
+                out = a.copy()
+            out[start:start + step] = 0.5 * (blk + blk_t)
+        diff = max(diff, d)
+    return out, top, diff
+
+
+class MapStore:
+    """Constraint maps (N_c, n, n, P) that grow by whole blocks: each appended block is checked
+    and symmetrised once, and the storage grows geometrically, so a round of adaptive placement
+    neither re-checks nor copies the blocks of the rounds before it. ``maps`` is a view of the
+    first N_c blocks; a view handed out stays valid (growing allocates new storage)."""
+
+    def __init__(self, maps: np.ndarray):
+        a = np.asarray(maps, dtype=float)
+        if a.ndim != 4 or a.shape[1] != a.shape[2]:
+            raise PdgpError(f"maps: expected shape (N_c, n, n, P), got {a.shape}")
+        self.n_joints, self.n_params = a.shape[1], a.shape[3]
+        self._buf = np.empty((0,) + a.shape[1:])
+        self._n = 0
+        self._top = 0.0
+        self._diff = 0.0
+        self.append(a)
+
+    def append(self, new: np.ndarray) -> None:
+        """Append blocks (k, n, n, P), checked and symmetrised like `make_problem`'s."""
+        sym, top, diff = _symmetric_maps(np.asarray(new, dtype=float), self.n_params)
+        if sym.shape[1] != self.n_joints:
+            raise PdgpError(f"maps: expected blocks of {self.n_joints} joints, got {sym.shape[1]}")
+        need = self._n + sym.shape[0]
+        if need > self._buf.shape[0]:
+            grown = np.empty((max(need, int(1.5 * self._buf.shape[0])),) + self._buf.shape[1:])
+            grown[: self._n] = self._buf[: self._n]
+            self._buf = grown
+        self._buf[self._n:need] = sym
+        self._n = need
+        self._top = max(self._top, top)
+        self._diff = max(self._diff, diff)
+
+    @property
+    def maps(self) -> np.ndarray:
+        return self._buf[: self._n]
+
+    @property
+    def asymmetry(self) -> float:
+        """max |A − Aᵀ| / max |A| over every block appended (as `Problem.asymmetry`)."""
+        return self._diff / self._top if self._top > 0 else 0.0
 
 
 def make_problem(
@@ -143,14 +219,12 @@ def make_problem(
         raise PdgpError(f"maps: expected shape (N_c, n, n, {p}), got {a.shape}")
     if not (np.isfinite(margin) and margin >= 0):
         raise PdgpError(f"margin: expected a finite number >= 0, got {margin!r}")
-    if not (np.all(np.isfinite(k)) and np.all(np.isfinite(y)) and np.all(np.isfinite(a))):
+    if not (np.all(np.isfinite(k)) and np.all(np.isfinite(y))):
         raise PdgpError("gram, targets and maps must be finite")
     if not _validated:
         k = 0.5 * (k + k.T)
-    a_t = np.swapaxes(a, 1, 2)
-    top = float(np.max(np.abs(a))) if a.size else 0.0
-    asym = float(np.max(np.abs(a - a_t))) / top if top > 0 else 0.0
-    a = 0.5 * (a + a_t) if asym > 0 else a
+    a, top, diff = _symmetric_maps(a, p)
+    asym = diff / top if top > 0 else 0.0
     if alpha_star is None:
         factor = scipy.linalg.cho_factor(k + np.diag(d), lower=True, check_finite=False)
         alpha_star = scipy.linalg.cho_solve(factor, y, check_finite=False)
