@@ -10,6 +10,7 @@ import argparse
 import json
 import sys
 import traceback
+from pathlib import Path
 
 # pdgp.robot.ROBOTS, spelled out so that parsing arguments does not import PyBullet.
 ROBOT_NAMES = ("panda", "panda-pybullet")
@@ -122,7 +123,6 @@ def cmd_import(args) -> int:
 def _check_output_file(path, flag: str) -> None:
     """Fail before any work if an output file cannot be written where asked."""
     import os
-    from pathlib import Path
 
     from pdgp.errors import PdgpError
 
@@ -294,7 +294,7 @@ def cmd_reproduce(args) -> int:
                   kernel=args.kernel, known_noise=args.known_noise, constraint_box=args.constraint_box,
                   holdout_noise=args.holdout_noise, **overrides).with_optimizer(args.optimizer, args.steps)
     results = reproduce(config, args.out)
-    print(f"wrote {args.out}/results.json, report.md, nmse.png, min_eig.png, tracking.png "
+    print(f"wrote {Path(args.out) / 'results.json'}, report.md, nmse.png, min_eig.png, tracking.png "
           f"in {results['timings']['total']:.0f} s")
     return 0
 
