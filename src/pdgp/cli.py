@@ -428,8 +428,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="refit the LIP-family model with its noise std held at the residual std on the "
                         "training samples outside the subset (a noise estimate from the data)")
     p.add_argument("--constraint-box", choices=list(CONSTRAINT_BOXES), default="train",
-                   help="where random:N draws and adaptive searches; train: the training range of each "
-                        "joint (default); limits: the robot's joint limits")
+                   help="where random:N draws and adaptive searches; " + BOX_HELP + " (default train)")
     p.add_argument("--steps", type=_positive_int, default=None,
                    help="hyper-parameter optimisation steps per round: L-BFGS iterations (default 100; 20 with "
                         "--quick) or Adam epochs (default 1000)")

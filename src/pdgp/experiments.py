@@ -25,8 +25,9 @@ LIP_FAMILY_KERNELS = ("lip", "lip-chain")
 #: hyper-parameter optimisers (pdgp.model.OPTIMIZERS, spelled out for the same reason)
 OPTIMIZERS = ("lbfgs", "adam")
 
-#: where constraint points are drawn and searched: the training range or the robot's joint limits
-CONSTRAINT_BOXES = ("train", "limits")
+#: where constraint points are drawn and searched, and the region each choice names
+CONSTRAINT_BOX_REGIONS = {"train": "the training range of each joint", "limits": "the robot's joint limits"}
+CONSTRAINT_BOXES = tuple(CONSTRAINT_BOX_REGIONS)
 
 
 def constraint_box_of(choice: str, robot):

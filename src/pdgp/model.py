@@ -86,6 +86,9 @@ LIP_KERNELS = ("lip", "lip-chain")
 OPTIMIZERS = ("lbfgs", "adam")
 _ARRAYS = ("params", "X_train", "y_train", "alpha", "alpha_unconstrained", "q_lower", "q_upper",
            "subset_index", "nll_trace")
+# Settings written to a model file (format version 2). The noise settings are not: the fitted
+# params_ carry the noise the model was fitted with; progress is the caller's display choice.
+_SAVED_SETTINGS = ("optimizer", "n_steps", "learning_rate", "batch_size", "seed", "subset_kernel")
 
 
 # --------------------------------------------------------------------------- input validation
@@ -714,10 +717,13 @@ class GPInverseDynamics:
         fitted on ``dataset`` with this fit's subset (``subset_index_``): the same samples, so
         only the changed settings differ between the two fits."""
         self._require_fit()
-        settings = {"optimizer": self.optimizer, "n_steps": self.n_steps, "learning_rate": self.learning_rate,
-                    "batch_size": self.batch_size, "seed": self.seed, "progress": self.progress,
-                    "subset_kernel": self.subset_kernel, "noise_std": self.noise_std, "noise_floor": self.noise_floor}
-        return GPInverseDynamics(self.kernel, **{**settings, **changes}).fit(dataset, subset=self.subset_index_)
+        return GPInverseDynamics(self.kernel, **{**self._settings(), **changes}).fit(dataset, subset=self.subset_index_)
+
+    def _settings(self) -> dict:
+        """The constructor's keyword settings of this estimator (all but ``kernel``)."""
+        return {"optimizer": self.optimizer, "n_steps": self.n_steps, "learning_rate": self.learning_rate,
+                "batch_size": self.batch_size, "seed": self.seed, "progress": self.progress,
+                "subset_kernel": self.subset_kernel, "noise_std": self.noise_std, "noise_floor": self.noise_floor}
 
     def with_alpha(self, alpha, constraints_info: dict):
         """A NEW fitted estimator with the same hyper-parameters and training set that uses
@@ -891,9 +897,7 @@ class GPInverseDynamics:
         header = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "kernel": self.kernel,
                   "n_joints": self.n_joints, "package_version": __version__, "data_sha256": self._checksum(),
                   "constraints": self.constraints_, "fit": self.fit_info_,
-                  "settings": {"optimizer": self.optimizer, "n_steps": self.n_steps,
-                               "learning_rate": self.learning_rate, "batch_size": self.batch_size,
-                               "seed": self.seed, "subset_kernel": self.subset_kernel}}
+                  "settings": {k: v for k, v in self._settings().items() if k in _SAVED_SETTINGS}}
         arrays = {name: np.asarray(getattr(self, name + "_")) for name in _ARRAYS if name != "params"}
         arrays["params"] = self.params_
         arrays["header"] = np.frombuffer(json.dumps(header).encode("utf-8"), dtype=np.uint8)

@@ -104,8 +104,9 @@ def markdown_report(results: dict) -> str:
     for name, c in results.get("constraints", {}).items():
         if name not in models:
             lines.append(f"| {name} | not evaluated: constrained solve {c.get('status')} (see below) |")
-    where = {"train": "the training range of each joint", "limits": "the robot's joint limits"}.get(
-        results["config"].get("constraint_box", "train"), "?")
+    from pdgp.experiments import CONSTRAINT_BOX_REGIONS
+
+    where = CONSTRAINT_BOX_REGIONS.get(results["config"].get("constraint_box", "train"), "?")
     lines += ["", "## Constrained fits", "", f"Random points are drawn, and adaptive points searched, in {where}.", "",
               "| model | solver | status | time [s] | objective before | objective after | max violation | active | iterations |",
               "|---|---|---|---|---|---|---|---|---|"]
