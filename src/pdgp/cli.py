@@ -624,6 +624,9 @@ def main(argv=None) -> int:
 
     try:
         args = build_parser().parse_args(argv)
+        from pdgp import jax_cache
+
+        jax_cache.enable()  # compiled programs persist across runs (PDGP_JAX_CACHE=off disables)
         return int(args.func(args) or 0)
     except _UsageError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -14,6 +14,7 @@ variance vector (σ² repeated for a multi-output kernel, σ_j² per joint block
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import jax
@@ -26,6 +27,10 @@ from pdgp.errors import PdgpError
 
 #: relative jitter (× mean diagonal) added inside the differentiable NLL for round-off safety
 NLL_JITTER = 1e-10
+#: BLAS/LAPACK threads while L-BFGS evaluates the NLL (the Cholesky factor and the inverse from
+#: it run in the BLAS that jaxlib and SciPy share): one, because on a busy machine a second
+#: spinning BLAS thread made the factorisation of a 1750 × 1750 Gram 13× slower (docs/fit_speed.md)
+NLL_BLAS_THREADS = 1
 
 
 def cholesky(K, noise, *, max_tries: int = 10, start: float = 1e-12):
@@ -144,6 +149,9 @@ class TrainResult:
     converged: bool = False
     #: L-BFGS: NLL + gradient evaluations at distinct points (line-search trials included)
     n_evals: int = 0
+    #: L-BFGS: wall seconds of each of those evaluations, in order (the first one compiles,
+    #: unless the program was compiled before)
+    eval_seconds: list = field(default_factory=list)
 
 
 def _check_finite(value, grad, step, method):
@@ -197,6 +205,7 @@ def train(
         # the first evaluation compiles: the bar says so, and its clock (rate, ETA) restarts after it
         bar = tqdm(total=max_steps, desc=f"{desc} (L-BFGS, compiling)", disable=not progress, leave=False)
         evals = {"n": 0, "bad": 0, "last": None, "distinct": 0}
+        eval_seconds: list[float] = []
         # the last few points' (NLL, gradient): the start, SciPy's first call and the end are the
         # same points, evaluated once (identical values, so the optimiser's path is unchanged)
         seen: dict = {}
@@ -204,11 +213,14 @@ def train(
         def evaluate(x):
             key = np.asarray(x, dtype=np.float64).tobytes()
             if key not in seen:
+                t = time.perf_counter()
                 v, g = vg(jnp.asarray(x, dtype=jnp.float64))
+                v, g = float(v), np.asarray(g, dtype=np.float64)
+                eval_seconds.append(time.perf_counter() - t)
                 evals["distinct"] += 1
                 if len(seen) >= 4:
                     seen.pop(next(iter(seen)))
-                seen[key] = (float(v), np.asarray(g, dtype=np.float64))
+                seen[key] = (v, g)
             v, g = seen[key]
             return v, g.copy()
 
@@ -229,21 +241,24 @@ def train(
             bar.update(1)
             bar.set_postfix(nll=f"{evals['last']:.4g}")
 
+        from threadpoolctl import threadpool_limits
+
         x0 = np.asarray(params, dtype=np.float64)
-        trace.append(evaluate(x0)[0])
-        _check_finite(trace[0], np.zeros(1), 0, "L-BFGS")
-        bar.set_description_str(f"{desc} (L-BFGS)", refresh=False)
-        bar.reset(total=max_steps)
-        res = scipy.optimize.minimize(fun, x0, jac=True, method="L-BFGS-B", callback=callback,
-                                      options={"maxiter": max_steps, "ftol": tol, "gtol": 1e-9, "maxcor": 20})
-        bar.close()
-        x = np.asarray(res.x, dtype=np.float64)
-        final = evaluate(x)[0]
+        with threadpool_limits(limits=NLL_BLAS_THREADS, user_api="blas"):
+            trace.append(evaluate(x0)[0])
+            _check_finite(trace[0], np.zeros(1), 0, "L-BFGS")
+            bar.set_description_str(f"{desc} (L-BFGS)", refresh=False)
+            bar.reset(total=max_steps)
+            res = scipy.optimize.minimize(fun, x0, jac=True, method="L-BFGS-B", callback=callback,
+                                          options={"maxiter": max_steps, "ftol": tol, "gtol": 1e-9, "maxcor": 20})
+            bar.close()
+            x = np.asarray(res.x, dtype=np.float64)
+            final = evaluate(x)[0]
         if not np.isfinite(final):
             _check_finite(final, np.zeros(1), res.nit, "L-BFGS")
         if trace[-1] != final:
             trace.append(final)
-        return TrainResult(x, trace, "lbfgs", int(res.nit), bool(res.success), evals["distinct"])
+        return TrainResult(x, trace, "lbfgs", int(res.nit), bool(res.success), evals["distinct"], eval_seconds)
 
     if method != "adam":
         raise PdgpError(f"optimizer must be 'lbfgs' or 'adam', got {method!r}")

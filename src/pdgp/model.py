@@ -52,7 +52,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pdgp import _xla, gp, names
+from pdgp import _xla, gp, names, objective
 from pdgp.errors import PdgpError
 from pdgp.kernels import registry
 from pdgp.kernels.base import Kernel, SumKernel
@@ -367,58 +367,68 @@ class GPInverseDynamics:
                 raise PdgpError(f"noise_std: expected a number or {n} values (one per joint), "
                                 f"got {np.size(self.noise_std)}")
             fixed_log_noise = np.log(np.broadcast_to(np.asarray(self.noise_std, dtype=np.float64), (n,)))
+        t_init0 = time.perf_counter()
         theta0, log_noise0 = kern.initial_params(X, Y, log_noise=fixed_log_noise)
+        t_init = time.perf_counter() - t_init0
         params0 = np.concatenate([np.asarray(theta0, dtype=np.float64), np.asarray(log_noise0, dtype=np.float64)])
-
-        def loss(p, sel):  # p = [θ, log σ_1..σ_n]
-            return kern.nll(p[:-n], p[-n:], Xj[sel], Yj[sel])
 
         # The parameters keep log σ_j as the last n entries. The optimiser sees only the free
         # ones; `expand` maps them back to the full vector (fixed σ appended, or one shared σ
-        # repeated per joint); a learned σ is floored, log σ = ½ log(floor² + exp(2p)).
+        # repeated per joint); a learned σ is floored, log σ = ½ log(floor² + exp(2p))
+        # (pdgp.objective, where the compiled NLL takes the data and the noise as arguments).
         floor = 0.0 if fixed_log_noise is not None else (
             NOISE_FLOOR_RATIO * float(np.max(Y.std(axis=0))) if self.noise_floor is None else self.noise_floor)
-
-        def floored(log_sd, xp):
-            return 0.5 * xp.log(floor**2 + xp.exp(2.0 * log_sd)) if floor > 0 else log_sd
+        kind = "fixed" if fixed_log_noise is not None else ("shared" if shared else "learned")
+        fixed_arg = np.zeros(n) if fixed_log_noise is None else np.asarray(fixed_log_noise, dtype=np.float64)
 
         def unfloored(log_sd):  # the free parameter of an initial log σ (at least the floor)
             return 0.5 * np.log(np.maximum(np.exp(2.0 * log_sd) - floor**2, floor**2)) if floor > 0 else log_sd
 
-        if fixed_log_noise is not None:
-            def expand(p, xp=jnp):
-                return xp.concatenate([p, xp.asarray(fixed_log_noise)])
+        def expand(p, xp=jnp):
+            return objective.expand(kind, floor > 0, n, p, floor, fixed_arg, xp)
 
+        if kind == "fixed":
             params0 = np.asarray(params0)[:-n]
-        elif shared:
-            def expand(p, xp=jnp):
-                return xp.concatenate([p[:-1], xp.repeat(floored(p[-1:], xp), n)])
-
+        elif kind == "shared":
             params0 = np.concatenate([np.asarray(params0)[:-n], unfloored(np.mean(np.asarray(params0)[-n:], keepdims=True))])
         else:
-            def expand(p, xp=jnp):
-                return xp.concatenate([p[:-n], floored(p[-n:], xp)])
-
             params0 = np.concatenate([np.asarray(params0)[:-n], unfloored(np.asarray(params0)[-n:])])
-        full_loss = loss
 
-        def loss(p, sel):
-            return full_loss(expand(p), sel)
+        def loss(p, sel):  # mini-batches (Adam) and kernels that cannot be static arguments
+            return objective.nll(kern, kind, floor > 0, p, Xj[sel], Yj[sel], floor, fixed_arg)
+
+        # L-BFGS: one compiled program per (kernel, noise setting, shapes), the data its arguments,
+        # shared by every round of this fit and by later fits in this process (and the persistent cache)
+        data_args = (Xj, Yj, jnp.asarray(floor, dtype=jnp.float64), jnp.asarray(fixed_arg))
+        if objective.hashable(kern):
+            def vg(p):
+                return objective.value_and_grad(kern, kind, floor > 0, p, *data_args)
+
+            def value(p):
+                return objective.value(kern, kind, floor > 0, p, *data_args)
+        else:
+            vg = _xla.jit(jax.value_and_grad(lambda p: loss(p, jnp.arange(m))))
+            value = _xla.jit(lambda p: loss(p, jnp.arange(m)))
 
         t1 = time.perf_counter()
         revived = []
+        phases = {}
         if steps > 0:
-            # compiled once for every round of this fit (the first and any after a revival)
-            vg = _xla.jit(jax.value_and_grad(lambda p: loss(p, jnp.arange(m)))) if self.optimizer == "lbfgs" else None
             res = gp.train(loss, params0, m, method=self.optimizer, max_steps=steps,
                            learning_rate=self.learning_rate, batch_size=self.batch_size, seed=seed,
-                           progress=self.progress, desc=f"fit {self._kernel_label}", value_and_grad=vg)
+                           progress=self.progress, desc=f"fit {self._kernel_label}",
+                           value_and_grad=vg if self.optimizer == "lbfgs" else None)
             params, trace, used = res.params, list(res.trace), res.n_steps
+            phases["optimise"] = {"seconds": time.perf_counter() - t1, "n_steps": int(res.n_steps),
+                                  "n_evals": int(res.n_evals), "eval_seconds": list(res.eval_seconds)}
             if kern.revivable and revive:
+                t2 = time.perf_counter()
                 params, trace, used, revived = self._revive(kern, loss, expand, params, trace, used, X, m, steps,
-                                                            seed, vg)
+                                                            seed, vg if self.optimizer == "lbfgs" else None, value,
+                                                            phases)
+                phases["revive"]["seconds"] = time.perf_counter() - t2
         else:
-            params, trace, used = np.asarray(params0), [float(loss(jnp.asarray(params0), jnp.arange(m)))], 0
+            params, trace, used = np.asarray(params0), [float(value(jnp.asarray(params0)))], 0
         sparse_info = None
         if self.sparse:
             params, sparse_info = self._sparse_train(kern, expand, np.asarray(params), X_all, arrays["tau"], X)
@@ -452,7 +462,8 @@ class GPInverseDynamics:
                           "noise_floor": floor,
                           "revived_terms": [list(r) for r in revived],
                           "seed": seed, "n_dataset": int(N), "n_subset": int(m),
-                          "subset_seconds": t_subset, "train_seconds": t_train,
+                          "subset_seconds": t_subset, "init_seconds": t_init, "train_seconds": t_train,
+                          "phases": phases,
                           "total_seconds": time.perf_counter() - t0,
                           "nll_initial": float(trace[0]) if len(trace) else None,
                           "nll_final": float(trace[-1]) if len(trace) else None}
@@ -461,27 +472,22 @@ class GPInverseDynamics:
         self._build()
         return self
 
-    def _revive(self, kern, loss, expand, params, trace, used, X, m, steps, seed, vg=None):
+    def _revive(self, kern, loss, expand, params, trace, used, X, m, steps, seed, vg, value, phases):
         """Rounds of the kernel's :meth:`~pdgp.kernels.Kernel.revive` + continued optimisation
         (same optimiser, same step budget per round) while a round revives a term; the NLL
-        trace runs on."""
+        trace runs on. ``vg``: the fit's compiled (NLL, gradient) (None for Adam); ``value``: its
+        compiled NLL of the free parameters (the restart grid's); ``phases["revive"]`` records
+        the rounds' steps and evaluations."""
         n_k = kern.n_theta
-        full = jnp.arange(m)
-        compiled = {}
-
-        def nll_k(th, tail):
-            # the forward NLL is compiled only when a dead term needs its restart grid searched
-            if "f" not in compiled:
-                compiled["f"] = _xla.jit(lambda th, tail: loss(jnp.concatenate([th, tail]), full))
-            return compiled["f"](th, tail)
-
         revived = []
+        info = phases["revive"] = {"rounds": 0, "n_steps": 0, "n_evals": 0, "eval_seconds": []}
         for _ in range(LIP_REVIVE_ROUNDS):
             p = np.asarray(params, dtype=np.float64)
             noise_var = np.exp(2.0 * expand(p, np)[-kern.n_joints:])
-            tail = jnp.asarray(p[n_k:])
+            tail = p[n_k:]
             current = float(vg(jnp.asarray(p))[0]) if vg is not None else None
-            theta, rev = kern.revive(p[:n_k], X, noise_var, lambda th: nll_k(jnp.asarray(th), tail),
+            theta, rev = kern.revive(p[:n_k], X, noise_var,
+                                     lambda th: value(jnp.asarray(np.concatenate([np.asarray(th), tail]))),
                                      current_nll=current)
             if not rev:
                 break
@@ -491,6 +497,10 @@ class GPInverseDynamics:
                            progress=self.progress, desc=f"fit {self._kernel_label} (revived)", value_and_grad=vg)
             params, used = res.params, used + res.n_steps
             trace = trace + list(res.trace)
+            info["rounds"] += 1
+            info["n_steps"] += int(res.n_steps)
+            info["n_evals"] += int(res.n_evals)
+            info["eval_seconds"] += list(res.eval_seconds)
         return params, trace, used, revived
 
     def _sparse_train(self, kern, expand, free, X_all, Y_all, Z):

@@ -37,7 +37,6 @@ def lip_init_params(kern: LIPKernel, X, Y, log_noise=None) -> np.ndarray:
     s = s_T = s_V in [−24, 8] (step 2), refined by ±1, then a grid over the offset s_V − s_T
     in [−12, 12] (step 2): about 30 NLL evaluations (one compile), on at most
     :data:`LIP_INIT_SAMPLES` evenly spaced samples of the training set to keep this cheap."""
-    n, T = kern.n_joints, kern.n_tri
     X = np.asarray(X, dtype=np.float64)
     Y = np.asarray(Y, dtype=np.float64)
     d = np.maximum(Y.var(axis=0), 1e-12)
@@ -51,17 +50,12 @@ def lip_init_params(kern: LIPKernel, X, Y, log_noise=None) -> np.ndarray:
     m = X.shape[0]
     y = jnp.asarray(Y.T.reshape(-1))
     noise = jnp.repeat(jnp.exp(2.0 * jnp.asarray(log_noise)), m)
-    base = jnp.asarray(kern.init_params(), dtype=jnp.float64)
-    mask_a = jnp.zeros(kern.n_params).at[:T].set(0.5)
-    mask_p = jnp.zeros(kern.n_params).at[4 * T:].set(1.0 / n)
 
     def theta(s_t, s_v):
-        return base + s_t * mask_a + s_v * mask_p
+        return _scaled_theta(kern, s_t, s_v, np)
 
-    f = _xla.jit(lambda s_t, s_v: gp.nll(operators.torque_gram(kern, theta(s_t, s_v), X), y, noise))
-
-    def value(s_t, s_v):
-        v = float(f(s_t, s_v))
+    def value(s_t, s_v):  # one compiled program per kernel and shape, the data its arguments
+        v = float(_scale_nll(kern, jnp.float64(s_t), jnp.float64(s_v), X, y, noise))
         return v if np.isfinite(v) else np.inf
 
     grid = [(value(s, s), s) for s in np.arange(-24.0, 8.1, 2.0)]
@@ -74,6 +68,21 @@ def lip_init_params(kern: LIPKernel, X, Y, log_noise=None) -> np.ndarray:
     if not np.isfinite(best[0]):
         best = (np.inf, 0.0, 0.0)
     return np.concatenate([np.asarray(theta(best[1], best[2])), log_noise])
+
+
+def _scaled_theta(kern: LIPKernel, s_t, s_v, xp=jnp):
+    """θ₀ = 0 shifted by the log kinetic scale s_T (log a += s_T/2) and potential scale s_V (log p += s_V/n)."""
+    n, T = kern.n_joints, kern.n_tri
+    mask_a = np.zeros(kern.n_params)
+    mask_a[:T] = 0.5
+    mask_p = np.zeros(kern.n_params)
+    mask_p[4 * T:] = 1.0 / n
+    return xp.asarray(kern.init_params(), dtype=np.float64) + s_t * mask_a + s_v * mask_p
+
+
+@functools.partial(_xla.jit, static_argnums=0)
+def _scale_nll(kern, s_t, s_v, X, y, noise):
+    return gp.nll(operators.torque_gram(kern, _scaled_theta(kern, s_t, s_v), X), y, noise)
 
 
 #: a kinetic term whose prior torque variance is below this fraction of σ_j² on every joint is "dead"
