@@ -485,10 +485,8 @@ class GPInverseDynamics:
             p = np.asarray(params, dtype=np.float64)
             noise_var = np.exp(2.0 * expand(p, np)[-kern.n_joints:])
             tail = p[n_k:]
-            current = float(vg(jnp.asarray(p))[0]) if vg is not None else None
             theta, rev = kern.revive(p[:n_k], X, noise_var,
-                                     lambda th: value(jnp.asarray(np.concatenate([np.asarray(th), tail]))),
-                                     current_nll=current)
+                                     lambda th: value(jnp.asarray(np.concatenate([np.asarray(th), tail]))))
             if not rev:
                 break
             revived += rev
