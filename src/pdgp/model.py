@@ -442,7 +442,10 @@ class GPInverseDynamics:
         self.q_lower_ = arrays["q"].min(axis=0)
         self.q_upper_ = arrays["q"].max(axis=0)
         self.nll_trace_ = np.asarray(trace, dtype=np.float64)
-        K = kern.training_gram(jnp.asarray(self.params_[:-n]), jnp.asarray(X))
+        theta_fit = jnp.asarray(self.params_[:-n])
+        # the objective's own compiled Gram where the kernel's programs are lean (the same program)
+        K = objective.gram(kern, theta_fit, Xj) if objective.hashable(kern) and kern.lean \
+            else kern.training_gram(theta_fit, jnp.asarray(X))
         self._cache = {"gram": np.asarray(K)}  # what depends on θ and X only, shared by with_alpha copies
         if self.sparse:
             self.X_likelihood_ = X_all

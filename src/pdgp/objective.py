@@ -155,6 +155,11 @@ def value(kernel, kind: str, has_floor: bool, p, X, Y, floor, fixed_log_noise) -
     return _host_nll(np.asarray(K), np.asarray(Y).T.reshape(-1), np.repeat(var, X.shape[0]), grad=False)[0]
 
 
+def gram(kernel, theta, X):
+    """K(X, X) (n·m, n·m) through the objective's compiled Gram (one program per kernel and shape)."""
+    return _gram(kernel, theta, X)
+
+
 def hashable(kernel) -> bool:
     """Whether ``kernel`` can be a static argument (a frozen dataclass can; a user's object may not)."""
     try:
