@@ -12,7 +12,8 @@ programs there ("warm"), as a user's first and later fits do. ``--cache off``: e
 
 Phases (wall seconds; from the model's ``fit_info_``):
 
-* ``import`` — the process start and imports (measured by the parent: wall − the fit's total);
+* ``outside`` — the process start, imports and the test-set evaluation after the fit (measured
+  by the parent: wall − the fit's total);
 * ``subset`` — informative subset selection (:mod:`pdgp.subset`);
 * ``init`` — the initial hyper-parameters (the LIP scale grid);
 * ``compile`` — the first NLL + gradient evaluation minus the median later one (XLA's compilation
@@ -49,7 +50,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = ROOT / "data"
 DEFAULT_JSON = ROOT / "benchmarks" / "results" / "fit.json"
-PHASES = ("import", "subset", "init", "compile", "optimise", "revive", "final", "fit", "wall", "cpu")
+PHASES = ("outside", "subset", "init", "compile", "optimise", "revive", "final", "fit", "wall", "cpu")
 
 
 def worker(args) -> dict:
@@ -109,7 +110,7 @@ def run_once(args, cache: str) -> dict:
     res = json.loads(proc.stdout.strip().splitlines()[-1])
     res["wall"] = wall
     res["cpu"] = cpu
-    res["import"] = wall - res["fit"]
+    res["outside"] = wall - res["fit"]
     return res
 
 
