@@ -216,8 +216,9 @@ def _fit_greybox(args) -> int:
     from pdgp.errors import PdgpError
     from pdgp.greybox import GreyBoxInverseDynamics
 
-    if args.constraints != "none":
-        raise PdgpError("--physics rigid-body needs no --constraints: its M̂ is positive definite by construction")
+    if args.constraints != "none" and args.residual != "lip":
+        raise PdgpError(f"--physics rigid-body --residual {args.residual} needs no --constraints: its M̂ is positive "
+                        "definite by construction (--residual lip takes them)")
     if args.sparse or args.sparse_steps is not None:
         raise PdgpError("--sparse is for the GP models, not --physics rigid-body")
     if isinstance(args.noise_std, str):
@@ -227,13 +228,37 @@ def _fit_greybox(args) -> int:
     if isinstance(args.subset, int) and args.subset > len(data):
         raise PdgpError(f"--subset {args.subset} is larger than the dataset ({len(data)} samples)")
     opts = {} if args.noise_std is None else {"noise_std": args.noise_std}
+    if args.steps is not None:
+        opts["residual_steps"] = args.steps
+    box = _box_of_choice(args.constraint_box, args.robot, "--constraint-box")
     model = GreyBoxInverseDynamics(args.urdf if args.urdf is not None else (args.robot or "panda"),
-                                   friction_features=args.friction != "none", seed=args.seed, **opts).fit(data, subset=args.subset)
+                                   friction_features=args.friction != "none", seed=args.seed, residual=args.residual,
+                                   **opts).fit(data, subset=args.subset)
+    if args.constraints != "none":
+        from pdgp.greybox_lip import constrain_greybox
+
+        margin = args.margin
+        if margin is None and args.robot is not None:
+            from pdgp.robot import robot_spec
+
+            margin = robot_spec(args.robot).get("inertia_margin")
+        copts = {} if margin is None else {"margin": margin}
+        adaptive = {k: v for k, v in (("max_rounds", args.adaptive_rounds), ("probe", args.probe)) if v is not None}
+        model, result = constrain_greybox(model, points=args.constraints, seed=args.seed, box=box,
+                                          adaptive=adaptive or None, **copts)
+        r = result.to_dict()
+        print(f"joint constrained solve {args.constraints} (θ, α; clarabel {r['info']['clarabel_status']}): {r['status']}, "
+              f"objective {r['objective_before']:.6g} -> {r['objective_after']:.6g}, min λ(M̂(q_r)) {r['min_eig']:.3g}, "
+              f"max violation {r['max_violation']:.3g}")
+        if not result.succeeded:
+            print(f"pdgp: joint constrained solve did not converge (status {r['status']}); no model written", file=sys.stderr)
+            return 1
     info, check = model.fit_info_, model.verify(probe=1000)
     print(f"rigid-body prior {model.get_params()['prior']}: clarabel {info['solver_status']}, prior width "
           f"{info['prior_width']:.3g}, min λ(J_i) {check['min_pseudo_inertia_eig']:.3g} (unconstrained "
           f"{info['min_pseudo_inertia_eig_unconstrained']:.3g}); M̂ positive definite by construction: "
-          f"{check['inertia_pd_by_construction']}")
+          f"{check['inertia_pd_by_construction']} (guarantee: {check['inertia_pd_guarantee']}; min λ(M̂) on a "
+          f"1000-configuration probe {check['probe_min_eig']:.3g})")
     model.save(args.out)
     print(f"wrote {args.out}")
     return 0
@@ -247,6 +272,8 @@ def cmd_fit(args) -> int:
 
     if args.physics == "rigid-body":
         return _fit_greybox(args)
+    if args.residual != names.DEFAULT_GREYBOX_RESIDUAL:
+        raise PdgpError("--residual is for --physics rigid-body")
     _check_output_file(args.out, "--out")
     if args.constraints != "none" and args.model not in names.ENERGY_KERNELS:
         raise PdgpError("--constraints needs --model lip or lip-chain (the RBF inertia is not symmetric)")
@@ -517,6 +544,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "parameters from --urdf (or --robot's URDF) + a GP residual without kinetic part; "
                         "--subset m takes m evenly spaced samples")
     p.add_argument("--urdf", default=None, help="with --physics rigid-body: the prior's URDF (may be deliberately wrong)")
+    p.add_argument("--residual", choices=list(names.GREYBOX_RESIDUALS), default=names.DEFAULT_GREYBOX_RESIDUAL,
+                   help="with --physics rigid-body: the residual GP — rbf (on [q, q̇], no kinetic part), lip (pdgp's "
+                        "LIP GP; M̂ = M(q; π̂) + M̂_LIP, made ⪰ margin·I at --constraints points by one joint convex "
+                        "solve with the pseudo-inertia LMIs, pdgp.greybox_lip) or none")
     p.add_argument("--friction", nargs="?", choices=list(names.FRICTION_TERMS), const="viscous-coulomb",
                    default=names.DEFAULT_FRICTION_TERM,
                    help="joint friction term (bare flag: viscous-coulomb; default none): the GP models add a "

@@ -45,12 +45,23 @@ GP on what it misses that has no kinetic part (issue 26, items 2-3).
   construction when every J_i(π̂) ≻ 0 (M = Σ_i J_iᵀ ℐ_i J_i with each spatial inertia ℐ_i ≻ 0
   and the joint axes independent). `verify()` states it.
 
+* **Residual "lip"** (:mod:`pdgp.greybox_lip`): pdgp's LIP GP (``GPInverseDynamics("lip")``, its
+  own marginal likelihood, ``residual_steps`` L-BFGS steps) on the residual of the constrained
+  estimate. It has a kinetic part: M̂(q) = M(q; π̂) + M̂_LIP(q; α), ĉ = c(q, q̇; π̂) + ĉ_LIP,
+  ĝ = g(q; π̂) + ĝ_LIP, all linear in (π̂, α), and M̂ is **not** positive definite by construction.
+  ``constraints`` ("train" | "random:N" | "adaptive") or
+  :func:`pdgp.greybox_lip.constrain_greybox` re-estimate (π, φ, α) *jointly* in one convex
+  problem, min J s.t. J_i(π) ⪰ εI, φ ≥ 0, M̂(q_r) ⪰ εI at the constraint points, with Clarabel's
+  status (verified) as certificate; `verify()` then reports λ_min(M̂) over a probe, and which
+  guarantee holds (``inertia_pd_guarantee``).
+
 Read-outs (the GPInverseDynamics surface, so pdgp.control and pdgp.evaluation work unchanged):
 
     M̂(q) = M(q; π̂)
     ĝ(q) = g(q; π̂) + r(q, 0)
     ĉ(q, q̇) = c(q, q̇; π̂) + r(q, q̇) − r(q, 0)           (Pinocchio's RNEA with π̂)
     f̂(q̇) = Φ(q̇) φ̂                                      (`friction`, zeros without friction features)
+    (residual "lip": M̂ += M̂_LIP(q), ĝ = g(q; π̂) + ĝ_LIP(q), ĉ = c(q, q̇; π̂) + ĉ_LIP(q, q̇) instead)
     τ̂ = M̂ q̈ + ĉ + ĝ + f̂                                 (`predict`, exactly)
 
 so the controller's τ = M̂ a + ĉ + ĝ + f̂ is `predict(q, q̇, a)`. ĉ's residual part is not
@@ -60,11 +71,15 @@ rigid-body read-outs are `rigid_body_dynamics(q, q̇)`.
 File format (`save` / :func:`load_greybox`): one NPZ, no pickle; a uint8 array ``header`` holding
 UTF-8 JSON with ``format`` = :data:`FORMAT_NAME`, ``format_version``, ``n_joints``,
 ``joint_names``, ``gravity``, ``settings``, ``fit``, ``data_sha256`` (SHA-256 of the float arrays);
-the URDF's text is stored (array ``urdf``) so a file is self-contained.
+the URDF's text is stored (array ``urdf``) so a file is self-contained. Version 2 adds, for
+residual "lip", the LIP model's own file (array ``residual_lip``, :func:`pdgp.model_io.save_model`
+bytes, SHA-256 in ``residual_lip_sha256``), the training torques ``tau_train`` (the joint solve's
+targets) and ``constraints``; version-1 files load unchanged.
 """
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import tempfile
@@ -79,6 +94,7 @@ import scipy.optimize
 import scipy.sparse as sp
 from threadpoolctl import threadpool_limits
 
+from pdgp import names
 from pdgp.errors import PdgpError
 from pdgp.friction import friction_regressor
 from pdgp.model_io import GREYBOX_FORMAT_NAME
@@ -90,7 +106,9 @@ from pdgp.rigid_body import (
 )
 
 FORMAT_NAME = GREYBOX_FORMAT_NAME
-FORMAT_VERSION = 1
+#: 2: residual "lip" (the embedded LIP model and the training torques); version-1 files still load
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 #: D_i J_i(π̂) D_i ⪰ PSEUDO_INERTIA_MARGIN · I (scaled_pseudo_inertia; the true Panda's smallest λ is about 2e-5)
 PSEUDO_INERTIA_MARGIN = 1e-7
 #: the smoothing velocities (rad/s) of the Coulomb feature tanh(q̇ / v_s) the evidence chooses from
@@ -99,7 +117,8 @@ COULOMB_VELOCITY_GRID = (0.02, 0.05, 0.1, 0.2, 0.4)
 WIDTH_BOUNDS = (1e-4, 10.0)
 #: a learned noise std (parametric or residual GP) never falls below this fraction of std(τ_j)
 NOISE_FLOOR_RATIO = 1e-4
-RESIDUALS = ("rbf", "none")
+RESIDUALS = names.GREYBOX_RESIDUALS
+_LIP_ARRAYS = ("tau_train",)
 _ARRAYS = ("pi", "phi", "pi_nominal", "pi_unconstrained", "phi_unconstrained", "prior_std", "noise_std",
            "residual_Z", "residual_alpha", "residual_params", "z_mean", "z_scale", "q_lower", "q_upper")
 
@@ -364,6 +383,18 @@ def _positive_or(name, value, allowed, vector_n=None):
     return float(arr) if arr.ndim == 0 else arr.copy()
 
 
+def _fit_lip_residual(q, qd, qdd, R, steps: int, seed: int):
+    """pdgp's LIP GP (GPInverseDynamics("lip"), every given sample, `steps` L-BFGS steps of its own
+    marginal likelihood, its default noise settings) fitted to the residual torques R (m, n)."""
+    from pdgp.data import Dataset
+    from pdgp.model import GPInverseDynamics
+
+    m = q.shape[0]
+    ds = Dataset(q=q, qd=qd, qdd=qdd, tau=R, tau_true=R, t=np.arange(m, dtype=np.float64),
+                 traj=np.zeros(m, dtype=np.int64))
+    return GPInverseDynamics("lip", n_steps=steps, seed=seed, progress=False).fit(ds, subset="all")
+
+
 def _model_with(base, pi):
     model = base.copy()
     for i in range(1, model.njoints):
@@ -388,8 +419,13 @@ class GreyBoxInverseDynamics:
     coulomb_velocity : v_s of tanh(q̇/v_s) in rad/s ("ml": the evidence's best of
         :data:`COULOMB_VELOCITY_GRID`, default; or a number > 0).
     noise_std : torque noise std, N·m (None: per joint by marginal likelihood; or a number / one per joint).
-    residual : "rbf" (per-joint GP on [q, q̇], default) or "none".
+    residual : "rbf" (per-joint GP on [q, q̇], default), "lip" (pdgp's LIP GP, with a kinetic part;
+        :mod:`pdgp.greybox_lip`) or "none" (:data:`pdgp.names.GREYBOX_RESIDUALS`).
     residual_steps : L-BFGS iterations of the residual GP's hyper-parameters (default 100).
+    constraints : residual "lip" only: None (default: the two-stage fit, M̂ unconstrained) or
+        "train" | "random:N" | "adaptive": after the fit, the joint constrained solve
+        (:func:`pdgp.greybox_lip.constrain_greybox`) with these points and ``constraint_margin``.
+    constraint_margin : ε of M̂(q_r) ⪰ εI (default :data:`pdgp.constraints.problem.DEFAULT_MARGIN`).
     pseudo_inertia_margin : ε of D_i J_i D_i ⪰ ε I (:func:`scaled_pseudo_inertia`), default :data:`PSEUDO_INERTIA_MARGIN`.
     seed : seed of every random draw (`verify`'s probe); the fit itself draws nothing.
     nominal_parameters : π₀ (10n,) to use instead of the URDF's inertials (e.g. a previous
@@ -398,13 +434,16 @@ class GreyBoxInverseDynamics:
     Fitted attributes: ``pi_`` (10n,), ``phi_`` (2n,: [f_v, f_c]; zeros without friction),
     ``pi_nominal_``, ``pi_unconstrained_``, ``phi_unconstrained_``, ``prior_std_``, ``noise_std_``,
     ``residual_params_``, ``residual_alpha_``, ``residual_Z_``, ``fit_info_`` (solver status,
-    hyper-parameters, evidence), ``q_lower_``, ``q_upper_``, ``subset_index_``.
+    hyper-parameters, evidence), ``q_lower_``, ``q_upper_``, ``subset_index_``; residual "lip" adds
+    ``lip_`` (the fitted GPInverseDynamics), ``tau_train_`` (m, n) and ``constraints_`` (the joint
+    solve's record, {} when unconstrained).
     """
 
     def __init__(self, prior="panda", *, joint_names=None, gravity: float = 9.81, friction_features: bool = False,
                  prior_width="ml", friction_prior_width="ml", coulomb_velocity="ml", noise_std=None,
-                 residual: str = "rbf", residual_steps: int = 100,
-                 pseudo_inertia_margin: float = PSEUDO_INERTIA_MARGIN, seed: int = 0, nominal_parameters=None):
+                 residual: str = names.DEFAULT_GREYBOX_RESIDUAL, residual_steps: int = 100,
+                 pseudo_inertia_margin: float = PSEUDO_INERTIA_MARGIN, seed: int = 0, nominal_parameters=None,
+                 constraints=None, constraint_margin: float | None = None):
         self.prior = prior
         self.nominal_parameters = nominal_parameters
         self.joint_names = joint_names
@@ -418,10 +457,12 @@ class GreyBoxInverseDynamics:
         self.residual_steps = residual_steps
         self.pseudo_inertia_margin = pseudo_inertia_margin
         self.seed = seed
+        self.constraints = constraints
+        self.constraint_margin = constraint_margin
 
     _PARAM_NAMES = ("prior", "joint_names", "gravity", "friction_features", "prior_width", "friction_prior_width",
                     "coulomb_velocity", "noise_std", "residual", "residual_steps", "pseudo_inertia_margin", "seed",
-                    "nominal_parameters")
+                    "nominal_parameters", "constraints", "constraint_margin")
 
     def get_params(self, deep: bool = True) -> dict:
         """The constructor's settings (scikit-learn convention)."""
@@ -453,6 +494,17 @@ class GreyBoxInverseDynamics:
         m = self.pseudo_inertia_margin
         if isinstance(m, bool) or not isinstance(m, (int, float, np.floating, np.integer)) or not np.isfinite(m) or m < 0:
             raise PdgpError(f"pseudo_inertia_margin must be a finite number >= 0, got {m!r}")
+        if self.constraints is not None:
+            if self.residual != "lip":
+                raise PdgpError(f"constraints are for residual='lip' (M̂ of residual {self.residual!r} is "
+                                "positive definite by construction)")
+            c = self.constraints
+            if not (isinstance(c, str) and (c in ("train", "adaptive") or c.startswith("random:"))):
+                raise PdgpError(f"constraints must be None, 'train', 'random:N' or 'adaptive', got {c!r}")
+        cm = self.constraint_margin
+        if cm is not None and (isinstance(cm, bool) or not isinstance(cm, (int, float, np.floating, np.integer))
+                               or not np.isfinite(cm) or cm < 0):
+            raise PdgpError(f"constraint_margin must be None or a finite number >= 0, got {cm!r}")
         return {"prior_width": _positive_or("prior_width", self.prior_width, ("ml",)),
                 "friction_prior_width": _positive_or("friction_prior_width", self.friction_prior_width, ("ml",)),
                 "coulomb_velocity": _positive_or("coulomb_velocity", self.coulomb_velocity, ("ml",)),
@@ -549,12 +601,19 @@ class GreyBoxInverseDynamics:
         Z = np.concatenate([q, qd], axis=1)
         self.z_mean_ = Z.mean(axis=0)
         self.z_scale_ = np.maximum(Z.std(axis=0), 1e-9)
+        for k in ("lip_", "tau_train_", "constraints_"):
+            self.__dict__.pop(k, None)
         if self.residual == "rbf":
             R = tau - np.einsum("jma,a->mj", A_j, theta)
             self.residual_Z_ = (Z - self.z_mean_) / self.z_scale_
             self.residual_params_, self.residual_alpha_ = fit_residual_gp(
                 self.residual_Z_, R, int(self.residual_steps), noise)
         else:
+            if self.residual == "lip":
+                self.lip_ = _fit_lip_residual(q, qd, qdd, tau - np.einsum("jma,a->mj", A_j, theta),
+                                              int(self.residual_steps), int(self.seed))
+                self.tau_train_ = tau.copy()
+                self.constraints_ = {}
             self.residual_Z_ = np.zeros((0, 2 * n))
             self.residual_params_, self.residual_alpha_ = np.zeros((n, 2 * n + 2)), np.zeros((n, 0))
         self._build()
@@ -571,7 +630,32 @@ class GreyBoxInverseDynamics:
                 pseudo_inertia(self.pi_unconstrained_.reshape(n, 10)))[:, 0].min()),
             "min_pseudo_inertia_eig_nominal": float(np.linalg.eigvalsh(pseudo_inertia(pi0.reshape(n, 10)))[:, 0].min()),
         }
+        if self.residual == "lip":
+            self.fit_info_["residual_lip"] = {"hyperparameters": {k: np.asarray(v).tolist() for k, v in
+                                                                  self.lip_.hyperparameters.items()}}
+            if self.constraints is not None:
+                from pdgp.constraints.problem import DEFAULT_MARGIN
+                from pdgp.greybox_lip import constrain_greybox
+
+                margin_m = DEFAULT_MARGIN if self.constraint_margin is None else float(self.constraint_margin)
+                new, _ = constrain_greybox(self, points=self.constraints, margin=margin_m, seed=int(self.seed))
+                self.__dict__.update({k: v for k, v in new.__dict__.items() if k.endswith("_")})
+                self._build()
         return self
+
+    def _with_solution(self, theta, alpha, constraints_info: dict):
+        """A NEW fitted model (residual "lip") with θ = [π, φ] and LIP coefficients α, recording
+        ``constraints_info`` (what :func:`pdgp.greybox_lip.constrain_greybox` solved)."""
+        self._require_fit()
+        n = self.n_joints
+        theta = np.asarray(theta, dtype=np.float64)
+        new = copy.copy(self)
+        new.pi_ = theta[:10 * n].copy()
+        new.phi_ = theta[10 * n:].copy() if theta.size > 10 * n else np.zeros(2 * n)
+        new.lip_ = self.lip_.with_alpha(alpha, constraints_info)
+        new.constraints_ = copy.deepcopy(constraints_info)
+        new._build()
+        return new
 
     @staticmethod
     def _subset_index(subset, N):
@@ -653,6 +737,11 @@ class GreyBoxInverseDynamics:
         self._pin, self._pin_data = _model_with(self._rb.pinocchio_model, self.pi_)
 
     @property
+    def _lip(self):
+        """The LIP residual model (residual "lip"), else None."""
+        return self.__dict__.get("lip_")
+
+    @property
     def n_joints(self) -> int:
         self._require_fit()
         return int(self.pi_.size // N_LINK_PARAMETERS)
@@ -695,7 +784,10 @@ class GreyBoxInverseDynamics:
     def predict(self, q, qd, qdd) -> np.ndarray:
         """τ̂ = RNEA(q, q̇, q̈; π̂) + Φ(q̇) φ̂ + r̂(q, q̇), (Q, n) or (n,)."""
         (q, qd, qdd), single = self._states(q=q, qd=qd, qdd=qdd)
-        return self._out(self._rnea(q, qd, qdd) + self._friction(qd) + self._residual(q, qd), single)
+        out = self._rnea(q, qd, qdd) + self._friction(qd) + self._residual(q, qd)
+        if self._lip is not None:
+            out = out + np.asarray(self._lip.predict(q, qd, qdd))
+        return self._out(out, single)
 
     def inertia(self, q) -> np.ndarray:
         """M̂(q) = M(q; π̂) by Pinocchio's CRBA (symmetric), (Q, n, n) or (n, n)."""
@@ -704,13 +796,18 @@ class GreyBoxInverseDynamics:
         for k in range(q.shape[0]):
             mk = np.array(pin.crba(self._pin, self._pin_data, q[k]))
             out[k] = np.triu(mk) + np.triu(mk, 1).T
+        if self._lip is not None:
+            out = out + np.asarray(self._lip.inertia(q))
         return self._out(out, single)
 
     def gravity(self, q) -> np.ndarray:
         """ĝ(q) = g(q; π̂) + r̂(q, 0)."""
         (q,), single = self._states(q=q)
         z = np.zeros_like(q)
-        return self._out(self._rnea(q, z, z) + self._residual(q, z), single)
+        out = self._rnea(q, z, z) + self._residual(q, z)
+        if self._lip is not None:
+            out = out + np.asarray(self._lip.gravity(q))
+        return self._out(out, single)
 
     def coriolis(self, q, qd) -> np.ndarray:
         """ĉ(q, q̇) = c(q, q̇; π̂) + r̂(q, q̇) − r̂(q, 0)."""
@@ -722,6 +819,9 @@ class GreyBoxInverseDynamics:
         z = np.zeros_like(q)
         g = self._rnea(q, z, z) + self._residual(q, z)
         c = self._rnea(q, qd, z) + self._residual(q, qd) - g
+        if self._lip is not None:
+            _, c_l, g_l = self._lip.dynamics(q, qd)
+            g, c = g + np.asarray(g_l), c + np.asarray(c_l)
         M = self.inertia(q)
         return (M[0], c[0], g[0]) if single else (M, c, g)
 
@@ -731,7 +831,7 @@ class GreyBoxInverseDynamics:
         z = np.zeros_like(q)
         g = self._rnea(q, z, z)
         c = self._rnea(q, qd, z) - g
-        M = self.inertia(q)
+        M = self._rb.mass_matrix(q, self.pi_)
         return (M[0], c[0], g[0]) if single else (M, c, g)
 
     def friction(self, qd) -> np.ndarray:
@@ -749,7 +849,13 @@ class GreyBoxInverseDynamics:
 
         inertia_pd_by_construction: every J_i(π̂) ≻ 0 and the residual has no kinetic part, so
         M̂(q) = M(q; π̂) ≻ 0 at every q. Also the per-link λ_min(J_i(π̂)), φ̂ ≥ 0, and λ_min(M̂) on a
-        seeded probe of `probe` configurations in `box` (default: the training range)."""
+        seeded probe of `probe` configurations in `box` (default: the training range).
+
+        Residual "lip": M̂ = M(q; π̂) + M̂_LIP(q; α) has a kinetic residual, so
+        inertia_pd_by_construction is False; ``inertia_pd_guarantee`` says what holds: "constraint
+        points" (the joint solve converged: M̂(q_r) ⪰ εI at its points, ``constraint_min_eig``) or
+        "none" (unconstrained, or the solve did not converge); the probe's λ_min(M̂) is the evidence
+        between the points."""
         self._require_fit()
         if isinstance(probe, bool) or not isinstance(probe, (int, np.integer)) or probe < 1:
             raise PdgpError(f"probe must be a positive integer, got {probe!r}")
@@ -760,9 +866,24 @@ class GreyBoxInverseDynamics:
         qs = lo + (hi - lo) * rng.random((int(probe), self.n_joints))
         lam_M = np.linalg.eigvalsh(self.inertia(qs))[:, 0]
         lam_J = np.linalg.eigvalsh(self.pseudo_inertias())[:, 0]
+        lip = self._lip is not None
+        extra = {}
+        if lip:
+            info = self.constraints_ or {}
+            ok = bool(info) and bool(info.get("result", {}).get("succeeded"))
+            extra = {"inertia_pd_guarantee": "constraint points" if ok else "none",
+                     "constraints": info.get("points"), "constraint_margin": info.get("margin"),
+                     "constraint_status": info.get("result", {}).get("status"),
+                     "clarabel_status": info.get("result", {}).get("info", {}).get("clarabel_status")}
+            if info.get("q_points"):
+                extra["constraint_min_eig"] = float(np.linalg.eigvalsh(
+                    self.inertia(np.asarray(info["q_points"], float)))[:, 0].min())
+        else:
+            extra = {"inertia_pd_guarantee": "construction" if np.all(lam_J > 0) else "none"}
         return {
-            "inertia_pd_by_construction": bool(np.all(lam_J > 0)),
-            "residual_kinetic_part": False,
+            "inertia_pd_by_construction": bool(np.all(lam_J > 0)) and not lip,
+            "residual_kinetic_part": lip,
+            **extra,
             "min_pseudo_inertia_eig": float(lam_J.min()),
             "pseudo_inertia_min_eigs": lam_J.tolist(),
             "friction_nonnegative": bool(np.all(self.phi_ >= -1e-12)),
@@ -779,7 +900,8 @@ class GreyBoxInverseDynamics:
                 "friction_prior_width": self.friction_prior_width, "coulomb_velocity": self.coulomb_velocity,
                 "noise_std": ns.tolist() if isinstance(ns, np.ndarray) else ns, "residual": self.residual,
                 "residual_steps": int(self.residual_steps), "pseudo_inertia_margin": float(self.pseudo_inertia_margin),
-                "seed": int(self.seed)}
+                "seed": int(self.seed), "constraints": self.constraints,
+                "constraint_margin": None if self.constraint_margin is None else float(self.constraint_margin)}
 
     def _float_arrays(self) -> dict:
         return {k: np.ascontiguousarray(getattr(self, k + "_"), dtype=np.float64) for k in _ARRAYS}
@@ -787,8 +909,9 @@ class GreyBoxInverseDynamics:
     @staticmethod
     def _checksum(arrays) -> str:
         h = hashlib.sha256()
-        for k in _ARRAYS:
-            h.update(arrays[k].tobytes())
+        for k in _ARRAYS + _LIP_ARRAYS:
+            if k in arrays:  # tau_train: residual "lip" only (format 2)
+                h.update(arrays[k].tobytes())
         return h.hexdigest()
 
     def save(self, path) -> None:
@@ -798,11 +921,23 @@ class GreyBoxInverseDynamics:
         from pdgp.data import write_atomically
 
         arrays = self._float_arrays()
+        extra = {}
+        if self._lip is not None:
+            from pdgp.model_io import save_model
+
+            arrays["tau_train"] = np.ascontiguousarray(self.tau_train_, dtype=np.float64)
+            with tempfile.TemporaryDirectory() as tmp:
+                save_model(self.lip_, Path(tmp) / "residual_lip.npz")
+                lip_bytes = (Path(tmp) / "residual_lip.npz").read_bytes()
+            extra = {"residual_lip_sha256": hashlib.sha256(lip_bytes).hexdigest(),
+                     "constraints": self.constraints_}
         header = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "kind": "greybox",
                   "n_joints": self.n_joints, "joint_names": list(self._rb.joint_names),
                   "gravity": self._rb.gravity_constant, "coulomb_velocity": self.coulomb_velocity_,
                   "urdf_name": self._rb.urdf_path.name, "package_version": __version__,
-                  "settings": self._settings(), "fit": self.fit_info_, "data_sha256": self._checksum(arrays)}
+                  "settings": self._settings(), "fit": self.fit_info_, "data_sha256": self._checksum(arrays), **extra}
+        if self._lip is not None:
+            arrays["residual_lip"] = np.frombuffer(lip_bytes, dtype=np.uint8)
         arrays["subset_index"] = np.asarray(self.subset_index_, dtype=np.int64)
         arrays["urdf"] = np.frombuffer(self._urdf_bytes, dtype=np.uint8)
         arrays["header"] = np.frombuffer(json.dumps(header).encode("utf-8"), dtype=np.uint8)
@@ -827,12 +962,15 @@ def load_greybox(path) -> GreyBoxInverseDynamics:
         raise PdgpError(f"{path}: model header is not valid JSON: {exc}") from None
     if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
         raise PdgpError(f"{path} is not a pdgp grey-box model file")
-    if header.get("format_version") != FORMAT_VERSION:
-        raise PdgpError(f"{path}: grey-box format version {header.get('format_version')!r}; this pdgp reads {FORMAT_VERSION}")
-    missing = [k for k in _ARRAYS + ("subset_index", "urdf") if k not in raw]
+    if header.get("format_version") not in READABLE_VERSIONS:
+        raise PdgpError(f"{path}: grey-box format version {header.get('format_version')!r}; this pdgp reads "
+                        f"{READABLE_VERSIONS}")
+    lip = (header.get("settings") or {}).get("residual") == "lip"
+    missing = [k for k in _ARRAYS + ("subset_index", "urdf") + ((_LIP_ARRAYS + ("residual_lip",)) if lip else ())
+               if k not in raw]
     if missing:
         raise PdgpError(f"{path}: model file lacks arrays {missing}")
-    arrays = {k: np.ascontiguousarray(raw[k], dtype=np.float64) for k in _ARRAYS}
+    arrays = {k: np.ascontiguousarray(raw[k], dtype=np.float64) for k in _ARRAYS + (_LIP_ARRAYS if lip else ())}
     if GreyBoxInverseDynamics._checksum(arrays) != header.get("data_sha256"):
         raise PdgpError(f"{path}: data checksum mismatch — the file is corrupt or was modified")
     with tempfile.TemporaryDirectory() as tmp:
@@ -848,6 +986,16 @@ def load_greybox(path) -> GreyBoxInverseDynamics:
         model.fit_info_ = header.get("fit", {})
         model._rb = rb
         model._urdf_bytes = raw["urdf"].astype(np.uint8).tobytes()
+        if lip:
+            from pdgp.model_io import load_model
+
+            lip_bytes = raw["residual_lip"].astype(np.uint8).tobytes()
+            if hashlib.sha256(lip_bytes).hexdigest() != header.get("residual_lip_sha256"):
+                raise PdgpError(f"{path}: residual_lip checksum mismatch — the file is corrupt or was modified")
+            (Path(tmp) / "residual_lip.npz").write_bytes(lip_bytes)
+            model.lip_ = load_model(Path(tmp) / "residual_lip.npz")
+            model.tau_train_ = arrays["tau_train"]
+            model.constraints_ = header.get("constraints") or {}
         model._build()
     if model.pi_.shape != (rb.n_parameters,):
         raise PdgpError(f"{path}: pi has shape {model.pi_.shape}, the URDF's arm needs ({rb.n_parameters},)")

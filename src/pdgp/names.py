@@ -41,3 +41,9 @@ DEFAULT_FRICTION_TERM = "none"
 REPRODUCE_FRICTION_TERMS = ("auto",) + FRICTION_TERMS
 #: the registered torque term behind each friction choice but "none" (pdgp.kernels.registry)
 FRICTION_TERM_NAMES = {"viscous-coulomb": "friction"}
+
+#: the residual GP of the grey-box model (pdgp.greybox.GreyBoxInverseDynamics(residual=...), `pdgp fit
+#: --physics rigid-body --residual`): "rbf" (per-joint GP on [q, q̇], no kinetic part: M̂ = M(q; π̂)),
+#: "lip" (pdgp's LIP GP, with a kinetic part: M̂ = M(q; π̂) + M̂_LIP(q; α), pdgp.greybox_lip), "none"
+GREYBOX_RESIDUALS = ("rbf", "lip", "none")
+DEFAULT_GREYBOX_RESIDUAL = "rbf"
