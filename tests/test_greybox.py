@@ -199,7 +199,7 @@ def test_bad_input_raises_pdgp_error(robot, tmp_path):
     data = _dataset(robot, 10, 10)
     with pytest.raises(PdgpError, match="not fitted"):
         GreyBoxInverseDynamics("panda").predict(data.q, data.qd, data.qdd)
-    for kwargs, match in (({"prior_width": -1.0}, "prior_width"), ({"residual": "lip"}, "residual"),
+    for kwargs, match in (({"prior_width": -1.0}, "prior_width"), ({"residual": "lipp"}, "residual"),
                           ({"friction_features": "yes"}, "friction_features"), ({"noise_std": 0.0}, "noise_std"),
                           ({"pseudo_inertia_margin": np.nan}, "margin"), ({"residual_steps": -2}, "residual_steps")):
         with pytest.raises(PdgpError, match=match):
