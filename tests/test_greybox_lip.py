@@ -10,6 +10,7 @@ import zipfile
 import numpy as np
 import pytest
 
+from pdgp import greybox_lip
 from pdgp.errors import PdgpError
 from pdgp.greybox import GreyBoxInverseDynamics, link_scales, load_greybox, scaled_pseudo_inertia
 from pdgp.greybox_lip import constrain_greybox, inertia_basis
@@ -107,6 +108,15 @@ def test_constrained_solve_binds_the_margin_and_keeps_the_pseudo_inertias(model,
     assert check["constraint_min_eig"] >= eps * (1 - 1e-4)
     q, qd, qdd = sample_states(Q, 6)
     _check_sum_identity(new, q, qd, qdd)
+    # the working set is exact: starting from the violated blocks only (and growing) gives the
+    # solution of the full problem (here every block is within 3ε, so the default imposes all)
+    assert res.info["working_set"][0]["n_blocks"] == len(data)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(greybox_lip, "WORKING_SET_FACTOR", 1.0)
+        small, res_small = constrain_greybox(model, points="train", margin=eps)
+    assert res_small.succeeded and res_small.info["working_set"][0]["n_blocks"] < len(data)
+    np.testing.assert_allclose(small.predict(q, qd, qdd), new.predict(q, qd, qdd), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(small.pi_, new.pi_, rtol=1e-4, atol=1e-6)
     # an inactive margin leaves the joint MAP, which fits the data at least as well as the two-stage fit
     loose, res_l = constrain_greybox(model, points="random:30", margin=1e-3, seed=3)
     assert res_l.succeeded and res_l.n_active == 0 and res_l.objective_after <= res_l.objective_before + 1e-9

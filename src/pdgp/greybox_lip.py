@@ -29,7 +29,9 @@ One convex problem, solved by Clarabel: a quadratic objective, 4 × 4 PSD cones 
 a non-negative cone (friction) and n × n PSD cones (M̂(q_r)). Variables θ = θ_c + s∘x,
 α = α_c + W u (θ_c, α_c the two-stage fit, W the whitening of the LIP objective,
 :func:`pdgp.constraints.problem.whiten`: α ranges over K's range, where it changes predictions),
-then the whole quadratic is whitened by its Cholesky factor. The certificate is Clarabel's status
+then the whole quadratic is whitened by its Cholesky factor. Only a working set of the M̂ blocks
+is imposed (:func:`solve_working_set`: those near or below ε, grown until every block holds), which
+is exact and keeps the dense conic problem small where few constraints bind. The certificate is Clarabel's status
 (Solved / AlmostSolved), checked by eigen-decomposition of every J_i(π̂) and every M̂(q_r) (the
 result's ``max_violation``); the :class:`~pdgp.constraints.result.ConstraintResult` reports
 "converged" only when both hold (to :data:`FEASIBILITY_TOL` relative to ε).
@@ -54,6 +56,9 @@ from pdgp.friction import friction_regressor
 
 #: a constraint block counts as satisfied when λ_min ≥ ε − FEASIBILITY_TOL·max(ε, 1e-6) (interior-point round-off)
 FEASIBILITY_TOL = 1e-4
+#: the working set (solve_working_set): blocks with λ_min below this multiple of ε, and its rounds at most
+WORKING_SET_FACTOR = 3.0
+WORKING_SET_ROUNDS = 20
 #: Clarabel's tolerances (gap and feasibility) in the joint solve
 SOLVER_TOL = 1e-8
 #: what the joint solve reports as its objective
@@ -159,6 +164,7 @@ def solve_joint(obj: JointObjective, n_pi: int, n_friction: int, link_mass, link
         cones.append(clarabel.PSDTriangleConeT(4))
     n_c = B.shape[0]
     if n_c:
+        B, L = np.ascontiguousarray(B), np.ascontiguousarray(L)
         n = B.shape[1]
         M_c = apply_maps(B, obj.theta_c[:n_pi]) + apply_maps(L, obj.alpha_c)
         dM = np.concatenate([B * s[None, None, None, :n_pi], np.zeros(B.shape[:3] + (n_friction,)),
@@ -186,6 +192,39 @@ def solve_joint(obj: JointObjective, n_pi: int, n_friction: int, link_mass, link
     theta, alpha = obj.unpack(v)
     return {"theta": theta, "alpha": alpha, "status": status, "iterations": int(sol.iterations),
             "solve_time_s": float(sol.solve_time)}
+
+
+def solve_working_set(obj: JointObjective, n_pi: int, n_f: int, link_mass, link_length, pi_margin: float,
+                      B, L, margin: float, max_rounds: int = WORKING_SET_ROUNDS):
+    """:func:`solve_joint` over every block of (B, L), imposing only a working set of them.
+
+    Start from the blocks with λ_min(M̂(q_r)) < :data:`WORKING_SET_FACTOR`·ε at (θ_c, α_c); after
+    each solve add every block with λ_min < WORKING_SET_FACTOR·ε at the new solution, until none is
+    below ε (to FEASIBILITY_TOL) outside the set. Exact: the optimum of a relaxation (fewer
+    constraints) that satisfies all of them is the optimum of the full problem. Returns (the last
+    solve, [{"round", "n_blocks", "status"}]); the final solution is checked on every block by the
+    caller (:func:`_result`)."""
+    n_c = B.shape[0]
+    tol = FEASIBILITY_TOL * max(margin, 1e-6)
+
+    def lam(theta, alpha):
+        if n_c == 0:
+            return np.zeros(0)
+        return min_eigs(apply_maps(B, theta[:n_pi]) + apply_maps(L, alpha))
+
+    work = np.flatnonzero(lam(obj.theta_c, obj.alpha_c) < WORKING_SET_FACTOR * margin)
+    rounds = []
+    for k in range(max_rounds):
+        sol = solve_joint(obj, n_pi, n_f, link_mass, link_length, pi_margin, B[work], L[work], margin)
+        rounds.append({"round": k + 1, "n_blocks": int(work.size), "status": sol["status"]})
+        if sol["status"] not in ("Solved", "AlmostSolved"):
+            break
+        eig = lam(sol["theta"], sol["alpha"])
+        outside = np.setdiff1d(np.arange(n_c), work)
+        if outside.size == 0 or eig[outside].min() >= margin - tol:
+            break
+        work = np.union1d(work, outside[eig[outside] < WORKING_SET_FACTOR * margin])
+    return sol, rounds
 
 
 def _result(obj, sol, B, L, n_pi, margin, pi_ok, wall) -> ConstraintResult:
@@ -266,9 +305,11 @@ def constrain_greybox(model, points="train", margin: float = DEFAULT_MARGIN, see
 
     def run(B, L):
         t = time.perf_counter()
-        sol = solve_joint(obj, n_pi, n_f, m_s, ell, pi_margin, B, L, margin)
+        sol, rounds = solve_working_set(obj, n_pi, n_f, m_s, ell, pi_margin, B, L, margin)
         pi_ok = bool(np.all(np.linalg.eigvalsh(pseudo_inertia(sol["theta"][:n_pi].reshape(n, 10)))[:, 0] > 0))
-        return _result(obj, sol, B, L, n_pi, margin, pi_ok, time.perf_counter() - t)
+        res = _result(obj, sol, B, L, n_pi, margin, pi_ok, time.perf_counter() - t)
+        res.info["working_set"] = rounds
+        return res
 
     p_all = n_pi + n_f
 
@@ -313,4 +354,4 @@ def constrain_greybox(model, points="train", margin: float = DEFAULT_MARGIN, see
 
 
 __all__ = ["FEASIBILITY_TOL", "JointObjective", "constrain_greybox", "design_matrix", "inertia_basis",
-           "solve_joint", "svec"]
+           "solve_joint", "solve_working_set", "svec"]
