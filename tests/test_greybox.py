@@ -181,6 +181,10 @@ def test_save_load_round_trip_and_the_model_surface(robot, wrong_urdf, tmp_path)
     # single states give unbatched shapes
     M, c, g = gb.dynamics(test.q[0], test.qd[0])
     assert M.shape == (7, 7) and c.shape == g.shape == (7,) and gb.predict(test.q[0], test.qd[0], test.qdd[0]).shape == (7,)
+    # the separate read-outs are the same as dynamics() (a setting named `gravity` once hid gravity(q))
+    np.testing.assert_array_equal(gb.gravity(test.q[0]), g)
+    np.testing.assert_array_equal(gb.inertia(test.q[0]), M)
+    np.testing.assert_array_equal(gb.coriolis(test.q[0], test.qd[0]), c)
     # pdgp.evaluation and pdgp.control take it unchanged
     result = evaluate(gb, test)
     assert result["min_eig"]["fraction_nonpositive"] == 0.0 and len(result["nmse_percent"]) == 7

@@ -411,7 +411,7 @@ class GreyBoxInverseDynamics:
     prior : the nominal model: a URDF path, a shipped robot name (pdgp.robot.ROBOTS) or a
         :class:`~pdgp.rigid_body.RigidBodyModel`. Its kinematics are trusted, its inertials are the
         prior mean π₀.
-    joint_names, gravity : for a URDF path (default: every revolute joint; 9.81 m/s²).
+    joint_names, gravity_constant : for a URDF path (default: every revolute joint; 9.81 m/s²; named so as not to hide the `gravity(q)` read-out).
     friction_features : include the viscous + Coulomb features Φ(q̇) φ (default False; the
         method `friction(qd)` is the fitted f̂, which pdgp.control adds as feed-forward).
     prior_width : relative prior width w of π ("ml": marginal likelihood, default; or a number > 0).
@@ -439,7 +439,7 @@ class GreyBoxInverseDynamics:
     solve's record, {} when unconstrained).
     """
 
-    def __init__(self, prior="panda", *, joint_names=None, gravity: float = 9.81, friction_features: bool = False,
+    def __init__(self, prior="panda", *, joint_names=None, gravity_constant: float = 9.81, friction_features: bool = False,
                  prior_width="ml", friction_prior_width="ml", coulomb_velocity="ml", noise_std=None,
                  residual: str = names.DEFAULT_GREYBOX_RESIDUAL, residual_steps: int = 100,
                  pseudo_inertia_margin: float = PSEUDO_INERTIA_MARGIN, seed: int = 0, nominal_parameters=None,
@@ -447,7 +447,7 @@ class GreyBoxInverseDynamics:
         self.prior = prior
         self.nominal_parameters = nominal_parameters
         self.joint_names = joint_names
-        self.gravity = gravity
+        self.gravity_constant = gravity_constant
         self.friction_features = friction_features
         self.prior_width = prior_width
         self.friction_prior_width = friction_prior_width
@@ -460,7 +460,7 @@ class GreyBoxInverseDynamics:
         self.constraints = constraints
         self.constraint_margin = constraint_margin
 
-    _PARAM_NAMES = ("prior", "joint_names", "gravity", "friction_features", "prior_width", "friction_prior_width",
+    _PARAM_NAMES = ("prior", "joint_names", "gravity_constant", "friction_features", "prior_width", "friction_prior_width",
                     "coulomb_velocity", "noise_std", "residual", "residual_steps", "pseudo_inertia_margin", "seed",
                     "nominal_parameters", "constraints", "constraint_margin")
 
@@ -520,7 +520,7 @@ class GreyBoxInverseDynamics:
                 raise PdgpError(f"prior must be a URDF path, one of {ROBOTS} or a RigidBodyModel, got {self.prior!r}")
             return rigid_body_model(self.prior)
         if isinstance(self.prior, (str, Path)):
-            return RigidBodyModel(self.prior, joint_names=self.joint_names, gravity=float(self.gravity))
+            return RigidBodyModel(self.prior, joint_names=self.joint_names, gravity=float(self.gravity_constant))
         raise PdgpError(f"prior must be a URDF path, a robot name or a RigidBodyModel, got {type(self.prior).__name__}")
 
     # ------------------------------------------------------------------ fitting
