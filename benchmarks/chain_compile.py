@@ -80,12 +80,12 @@ def main(argv=None) -> int:
     for name in kernels:
         model = pdgp.GPInverseDynamics(name, n_steps=0, progress=False).fit(train, subset=idx)
         calls = {
-            "predict": lambda: model.predict(q, qd, qdd),
-            "inertia": lambda: model.inertia(q),
-            "dynamics": lambda: model.dynamics(q, qd),
-            "kinetic_energy": lambda: model.kinetic_energy(q, qd),
-            "potential_energy": lambda: model.potential_energy(q),
-            "evaluate": lambda: evaluate(model, sub)["nmse_percent"],
+            "predict": lambda model=model: model.predict(q, qd, qdd),
+            "inertia": lambda model=model: model.inertia(q),
+            "dynamics": lambda model=model: model.dynamics(q, qd),
+            "kinetic_energy": lambda model=model: model.kinetic_energy(q, qd),
+            "potential_energy": lambda model=model: model.potential_energy(q),
+            "evaluate": lambda model=model: evaluate(model, sub)["nmse_percent"],
         }
         rows = {p: [] for p in PROGRAMS}
         for _ in range(args.repeats):
@@ -108,9 +108,10 @@ def main(argv=None) -> int:
             def loss(p, X, y, kern=kern):
                 return gp.nll(operators.torque_gram(kern, p[:-1], X), y, jnp.exp(2.0 * p[-1]))
 
+            vg = _xla.jit(jax.value_and_grad(loss))  # one function: jax.clear_caches() empties its cache
             comp, run = [], []
             for _ in range(args.repeats):
-                c_s, r_s = _cold_warm(lambda: _xla.jit(jax.value_and_grad(loss))(params, X, y))
+                c_s, r_s = _cold_warm(lambda vg=vg, params=params, X=X, y=y: vg(params, X, y))
                 comp.append(c_s)
                 run.append(r_s)
             res["nll_grad_250"][name] = {"compile_s": float(np.median(comp)), "run_s": float(np.median(run)),
