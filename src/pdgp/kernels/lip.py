@@ -503,17 +503,6 @@ def _prefix_sum(x):
     return jnp.concatenate([jnp.zeros_like(x[:1]), jnp.cumsum(x, axis=0)], axis=0)
 
 
-class _ChainTerm(NamedTuple):
-    """Suffix quantities of one chain kinetic term on its d joints, for one pair (or a batch):
-    S[t] = Π_{m≥t} φ_m and its weighted derivative sums, t = 0..d (see :class:`ChainLIPKernel`)."""
-
-    rho: jnp.ndarray
-    rhop: jnp.ndarray
-    kap: jnp.ndarray
-    S: jnp.ndarray
-    Qp: jnp.ndarray
-
-
 @dataclass(frozen=True)
 class ChainLIPKernel(LIPKernel):
     """LIP with the invariance of a serial chain built in (not in the paper; an option of pdgp).
@@ -557,13 +546,27 @@ class ChainLIPKernel(LIPKernel):
         return total
 
     # ------------------------------------------------------------------ closed forms
-    def _term(self, W, i, s1, c1, f2: Features, nb) -> tuple:
-        f, f_q, f_p, f_qp = _term_factors(W, i, s1, c1, f2.s, f2.c, nb)
-        rho, rhop = 2.0 * f_q / f, 2.0 * f_p / f
-        kap = 2.0 * f_qp / f - 0.5 * rho * rhop
-        S = _suffix_prod(f * f)
-        Qp = _suffix_sum(rhop * f2.qd[: i + 1])
-        return _ChainTerm(rho, rhop, kap, S, Qp)
+    # Every kinetic term i is padded to all n joints: velocity weights a_ik = 0 for k > i and the
+    # factor f_im ≡ 1 (bs = bc = 0, b0 = 1) for m > i, so ρ = ρ' = κ = 0 there, the suffix
+    # quantities S, Q, U, … of t ≤ i + 1 are those of the term on its own joints, and every padded
+    # row and column of the term's block is exactly zero (each entry has a factor a_j, a_l, ρ or
+    # κ of a padded joint). All n terms then have one shape and are computed in one vectorised
+    # pass with arrays [joint, term, *batch]; blocks are summed over the term axis. An entry read
+    # at a static index min(j, l) (or min(j, l + 1)) is a select between the row- and the
+    # column-broadcast vector, so there is no gather.
+    def _chain_factors(self, W, s1, c1, f2: Features, nb):
+        """(a, ρ, ρ', κ, S, Q') of every padded kinetic term, indexed [joint m, term i, *batch]:
+        a (n, n, 1…), ρ, ρ', κ (n, n, *batch) and the suffix sums S_t = Π_{m≥t} f_im²,
+        Q'_t = Σ_{m≥t} ρ'_m q̇'_m, (n + 1, n, *batch)."""
+        s2, c2 = f2.s, f2.c
+        bs, bc = (_bw(W.b[:, :, col].T, nb) for col in (0, 1))
+        b0 = _bw(jnp.where(self._mask.T, W.b[:, :, 2].T, 1.0), nb)
+        ss, cc, cs, sc = (x[:, None] for x in (s1 * s2, c1 * c2, c1 * s2, s1 * c2))
+        f = _floor(bs * ss + bc * cc + b0)
+        rho = 2.0 * (bs * cs - bc * sc) / f  # ρ = 2 f_q / f
+        rhop = 2.0 * (bs * sc - bc * cs) / f  # ρ' = 2 f_p / f
+        kap = 2.0 * (bs * cc + bc * ss) / f - 0.5 * rho * rhop  # κ = 2 f_qp / f − ρ ρ' / 2
+        return _bw(W.a.T, nb), rho, rhop, kap, _suffix_prod(f * f), _suffix_sum(rhop * f2.qd[:, None])
 
     def _potential_block(self, W, f1: Features, f2: Features, nb):
         ps, pc, p0 = (_bw(W.p[:, col], nb) for col in range(3))
@@ -583,84 +586,87 @@ class ChainLIPKernel(LIPKernel):
         LIP's five kinds of contribution become: the diagonal, read at l + 1 and l; the two
         products with ã q̈ and ã q̇, where the piece sum telescopes to the factor S_{μ+1} of the
         pair, μ = min(j, l); the two with ∂h and ∂'h, prefix sums read at min(j, l + 1) (or
-        min(l, j + 1)) minus min(j, l); and ũ² H, a prefix sum read at min(j, l)."""
+        min(l, j + 1)) minus min(j, l); and ũ² H, a prefix sum read at min(j, l). All terms at
+        once, padded to n joints (see the note above :meth:`_chain_factors`)."""
         W = self.weights(theta)
         n = self.n_joints
-        nb = f1.s.ndim - 1
-        batch = jnp.broadcast_shapes(f1.s.shape[1:], f2.s.shape[1:])
-        K = jnp.broadcast_to(self._potential_block(W, f1, f2, nb), (n, n) + batch)
-        for i in range(n):
-            d = i + 1
-            a = _bw(W.a[i, :d], nb)
-            T = self._term(W, i, f1.s, f1.c, f2, nb)
-            qd1, qdd1, qd2, qdd2 = f1.qd[:d], f1.qdd[:d], f2.qd[:d], f2.qdd[:d]
-            Q, R = _suffix_sum(T.rho * qd1), _suffix_sum(T.kap * qd1 * qd2)
-            U, V, Wv, Z = (_suffix_sum(a * x * y) for x, y in ((qd1, qd2), (qd1, qdd2), (qdd1, qdd2), (qdd1, qd2)))
-            St, Qt, Qpt, Rt = T.S[1:], Q[1:], T.Qp[1:], R[1:]
-            lo, hi = slice(None, -1), slice(1, None)  # velocity start s = t − 1 and s = t, t = 1..d
-            DQ = Qt * Qpt + Rt
+        nb = max(v.ndim for v in (*f1, *f2)) - 1
+        batch = jnp.broadcast_shapes(*(v.shape[1:] for v in (*f1, *f2)))
+        a, rho, rhop, kap, S, Qp = self._chain_factors(W, f1.s, f1.c, f2, nb)
+        qd1, qdd1, qd2, qdd2 = (v[:, None] for v in (f1.qd, f1.qdd, f2.qd, f2.qdd))  # (m, 1, …)
+        Q, R = _suffix_sum(rho * qd1), _suffix_sum(kap * qd1 * qd2)
+        U, V, Wv, Z = (_suffix_sum(a * x * y) for x, y in ((qd1, qd2), (qd1, qdd2), (qdd1, qdd2), (qdd1, qd2)))
+        St, Qt, Qpt, Rt = S[1:], Q[1:], Qp[1:], R[1:]
+        lo, hi = slice(None, -1), slice(1, None)  # velocity start s = t − 1 and s = t, t = 1..n
+        DQ = Qt * Qpt + Rt
 
-            def e(s):  # h w̃ + z̃ D'h + Dh ṽ + ũ DD'h of the pieces with velocity start s
-                return St * (Wv[s] + Z[s] * Qpt + Qt * V[s] + U[s] * DQ)
+        def e(s):  # h w̃ + z̃ D'h + Dh ṽ + ũ DD'h of the pieces with velocity start s
+            return St * (Wv[s] + Z[s] * Qpt + Qt * V[s] + U[s] * DQ)
 
-            C5 = _prefix_sum(St * (U[lo] ** 2 - U[hi] ** 2))
-            idx = np.arange(d)
-            diag = 2.0 * a * (_prefix_sum(e(lo))[idx + 1] - _prefix_sum(e(hi))[idx]) + T.kap * C5[idx]
-            jj, ll = np.meshgrid(idx, idx, indexing="ij")
-            mn, mj, ml = np.minimum(jj, ll), np.minimum(jj, ll + 1), np.minimum(ll, jj + 1)
+        C5 = _prefix_sum(St * (U[lo] ** 2 - U[hi] ** 2))
+        diag = 2.0 * a * (_prefix_sum(e(lo))[1:] - _prefix_sum(e(hi))[:-1]) + kap * C5[:-1]  # (j, i, …)
+        # [j, l, i, *batch]: row(x) indexed by j, col(x) by l; X[min(j, l)] etc. by selection
+        row = lambda x: x[:, None]  # noqa: E731
+        col = lambda x: x[None]  # noqa: E731
+        jj, ll = np.arange(n)[:, None], np.arange(n)[None, :]
+        j_le_l, j_le_l1, l_le_j1 = (m.reshape(n, n, 1, *([1] * nb)) for m in (jj <= ll, jj <= ll + 1, ll <= jj + 1))
 
-            def diff(x_lo, x_hi, at_lo):  # Σ_{t ≤ at_lo} x_lo − Σ_{t ≤ min(j, l)} x_hi
-                return _prefix_sum(x_lo)[at_lo] - _prefix_sum(x_hi)[mn]
+        def at_mn(X):  # X[min(j, l)]
+            return jnp.where(j_le_l, row(X[:n]), col(X[:n]))
 
-            S1, Q1, Qp1, R1 = T.S[mn + 1], Q[mn + 1], T.Qp[mn + 1], R[mn + 1]
-            row = lambda x: x[:, None]  # noqa: E731  indexed by j
-            col = lambda x: x[None]  # noqa: E731  indexed by l
-            Kt = 2.0 * row(a) * col(a * qdd1) * S1 * (row(qdd2) + Qp1 * row(qd2))
-            Kt = Kt + 2.0 * row(a) * col(a * qd1) * S1 * (Q1 * row(qdd2) + (Q1 * Qp1 + R1) * row(qd2))
-            Kt = Kt - 2.0 * col(a * qd1) * (row(T.rho) * (diff(St * V[lo], St * V[hi], mj)
-                                                        + diff(U[lo] * St * Qpt, U[hi] * St * Qpt, mj))
-                                            + row(T.kap * qd2) * diff(U[lo] * St, U[hi] * St, mj))
-            Kt = Kt - 2.0 * row(a * qd2) * (col(T.rhop) * (diff(Z[lo] * St, Z[hi] * St, ml)
-                                                        + diff(U[lo] * St * Qt, U[hi] * St * Qt, ml))
-                                            + col(T.kap * qd1) * diff(U[lo] * St, U[hi] * St, ml))
-            Kt = Kt + row(T.rho) * col(T.rhop) * C5[mn] + np.eye(d).reshape(d, d, *([1] * nb)) * diag[None]
-            Kt = jnp.broadcast_to(Kt, (d, d) + batch)
-            K = K + (Kt if d == n else jnp.pad(Kt, [(0, n - d), (0, n - d)] + [(0, 0)] * len(batch)))
-        return K
+        def at_mn1(X):  # X[min(j, l) + 1]
+            return jnp.where(j_le_l, row(X[1:]), col(X[1:]))
+
+        def at_mj(X):  # X[min(j, l + 1)]
+            return jnp.where(j_le_l1, row(X[:n]), col(X[1:]))
+
+        def at_ml(X):  # X[min(l, j + 1)]
+            return jnp.where(l_le_j1, col(X[:n]), row(X[1:]))
+
+        Pu_lo, Pu_hi = _prefix_sum(U[lo] * St), _prefix_sum(U[hi] * St)
+        Pv_lo, Pv_hi = _prefix_sum(St * (V[lo] + U[lo] * Qpt)), _prefix_sum(St * (V[hi] + U[hi] * Qpt))
+        Pz_lo, Pz_hi = _prefix_sum(St * (Z[lo] + U[lo] * Qt)), _prefix_sum(St * (Z[hi] + U[hi] * Qt))
+        S1, Q1, Qp1, R1 = at_mn1(S), at_mn1(Q), at_mn1(Qp), at_mn1(R)
+        Pu_mn = at_mn(Pu_hi)
+        Kt = 2.0 * row(a) * col(a * qdd1) * S1 * (row(qdd2) + Qp1 * row(qd2))
+        Kt = Kt + 2.0 * row(a) * col(a * qd1) * S1 * (Q1 * row(qdd2) + (Q1 * Qp1 + R1) * row(qd2))
+        Kt = Kt - 2.0 * col(a * qd1) * (row(rho) * (at_mj(Pv_lo) - at_mn(Pv_hi)) + row(kap * qd2) * (at_mj(Pu_lo) - Pu_mn))
+        Kt = Kt - 2.0 * row(a * qd2) * (col(rhop) * (at_ml(Pz_lo) - at_mn(Pz_hi)) + col(kap * qd1) * (at_ml(Pu_lo) - Pu_mn))
+        Kt = Kt + row(rho) * col(rhop) * at_mn(C5)
+        eye = np.eye(n).reshape(n, n, *([1] * nb))
+        K = jnp.sum(Kt, axis=2) + eye * jnp.sum(diag, axis=1)[None] + self._potential_block(W, f1, f2, nb)
+        return jnp.broadcast_to(K, (n, n) + batch)
 
     def kinetic_cov(self, theta, q1, qd1, f2: Features):
         """Cov(T(q1, q̇1), τ_l(x2)) = G'_l k_T, shape (n, *batch); per piece LIP's
-        2 ã_l q̇_l (h ṽ' + ũ D'h) − ũ² ∂'_l h, summed over pieces."""
+        2 ã_l q̇_l (h ṽ' + ũ D'h) − ũ² ∂'_l h, summed over pieces (all terms at once, padded)."""
         W = self.weights(theta)
-        n = self.n_joints
         nb = f2.s.ndim - 1
         s1, c1, qd1 = (_bw(v, nb) for v in (jnp.sin(q1), jnp.cos(q1), qd1))
-        out = jnp.zeros((n,) + f2.s.shape[1:])
-        for i in range(n):
-            d = i + 1
-            a = _bw(W.a[i, :d], nb)
-            T = self._term(W, i, s1, c1, f2, nb)
-            U = _suffix_sum(a * qd1[:d] * f2.qd[:d])
-            V = _suffix_sum(a * qd1[:d] * f2.qdd[:d])
-            St, Qpt = T.S[1:], T.Qp[1:]
-            idx = np.arange(d)
-            Jp = _prefix_sum(St * (V[:-1] + U[:-1] * Qpt))
-            Jm = _prefix_sum(St * (V[1:] + U[1:] * Qpt))
-            C5 = _prefix_sum(St * (U[:-1] ** 2 - U[1:] ** 2))
-            out = out.at[:d].add(2.0 * a * qd1[:d] * (Jp[idx + 1] - Jm[idx]) - T.rhop * C5[idx])
-        return out
+        a, _, rhop, _, S, Qp = self._chain_factors(W, s1, c1, f2, nb)
+        x1 = qd1[:, None]
+        U = _suffix_sum(a * x1 * f2.qd[:, None])
+        V = _suffix_sum(a * x1 * f2.qdd[:, None])
+        St, Qpt = S[1:], Qp[1:]
+        Jp = _prefix_sum(St * (V[:-1] + U[:-1] * Qpt))
+        Jm = _prefix_sum(St * (V[1:] + U[1:] * Qpt))
+        C5 = _prefix_sum(St * (U[:-1] ** 2 - U[1:] ** 2))
+        out = 2.0 * a * x1 * (Jp[1:] - Jm[:-1]) - rhop * C5[:-1]
+        return jnp.broadcast_to(jnp.sum(out, axis=1), (self.n_joints,) + f2.s.shape[1:])
 
-    def _inertia_pieces(self, W, i, q1, f2: Features):
-        """Of term i: (T, a, Y, aq) with Y[l, k] = 2 a_l a_k S_{μ+1} (q̈'_k + Q'_{μ+1} q̇'_k),
-        μ = min(l, k), and aq = a ⊙ q̇' — what Cov(M̂, τ) is made of (see :meth:`inertia_cov`)."""
-        d = i + 1
+    def _inertia_pieces(self, W, q1, f2: Features):
+        """(Y, aq, E) of every padded term, [·, term i, *batch]: Y[l, k, i] = 2 a_l a_k S_{μ+1}
+        (q̈'_k + Q'_{μ+1} q̇'_k) with μ = min(l, k), aq = a ⊙ q̇' (n, n, *batch) and
+        E[l, k, i] = S_{μ+1}, where Cov(M̂, τ) is made of (see :meth:`inertia_cov`), and ρ'."""
+        n = self.n_joints
         nb = f2.s.ndim - 1
-        a = _bw(W.a[i, :d], nb)
-        T = self._term(W, i, _bw(jnp.sin(q1), nb), _bw(jnp.cos(q1), nb), f2, nb)
-        idx = np.arange(d)
-        mn = np.minimum.outer(idx, idx)
-        Y = 2.0 * a[:, None] * a[None] * T.S[mn + 1] * (f2.qdd[:d][None] + T.Qp[mn + 1] * f2.qd[:d][None])
-        return T, a, Y, a * f2.qd[:d], mn
+        a, _, rhop, _, S, Qp = self._chain_factors(W, _bw(jnp.sin(q1), nb), _bw(jnp.cos(q1), nb), f2, nb)
+        le = (np.arange(n)[:, None] <= np.arange(n)[None, :]).reshape(n, n, 1, *([1] * nb))
+        at = lambda X: jnp.where(le, X[1:][:, None], X[1:][None])  # noqa: E731  X[min(l, k) + 1]
+        qd2, qdd2 = f2.qd[:, None], f2.qdd[:, None]
+        S1 = at(S)
+        Y = 2.0 * a[:, None] * a[None] * S1 * (qdd2[None] + at(Qp) * qd2[None])
+        return Y, a * qd2, S1, rhop
 
     def inertia_cov(self, theta, q1, f2: Features):
         """Cov(M_jk(q1), τ_l(x2)), shape (n, n, n, *batch) indexed [j, k, l], symmetric in (j, k).
@@ -670,34 +676,29 @@ class ChainLIPKernel(LIPKernel):
         S_{μ+1} ρ'_l for l > μ and to 0 for l ≤ μ (Y from :meth:`_inertia_pieces`)."""
         W = self.weights(theta)
         n = self.n_joints
-        out = jnp.zeros((n, n, n) + f2.s.shape[1:])
-        for i in range(n):
-            d = i + 1
-            T, a, Y, aq, mn = self._inertia_pieces(W, i, q1, f2)
-            eye = np.eye(d)
-            A = jnp.einsum("jl,lk...->jkl...", eye, Y) + jnp.einsum("kl,lj...->jkl...", eye, Y)
-            idx = np.arange(d)
-            above = (idx[None, None, :] > mn[:, :, None]).reshape((d, d, d) + (1,) * (f2.s.ndim - 1))
-            tail = jnp.where(above, T.S[mn + 1][:, :, None] * T.rhop[None, None, :], 0.0)
-            A = A - 2.0 * aq[:, None, None] * aq[None, :, None] * tail
-            out = out.at[:d, :d, :d].add(A)
-        return out
+        nb = f2.s.ndim - 1
+        Y, aq, S1, rhop = self._inertia_pieces(W, q1, f2)
+        Ys = jnp.sum(Y, axis=2)  # (l, k, …)
+        eye = np.eye(n)
+        j_l, k_l = (e.reshape(e.shape + (1,) * nb) for e in (eye[:, None, :], eye[None]))
+        A = j_l * Ys[:, :, None] + k_l * jnp.swapaxes(Ys, 0, 1)[:, :, None]  # δ_lj Y_jk + δ_lk Y_kj
+        idx = np.arange(n)
+        above = (idx[None, None, :] > np.minimum.outer(idx, idx)[:, :, None]).reshape((n, n, n) + (1,) * nb)
+        E = aq[:, None] * aq[None] * S1  # (j, k, i, …)
+        tail = jnp.sum(E[:, :, None] * rhop[None, None], axis=3)  # (j, k, l, …)
+        return A - 2.0 * jnp.where(above, tail, 0.0)
 
     def posterior_inertia(self, theta, q, f2: Features, alpha):
-        """M̂(q) = Σ_{l,b} Cov(M(q), τ_l(x_b)) α_lb contracted term by term in O(n² m): B + Bᵀ − 2C
-        with B_jk = Σ_b α_jb Y_jk,b and C_jk = Σ_b (a q̇'_b)_j (a q̇'_b)_k S_{μ+1,b} (Σ_{l>μ} ρ'_l α_l)_b."""
+        """M̂(q) = Σ_{l,b} Cov(M(q), τ_l(x_b)) α_lb contracted in O(n³ m): B + Bᵀ − 2C with
+        B_jk = Σ_{i,b} α_jb Y_jk,b and C_jk = Σ_{i,b} (a q̇'_b)_j (a q̇'_b)_k S_{μ+1,b} (Σ_{l>μ} ρ'_l α_l)_b."""
         W = self.weights(theta)
         n = self.n_joints
-        M = jnp.zeros((n, n))
-        for i in range(n):
-            d = i + 1
-            T, a, Y, aq, mn = self._inertia_pieces(W, i, q, f2)
-            al = alpha[:d]
-            B = jnp.sum(al[:, None] * Y, axis=-1)
-            E = T.S[1:] * _suffix_sum(T.rhop * al)[1:]  # (μ, b): S_{μ+1} Σ_{l≥μ+1} ρ'_l α_l
-            C = jnp.sum(aq[:, None] * aq[None] * E[mn], axis=-1)
-            M = M.at[:d, :d].add(B + B.T - 2.0 * C)
-        return M
+        Y, aq, S1, rhop = self._inertia_pieces(W, q, f2)
+        B = jnp.sum(alpha[:, None] * jnp.sum(Y, axis=2), axis=-1)
+        E = _suffix_sum(rhop * alpha[:, None])[1:]  # (μ, i, b): Σ_{l≥μ+1} ρ'_l α_l
+        le = (np.arange(n)[:, None] <= np.arange(n)[None, :]).reshape(n, n, 1, 1)
+        C = jnp.sum(aq[:, None] * aq[None] * S1 * jnp.where(le, E[:, None], E[None]), axis=(2, 3))
+        return B + B.T - 2.0 * C
 
     def dynamics_constants(self, theta, f2: Features, alpha):
         """What :meth:`posterior_dynamics` needs: the training features and α (n, m)."""
@@ -707,15 +708,14 @@ class ChainLIPKernel(LIPKernel):
         """(M̂(q), ĉ(q, q̇), ĝ(q)) for one state: M̂ from :meth:`posterior_inertia`; ĝ and ĉ by
         inspection of the closed-form torque, ĝ = τ̂(q, 0, 0) and ĉ = τ̂(q, q̇, 0) − ĝ. Exact for this
         kernel: T̂ is quadratic in q̇ and V̂ depends on q only, so τ̂ = G(T̂ − V̂) = M̂q̈ + ĉ + ĝ. It
-        costs one closed-form torque block against the training set per term (no nested autodiff)."""
+        costs one closed-form torque block of the two velocities against the training set (no
+        nested autodiff)."""
         f2, A = pre["f2"], pre["alpha"]
         M = self.posterior_inertia(theta, q, f2, A)
         zero = jnp.zeros_like(qd)
-        s, c = jnp.sin(q)[:, None], jnp.cos(q)[:, None]  # one point, batch axis (1,) against (m,)
-
-        def torque(v):
-            K = self.torque_block(theta, Features(s, c, v[:, None], zero[:, None]), f2)  # (n, n, m)
-            return jnp.einsum("jlb,lb->j", K, A)
-
-        g = torque(zero)
-        return 0.5 * (M + M.T), torque(qd) - g, g
+        s, c = jnp.sin(q)[:, None, None], jnp.cos(q)[:, None, None]  # batch (2, 1) against (m,)
+        v = jnp.stack([zero, qd], axis=1)[:, :, None]
+        f2b = Features(*(x[:, None] for x in f2))  # (n, 1, m)
+        K = self.torque_block(theta, Features(s, c, v, zero[:, None, None]), f2b)  # (n, n, 2, m)
+        g, tau = jnp.einsum("jlvb,lb->vj", K, A)
+        return 0.5 * (M + M.T), tau - g, g
