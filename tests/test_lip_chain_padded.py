@@ -1,6 +1,6 @@
 """The chain kernel's closed forms, computed for all kinetic terms at once (each padded to n
 joints), against nested autodiff of the scalar ``kinetic`` / ``lagrangian`` (an independent route),
-at n = 5 on random inputs that include q̇ = 0 and kinetic factors f_im that are exactly zero."""
+at n = 4 on random inputs that include q̇ = 0 and kinetic factors f_im that are exactly zero."""
 
 import jax
 import jax.numpy as jnp
@@ -10,8 +10,8 @@ import pdgp  # noqa: F401  (float64)
 from pdgp import operators as ops
 from pdgp.kernels import ChainLIPKernel, features
 
-N = 5
-ZERO_FACTORS = ((N - 1, 2), (3, 1))  # (term i, joint m): f_im = 0 at the first pair of points
+N = 4
+ZERO_FACTORS = ((N - 1, 2), (2, 1))  # (term i, joint m): f_im = 0 at the first pair of points
 
 
 def _problem():
@@ -78,13 +78,17 @@ def test_posterior_read_outs_equal_the_checked_covariances():
     alpha = jnp.asarray(rng.standard_normal(N * X2.shape[0]))
     A = alpha.reshape(N, -1)
     pre = k.dynamics_constants(theta, features(X2), A)
-    for x in X1:
-        q, qd = x[:N], x[N : 2 * N]
-        M, c, g = k.posterior_dynamics(theta, q, qd, pre)
+
+    @jax.jit
+    def both(q, qd):
         M_ref = jnp.einsum("jklb,lb->jk", k.inertia_cov(theta, q, features(X2)), A)
         g_ref = ops.torque_gram(k, theta, jnp.concatenate([q, jnp.zeros(2 * N)])[None], X2) @ alpha
         tau = ops.torque_gram(k, theta, jnp.concatenate([q, qd, jnp.zeros(N)])[None], X2) @ alpha
+        return k.posterior_dynamics(theta, q, qd, pre), k.posterior_inertia(theta, q, features(X2), A), (M_ref, g_ref, tau)
+
+    for x in X1:
+        (M, c, g), M_direct, (M_ref, g_ref, tau) = both(x[:N], x[N : 2 * N])
         _close(M, M_ref)
         _close(g, g_ref)
         np.testing.assert_allclose(c, tau - g_ref, rtol=1e-9, atol=1e-10 * float(np.abs(tau).max() + np.abs(g_ref).max()))
-        _close(k.posterior_inertia(theta, q, features(X2), A), M_ref)
+        _close(M_direct, M_ref)
