@@ -34,6 +34,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -705,17 +706,17 @@ class ChainLIPKernel(LIPKernel):
         return {"f2": f2, "alpha": alpha}
 
     def posterior_dynamics(self, theta, q, qd, pre):
-        """(M̂(q), ĉ(q, q̇), ĝ(q)) for one state: M̂ from :meth:`posterior_inertia`; ĝ and ĉ by
-        inspection of the closed-form torque, ĝ = τ̂(q, 0, 0) and ĉ = τ̂(q, q̇, 0) − ĝ. Exact for this
-        kernel: T̂ is quadratic in q̇ and V̂ depends on q only, so τ̂ = G(T̂ − V̂) = M̂q̈ + ĉ + ĝ. It
-        costs one closed-form torque block of the two velocities against the training set (no
-        nested autodiff)."""
+        """(M̂(q), ĉ(q, q̇), ĝ(q)) for one state: M̂ from :meth:`posterior_inertia`, ĝ = ∇V̂ and
+        ĉ = G T̂ at q̈ = 0 (:func:`pdgp.operators.lagrange`) on the posterior energies
+        T̂ = Σ Cov(T, τ_b) α_b and V̂ likewise, taken from the closed forms :meth:`kinetic_cov` and
+        :meth:`potential_cov`: one reverse and one forward pass over O(n² m) arrays, where a
+        torque block against the training set would be O(n³ m)."""
+        from pdgp import operators
+
         f2, A = pre["f2"], pre["alpha"]
         M = self.posterior_inertia(theta, q, f2, A)
-        zero = jnp.zeros_like(qd)
-        s, c = jnp.sin(q)[:, None, None], jnp.cos(q)[:, None, None]  # batch (2, 1) against (m,)
-        v = jnp.stack([zero, qd], axis=1)[:, :, None]
-        f2b = Features(*(x[:, None] for x in f2))  # (n, 1, m)
-        K = self.torque_block(theta, Features(s, c, v, zero[:, None, None]), f2b)  # (n, n, 2, m)
-        g, tau = jnp.einsum("jlvb,lb->vj", K, A)
-        return 0.5 * (M + M.T), tau - g, g
+        T_hat = lambda q_, qd_: jnp.sum(self.kinetic_cov(theta, q_, qd_, f2) * A)  # noqa: E731
+        V_hat = lambda q_: jnp.sum(self.potential_cov(theta, q_, f2) * A)  # noqa: E731
+        c = operators.lagrange(T_hat)(q, qd, jnp.zeros_like(qd))
+        g = jax.grad(V_hat)(q)
+        return 0.5 * (M + M.T), c, g
