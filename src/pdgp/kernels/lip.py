@@ -504,6 +504,17 @@ def _prefix_sum(x):
     return jnp.concatenate([jnp.zeros_like(x[:1]), jnp.cumsum(x, axis=0)], axis=0)
 
 
+class _ChainTerm(NamedTuple):
+    """Suffix quantities of one chain kinetic term on its d joints, for one pair (or a batch):
+    S[t] = Π_{m≥t} φ_m and its weighted derivative sums, t = 0..d (see :class:`ChainLIPKernel`)."""
+
+    rho: jnp.ndarray
+    rhop: jnp.ndarray
+    kap: jnp.ndarray
+    S: jnp.ndarray
+    Qp: jnp.ndarray
+
+
 @dataclass(frozen=True)
 class ChainLIPKernel(LIPKernel):
     """LIP with the invariance of a serial chain built in (not in the paper; an option of pdgp).
@@ -569,6 +580,14 @@ class ChainLIPKernel(LIPKernel):
         kap = 2.0 * (bs * cc + bc * ss) / f - 0.5 * rho * rhop  # κ = 2 f_qp / f − ρ ρ' / 2
         return _bw(W.a.T, nb), rho, rhop, kap, _suffix_prod(f * f), _suffix_sum(rhop * f2.qd[:, None])
 
+    def _term(self, W, i, s1, c1, f2: Features, nb) -> tuple:
+        f, f_q, f_p, f_qp = _term_factors(W, i, s1, c1, f2.s, f2.c, nb)
+        rho, rhop = 2.0 * f_q / f, 2.0 * f_p / f
+        kap = 2.0 * f_qp / f - 0.5 * rho * rhop
+        S = _suffix_prod(f * f)
+        Qp = _suffix_sum(rhop * f2.qd[: i + 1])
+        return _ChainTerm(rho, rhop, kap, S, Qp)
+
     def _potential_block(self, W, f1: Features, f2: Features, nb):
         ps, pc, p0 = (_bw(W.p[:, col], nb) for col in range(3))
         s1, c1, s2, c2 = f1.s, f1.c, f2.s, f2.c
@@ -587,56 +606,50 @@ class ChainLIPKernel(LIPKernel):
         LIP's five kinds of contribution become: the diagonal, read at l + 1 and l; the two
         products with ã q̈ and ã q̇, where the piece sum telescopes to the factor S_{μ+1} of the
         pair, μ = min(j, l); the two with ∂h and ∂'h, prefix sums read at min(j, l + 1) (or
-        min(l, j + 1)) minus min(j, l); and ũ² H, a prefix sum read at min(j, l). All terms at
-        once, padded to n joints (see the note above :meth:`_chain_factors`)."""
+        min(l, j + 1)) minus min(j, l); and ũ² H, a prefix sum read at min(j, l)."""
         W = self.weights(theta)
         n = self.n_joints
-        nb = max(v.ndim for v in (*f1, *f2)) - 1
-        batch = jnp.broadcast_shapes(*(v.shape[1:] for v in (*f1, *f2)))
-        a, rho, rhop, kap, S, Qp = self._chain_factors(W, f1.s, f1.c, f2, nb)
-        qd1, qdd1, qd2, qdd2 = (v[:, None] for v in (f1.qd, f1.qdd, f2.qd, f2.qdd))  # (m, 1, …)
-        Q, R = _suffix_sum(rho * qd1), _suffix_sum(kap * qd1 * qd2)
-        U, V, Wv, Z = (_suffix_sum(a * x * y) for x, y in ((qd1, qd2), (qd1, qdd2), (qdd1, qdd2), (qdd1, qd2)))
-        St, Qt, Qpt, Rt = S[1:], Q[1:], Qp[1:], R[1:]
-        lo, hi = slice(None, -1), slice(1, None)  # velocity start s = t − 1 and s = t, t = 1..n
-        DQ = Qt * Qpt + Rt
+        nb = f1.s.ndim - 1
+        batch = jnp.broadcast_shapes(f1.s.shape[1:], f2.s.shape[1:])
+        K = jnp.broadcast_to(self._potential_block(W, f1, f2, nb), (n, n) + batch)
+        for i in range(n):
+            d = i + 1
+            a = _bw(W.a[i, :d], nb)
+            T = self._term(W, i, f1.s, f1.c, f2, nb)
+            qd1, qdd1, qd2, qdd2 = f1.qd[:d], f1.qdd[:d], f2.qd[:d], f2.qdd[:d]
+            Q, R = _suffix_sum(T.rho * qd1), _suffix_sum(T.kap * qd1 * qd2)
+            U, V, Wv, Z = (_suffix_sum(a * x * y) for x, y in ((qd1, qd2), (qd1, qdd2), (qdd1, qdd2), (qdd1, qd2)))
+            St, Qt, Qpt, Rt = T.S[1:], Q[1:], T.Qp[1:], R[1:]
+            lo, hi = slice(None, -1), slice(1, None)  # velocity start s = t − 1 and s = t, t = 1..d
+            DQ = Qt * Qpt + Rt
 
-        def e(s):  # h w̃ + z̃ D'h + Dh ṽ + ũ DD'h of the pieces with velocity start s
-            return St * (Wv[s] + Z[s] * Qpt + Qt * V[s] + U[s] * DQ)
+            def e(s):  # h w̃ + z̃ D'h + Dh ṽ + ũ DD'h of the pieces with velocity start s
+                return St * (Wv[s] + Z[s] * Qpt + Qt * V[s] + U[s] * DQ)
 
-        C5 = _prefix_sum(St * (U[lo] ** 2 - U[hi] ** 2))
-        diag = 2.0 * a * (_prefix_sum(e(lo))[1:] - _prefix_sum(e(hi))[:-1]) + kap * C5[:-1]  # (j, i, …)
-        # [j, l, i, *batch]: row(x) indexed by j, col(x) by l; X[min(j, l)] etc. by selection
-        row = lambda x: x[:, None]  # noqa: E731
-        col = lambda x: x[None]  # noqa: E731
-        jj, ll = np.arange(n)[:, None], np.arange(n)[None, :]
-        j_le_l, j_le_l1, l_le_j1 = (m.reshape(n, n, 1, *([1] * nb)) for m in (jj <= ll, jj <= ll + 1, ll <= jj + 1))
+            C5 = _prefix_sum(St * (U[lo] ** 2 - U[hi] ** 2))
+            idx = np.arange(d)
+            diag = 2.0 * a * (_prefix_sum(e(lo))[idx + 1] - _prefix_sum(e(hi))[idx]) + T.kap * C5[idx]
+            jj, ll = np.meshgrid(idx, idx, indexing="ij")
+            mn, mj, ml = np.minimum(jj, ll), np.minimum(jj, ll + 1), np.minimum(ll, jj + 1)
 
-        def at_mn(X):  # X[min(j, l)]
-            return jnp.where(j_le_l, row(X[:n]), col(X[:n]))
+            def diff(x_lo, x_hi, at_lo):  # Σ_{t ≤ at_lo} x_lo − Σ_{t ≤ min(j, l)} x_hi
+                return _prefix_sum(x_lo)[at_lo] - _prefix_sum(x_hi)[mn]
 
-        def at_mn1(X):  # X[min(j, l) + 1]
-            return jnp.where(j_le_l, row(X[1:]), col(X[1:]))
-
-        def at_mj(X):  # X[min(j, l + 1)]
-            return jnp.where(j_le_l1, row(X[:n]), col(X[1:]))
-
-        def at_ml(X):  # X[min(l, j + 1)]
-            return jnp.where(l_le_j1, col(X[:n]), row(X[1:]))
-
-        Pu_lo, Pu_hi = _prefix_sum(U[lo] * St), _prefix_sum(U[hi] * St)
-        Pv_lo, Pv_hi = _prefix_sum(St * (V[lo] + U[lo] * Qpt)), _prefix_sum(St * (V[hi] + U[hi] * Qpt))
-        Pz_lo, Pz_hi = _prefix_sum(St * (Z[lo] + U[lo] * Qt)), _prefix_sum(St * (Z[hi] + U[hi] * Qt))
-        S1, Q1, Qp1, R1 = at_mn1(S), at_mn1(Q), at_mn1(Qp), at_mn1(R)
-        Pu_mn = at_mn(Pu_hi)
-        Kt = 2.0 * row(a) * col(a * qdd1) * S1 * (row(qdd2) + Qp1 * row(qd2))
-        Kt = Kt + 2.0 * row(a) * col(a * qd1) * S1 * (Q1 * row(qdd2) + (Q1 * Qp1 + R1) * row(qd2))
-        Kt = Kt - 2.0 * col(a * qd1) * (row(rho) * (at_mj(Pv_lo) - at_mn(Pv_hi)) + row(kap * qd2) * (at_mj(Pu_lo) - Pu_mn))
-        Kt = Kt - 2.0 * row(a * qd2) * (col(rhop) * (at_ml(Pz_lo) - at_mn(Pz_hi)) + col(kap * qd1) * (at_ml(Pu_lo) - Pu_mn))
-        Kt = Kt + row(rho) * col(rhop) * at_mn(C5)
-        eye = np.eye(n).reshape(n, n, *([1] * nb))
-        K = jnp.sum(Kt, axis=2) + eye * jnp.sum(diag, axis=1)[None] + self._potential_block(W, f1, f2, nb)
-        return jnp.broadcast_to(K, (n, n) + batch)
+            S1, Q1, Qp1, R1 = T.S[mn + 1], Q[mn + 1], T.Qp[mn + 1], R[mn + 1]
+            row = lambda x: x[:, None]  # noqa: E731  indexed by j
+            col = lambda x: x[None]  # noqa: E731  indexed by l
+            Kt = 2.0 * row(a) * col(a * qdd1) * S1 * (row(qdd2) + Qp1 * row(qd2))
+            Kt = Kt + 2.0 * row(a) * col(a * qd1) * S1 * (Q1 * row(qdd2) + (Q1 * Qp1 + R1) * row(qd2))
+            Kt = Kt - 2.0 * col(a * qd1) * (row(T.rho) * (diff(St * V[lo], St * V[hi], mj)
+                                                        + diff(U[lo] * St * Qpt, U[hi] * St * Qpt, mj))
+                                            + row(T.kap * qd2) * diff(U[lo] * St, U[hi] * St, mj))
+            Kt = Kt - 2.0 * row(a * qd2) * (col(T.rhop) * (diff(Z[lo] * St, Z[hi] * St, ml)
+                                                        + diff(U[lo] * St * Qt, U[hi] * St * Qt, ml))
+                                            + col(T.kap * qd1) * diff(U[lo] * St, U[hi] * St, ml))
+            Kt = Kt + row(T.rho) * col(T.rhop) * C5[mn] + np.eye(d).reshape(d, d, *([1] * nb)) * diag[None]
+            Kt = jnp.broadcast_to(Kt, (d, d) + batch)
+            K = K + (Kt if d == n else jnp.pad(Kt, [(0, n - d), (0, n - d)] + [(0, 0)] * len(batch)))
+        return K
 
     def kinetic_cov(self, theta, q1, qd1, f2: Features):
         """Cov(T(q1, q̇1), τ_l(x2)) = G'_l k_T, shape (n, *batch); per piece LIP's
