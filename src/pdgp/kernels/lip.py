@@ -563,9 +563,11 @@ class ChainLIPKernel(LIPKernel):
     # quantities S, Q, U, … of t ≤ i + 1 are those of the term on its own joints, and every padded
     # row and column of the term's block is exactly zero (each entry has a factor a_j, a_l, ρ or
     # κ of a padded joint). All n terms then have one shape and are computed in one vectorised
-    # pass with arrays [joint, term, *batch]; blocks are summed over the term axis. An entry read
-    # at a static index min(j, l) (or min(j, l + 1)) is a select between the row- and the
-    # column-broadcast vector, so there is no gather.
+    # pass with arrays [joint, term, *batch], summed over the term axis; an entry read at a static
+    # index min(j, l) is a select between the row- and the column-broadcast vector (no gather).
+    # The torque block keeps one unrolled pass per term on its own joints: padded, its per-pair
+    # work is Σ_i n² instead of Σ_i (i+1)², about 2.5× for n = 7, and the Gram's NLL + gradient
+    # (what fitting runs) pays that on every pair.
     def _chain_factors(self, W, s1, c1, f2: Features, nb):
         """(a, ρ, ρ', κ, S, Q') of every padded kinetic term, indexed [joint m, term i, *batch]:
         a (n, n, 1…), ρ, ρ', κ (n, n, *batch) and the suffix sums S_t = Π_{m≥t} f_im²,
