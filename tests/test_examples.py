@@ -9,8 +9,8 @@ EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "quickstart.py"
 
 def test_quickstart_runs_end_to_end(tmp_path):
     proc = subprocess.run(
-        [sys.executable, str(EXAMPLE), "--out", str(tmp_path), "--subset", "40", "--steps", "5",
-         "--rounds", "1", "--probe", "2000"],
+        [sys.executable, str(EXAMPLE), "--out", str(tmp_path), "--subset", "80", "--steps", "20",
+         "--rounds", "2", "--probe", "5000"],
         capture_output=True, text=True, timeout=600,
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
