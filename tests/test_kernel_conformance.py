@@ -131,12 +131,12 @@ def test_gram_maps_and_prior_agree_with_each_other(kernel):
 def test_energy_kernel_closed_forms_match_autodiff(kernel):
     theta, X, alpha = _setup(kernel)
     lag = lambda a, b, c, d: kernel.lagrangian(theta, a, b, c, d)  # noqa: E731
-    blocks = jax.vmap(jax.vmap(lambda a, b: ops.torque_block_autodiff(lag, a, b, N), (None, 0)), (0, None))(X, X)
+    blocks = jax.jit(jax.vmap(jax.vmap(lambda a, b: ops.torque_block_autodiff(lag, a, b, N), (None, 0)), (0, None)))(X, X)
     K_ref = np.asarray(jnp.transpose(blocks, (2, 0, 3, 1)).reshape(N * X.shape[0], -1))
     K = np.asarray(kernel.gram(theta, X))
     np.testing.assert_allclose(K, K_ref, rtol=1e-9, atol=1e-9 * np.abs(K_ref).max())
     # the posterior read-outs against plain autodiff of the posterior Lagrangian
-    ref = _lagrangian_reference(kernel, theta, X, alpha)
+    ref = jax.jit(_lagrangian_reference(kernel, theta, X, alpha))  # one compile for the states below
     q, qd, _ = sample_states(3, 7)
     pre = kernel.readout_constants(theta, X, alpha)
     M, c, g = (np.asarray(a) for a in kernel.dynamics(theta, pre, jnp.asarray(q), jnp.asarray(qd)))

@@ -38,7 +38,7 @@ def test_kinetic_matches_double_sum(n):
     assert k.n_params == LIPKernel(n).n_params  # same θ layout as LIP
 
 
-@pytest.mark.parametrize("n", [2, 3])
+@pytest.mark.parametrize("n", [2])  # n = 4, with zero factors and q̇ = 0: tests/test_lip_chain_padded.py
 def test_closed_forms_equal_autodiff(n):
     rng = np.random.default_rng(10 + n)
     k = ChainLIPKernel(n)
