@@ -17,7 +17,6 @@ lip-chain / LIP come from the same run. Exits 1 when a model's τ̂ differs from
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -26,6 +25,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from bench_report import finish  # noqa: E402
 
 PROGRAMS = ("predict", "inertia", "dynamics", "kinetic_energy", "potential_energy", "evaluate")
 
@@ -133,13 +134,7 @@ def main(argv=None) -> int:
         print(line)
     if ratio:
         print(f"(ratios: {kernels[1]} / {kernels[0]}, same run)")
-    failed = [k for k, ok in checks.items() if not ok]
-    for k in failed:
-        print(f"FAILED check: {k}")
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(res, indent=1))
-    return 1 if failed else 0
+    return finish(res, checks, args.json)
 
 
 if __name__ == "__main__":

@@ -13,7 +13,6 @@ test states: one state (median of 100 calls per round) and 1000 states, the curr
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -22,6 +21,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from bench_report import finish  # noqa: E402
 
 
 def _median(fn, reps):
@@ -100,13 +101,7 @@ def main(argv=None) -> int:
     print("(×: dynamics() time / layout time, same run)")
     for k, ok in res["goals"].items():
         print(f"goal {k}: {'met' if ok else 'NOT met'}")
-    failed = [k for k, ok in checks.items() if not ok]
-    for k in failed:
-        print(f"FAILED check: {k}")
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(res, indent=1))
-    return 1 if failed else 0
+    return finish(res, checks, args.json)
 
 
 if __name__ == "__main__":
