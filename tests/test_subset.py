@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import pdgp  # noqa: F401
-from pdgp import operators as ops
+from pdgp import operators as ops, subset as subset_module
 from pdgp.errors import PdgpError
 from pdgp.kernels import LIPKernel, RBFKernel
 from pdgp.subset import informative_subset, select_informative
@@ -31,7 +31,11 @@ def brute_force_greedy(K, n, m, noise):
     return np.array(chosen)
 
 
-def test_matches_brute_force_greedy_lip():
+@pytest.mark.parametrize("chunk", [None, 7])
+def test_matches_brute_force_greedy_lip(chunk, monkeypatch):
+    """Also with the candidate columns in chunks of 7 samples (25 = 3·7 + 4: a padded tail chunk)."""
+    if chunk is not None:
+        monkeypatch.setattr(subset_module, "CROSS_CHUNK", chunk)
     n, N, m = 2, 25, 6
     data = make_dataset(N, seed=4)
     X = data.inputs()

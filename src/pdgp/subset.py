@@ -22,6 +22,9 @@ import numpy as np
 from pdgp import _xla
 from pdgp.errors import PdgpError
 
+#: samples per chunk of a candidate column K(X, x_a) through a kernel's closed-form torque block
+CROSS_CHUNK = 128
+
 
 def _block_fns(kernel, theta):
     """(diag(X) -> (N, n, n), cross(X, x) -> (N, n, n)) torque-covariance blocks for a kernel."""
@@ -43,7 +46,15 @@ def _block_fns(kernel, theta):
     elif hasattr(kernel, "torque_block"):
 
         def cross(X, x):
-            return jnp.moveaxis(kernel.torque_block(theta, features(X), Features(*(v[:, None] for v in features(x)))), -1, 0)
+            # chunks of CROSS_CHUNK samples keep the closed form's intermediates in cache (one
+            # pass over all N ran 2× slower); the tail chunk is padded with copies of X[0]
+            N = X.shape[0]
+            c = min(CROSS_CHUNK, N)
+            nb = -(-N // c)
+            Xp = jnp.concatenate([X, jnp.broadcast_to(X[:1], (nb * c - N, X.shape[1]))]).reshape(nb, c, -1)
+            fx = Features(*(v[:, None] for v in features(x)))
+            blocks = jax.lax.map(lambda Xc: jnp.moveaxis(kernel.torque_block(theta, features(Xc), fx), -1, 0), Xp)
+            return blocks.reshape(nb * c, n, n)[:N]
 
         def diag(X):
             f = features(X)
