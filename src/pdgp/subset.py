@@ -49,12 +49,14 @@ def _block_fns(kernel, theta):
             # chunks of CROSS_CHUNK samples keep the closed form's intermediates in cache (one
             # pass over all N ran 2× slower); the tail chunk is padded with copies of X[0]
             N = X.shape[0]
-            c = min(CROSS_CHUNK, N)
-            nb = -(-N // c)
-            Xp = jnp.concatenate([X, jnp.broadcast_to(X[:1], (nb * c - N, X.shape[1]))]).reshape(nb, c, -1)
             fx = Features(*(v[:, None] for v in features(x)))
-            blocks = jax.lax.map(lambda Xc: jnp.moveaxis(kernel.torque_block(theta, features(Xc), fx), -1, 0), Xp)
-            return blocks.reshape(nb * c, n, n)[:N]
+            if N <= CROSS_CHUNK:
+                return jnp.moveaxis(kernel.torque_block(theta, features(X), fx), -1, 0)
+            nb = -(-N // CROSS_CHUNK)
+            Xp = jnp.concatenate([X, jnp.broadcast_to(X[:1], (nb * CROSS_CHUNK - N, X.shape[1]))])
+            blocks = jax.lax.map(lambda Xc: jnp.moveaxis(kernel.torque_block(theta, features(Xc), fx), -1, 0),
+                                 Xp.reshape(nb, CROSS_CHUNK, -1))
+            return blocks.reshape(nb * CROSS_CHUNK, n, n)[:N]
 
         def diag(X):
             f = features(X)
