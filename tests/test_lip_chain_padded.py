@@ -1,6 +1,6 @@
 """The chain kernel's closed forms, computed for all kinetic terms at once (each padded to n
 joints), against nested autodiff of the scalar ``kinetic`` / ``lagrangian`` (an independent route),
-at n = 4 on random inputs that include q̇ = 0 and kinetic factors f_im that are exactly zero."""
+at n = 3 on random inputs that include q̇ = 0 and kinetic factors f_im that are exactly zero."""
 
 import jax
 import jax.numpy as jnp
@@ -10,8 +10,8 @@ import pdgp  # noqa: F401  (float64)
 from pdgp import operators as ops
 from pdgp.kernels import ChainLIPKernel, features
 
-N = 4
-ZERO_FACTORS = ((N - 1, 2), (2, 1))  # (term i, joint m): f_im = 0 at the first pair of points
+N = 3
+ZERO_FACTORS = ((N - 1, 2), (1, 1))  # (term i, joint m): f_im = 0 at the first pair of points (term 1 is padded)
 
 
 def _problem():

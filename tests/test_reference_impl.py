@@ -58,8 +58,10 @@ def test_reference_gradient_matches_central_differences(R):
 
 
 def test_pdgp_agrees_with_the_reference(R):
+    """At n = 4 (the code paths of n = 7 at less compile time); benchmarks/reference.py
+    checks the Panda's n = 7 at N = 100 and 250 each time it runs."""
     rng = np.random.default_rng(2)
-    n, N = 7, 6
+    n, N = 4, 6
     kern = LIPKernel(n)
     X = _inputs(rng, N, n)
     params = np.concatenate([0.3 * rng.standard_normal(kern.n_params), [np.log(0.5)]])
