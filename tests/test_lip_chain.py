@@ -8,8 +8,9 @@ import pytest
 
 import pdgp  # noqa: F401  (float64)
 from pdgp import operators as ops
-from pdgp.kernels import ChainLIPKernel, LIPKernel, features
+from pdgp.kernels import ChainLIPKernel, LIPKernel
 
+from closed_form_pairs import closed_forms_and_autodiff
 from random_posterior import random_posterior
 from twolink import TwoLinkArm
 
@@ -38,7 +39,7 @@ def test_kinetic_matches_double_sum(n):
     assert k.n_params == LIPKernel(n).n_params  # same θ layout as LIP
 
 
-@pytest.mark.parametrize("n", [2])  # n = 4, with zero factors and q̇ = 0: tests/test_lip_chain_padded.py
+@pytest.mark.parametrize("n", [2])  # n = 3, with zero factors and q̇ = 0: tests/test_lip_chain_padded.py
 def test_closed_forms_equal_autodiff(n):
     rng = np.random.default_rng(10 + n)
     k = ChainLIPKernel(n)
@@ -46,20 +47,7 @@ def test_closed_forms_equal_autodiff(n):
     X1 = jnp.asarray(rng.uniform(-2, 2, (3, 3 * n)))
     X2 = jnp.asarray(rng.uniform(-2, 2, (4, 3 * n)))
     energy = lambda a, b, c, d: k.lagrangian(theta, a, b, c, d)  # noqa: E731
-    kin = lambda a, b, c, d: k.kinetic(theta, a, b, c, d)  # noqa: E731
-
-    @jax.jit
-    @jax.vmap
-    def both(x1, x2):
-        q1, qd1, f2 = x1[:n], x1[n : 2 * n], features(x2)
-        fast = (k.torque_block(theta, features(x1), f2), k.kinetic_cov(theta, q1, qd1, f2), k.inertia_cov(theta, q1, f2))
-        slow = (ops.torque_block_autodiff(energy, x1, x2, n), ops.kinetic_cov_autodiff(kin, q1, qd1, x2, n),
-                ops.inertia_cov_autodiff(kin, q1, x2, n))
-        return fast, slow
-
-    A = jnp.repeat(X1, X2.shape[0], axis=0)
-    B = jnp.tile(X2, (X1.shape[0], 1))
-    for f, s in zip(*both(A, B)):
+    for f, s in zip(*closed_forms_and_autodiff(k, theta, X1, X2)):
         np.testing.assert_allclose(f, s, rtol=1e-11, atol=1e-11 * float(np.abs(s).max()))
     # batched over a Gram's pair axes, the block equals the per-pair blocks
     G = np.asarray(ops.torque_gram(k, theta, X1, X2))

@@ -10,6 +10,8 @@ import pdgp  # noqa: F401  (float64)
 from pdgp import operators as ops
 from pdgp.kernels import ChainLIPKernel, features
 
+from closed_form_pairs import closed_forms_and_autodiff
+
 N = 3
 ZERO_FACTORS = ((N - 1, 2), (1, 1))  # (term i, joint m): f_im = 0 at the first pair of points (term 1 is padded)
 
@@ -47,21 +49,7 @@ def test_the_problem_has_exactly_zero_factors():
 
 def test_closed_forms_equal_autodiff_with_zero_factors_and_zero_velocities():
     k, theta, X1, X2 = _problem()
-    energy = lambda a, b, c, d: k.lagrangian(theta, a, b, c, d)  # noqa: E731
-    kin = lambda a, b, c, d: k.kinetic(theta, a, b, c, d)  # noqa: E731
-
-    @jax.jit
-    @jax.vmap
-    def both(x1, x2):
-        q1, qd1, f2 = x1[:N], x1[N : 2 * N], features(x2)
-        fast = (k.torque_block(theta, features(x1), f2), k.kinetic_cov(theta, q1, qd1, f2), k.inertia_cov(theta, q1, f2))
-        slow = (ops.torque_block_autodiff(energy, x1, x2, N), ops.kinetic_cov_autodiff(kin, q1, qd1, x2, N),
-                ops.inertia_cov_autodiff(kin, q1, x2, N))
-        return fast, slow
-
-    A = jnp.repeat(X1, X2.shape[0], axis=0)
-    B = jnp.tile(X2, (X1.shape[0], 1))
-    fast, slow = both(A, B)
+    fast, slow = closed_forms_and_autodiff(k, theta, X1, X2)
     for f, s in zip(fast, slow):
         _close(f, s)
         _close(f[0], s[0])  # the pair with the zero factors, on its own scale
