@@ -50,7 +50,7 @@ def main(argv=None) -> int:
     from pdgp import sparse
     from pdgp.data import load_dataset
     from pdgp.kernels.lip import features
-    from pdgp.model import MODEL_SPARSE_JITTER, GPInverseDynamics, load_model
+    from pdgp.model import GPInverseDynamics, load_model
     from pdgp.robot import load_robot
 
     data = Path(args.data)
@@ -83,7 +83,7 @@ def main(argv=None) -> int:
         theta, var = sparse.split_params(kern, params)
         var = floor**2 + var
         t0 = time.perf_counter()
-        post = sparse.sparse_posterior(kern, theta, var, X, Y, Z, jitter=MODEL_SPARSE_JITTER)
+        post = sparse.sparse_posterior(kern, theta, var, X, Y, Z)
         t_post = time.perf_counter() - t0
         pre = kern.dynamics_constants(theta, features(jnp.asarray(Z)), post.w.reshape(n, -1))
 
@@ -107,8 +107,7 @@ def main(argv=None) -> int:
     print("sor", out["sor_exact_hyperparameters"], flush=True)
 
     t = time.perf_counter()
-    res = sparse.train_vfe(kern, p_exact, X, Y, Z, max_steps=args.steps, noise_floor=floor, progress=True,
-                          jitter=MODEL_SPARSE_JITTER)
+    res = sparse.train_vfe(kern, p_exact, X, Y, Z, max_steps=args.steps, noise_floor=floor, progress=True)
     t_train = time.perf_counter() - t
     predict, inertia, t_post, var = model_of(res.params)
     out["vfe"] = {"train_s": t_train, "n_steps": res.n_steps, "bound_trace": res.trace, "posterior_s": t_post,

@@ -97,7 +97,7 @@ def _dense_bound(k, theta, nv, X, Y, Z):
     Kxz = np.asarray(operators.torque_gram(k, theta, jnp.asarray(X), jnp.asarray(Z)))
     Kzz = np.asarray(operators.torque_gram(k, theta, jnp.asarray(Z)))
     Kxx = np.asarray(operators.torque_gram(k, theta, jnp.asarray(X)))
-    Q = Kxz @ np.linalg.solve(Kzz + sparse.SPARSE_JITTER * np.mean(np.diag(Kzz)) * np.eye(len(Kzz)), Kxz.T)
+    Q = Kxz @ np.linalg.solve(Kzz + sparse.SPARSE_JITTER * np.diag(np.diag(Kzz)), Kxz.T)
     s = np.repeat(np.asarray(nv), X.shape[0])
     y = np.asarray(stacked(Y))
     logpdf = scipy.stats.multivariate_normal(np.zeros(y.size), Q + np.diag(s), allow_singular=False).logpdf(y)
@@ -138,13 +138,36 @@ def test_chunk_size_does_not_change_results(data, lip):
     X, Y, _ = data
     k, theta, nv = lip
     Z = X[::3]
-    posts = [sparse.sparse_posterior(k, theta, nv, X, Y, Z, chunk=c) for c in (1, 5)]  # 24 chunks; 5 with padding
-    np.testing.assert_allclose(np.asarray(posts[1].stats.A), np.asarray(posts[0].stats.A), rtol=1e-11,
-                               atol=1e-12 * float(jnp.abs(posts[0].stats.A).max()))
-    np.testing.assert_allclose(np.asarray(posts[1].stats.prior_sum), np.asarray(posts[0].stats.prior_sum), rtol=1e-12)
+    # chunks of 1 sample: 24 QR updates of 2·1 rows each; chunks of 5: padded, one QR update
+    posts = [sparse.sparse_posterior(k, theta, nv, X, Y, Z, chunk=c) for c in (1, 5)]
+    H = [np.asarray(p.stats.R).T @ np.asarray(p.stats.R) for p in posts]  # R is unique up to row signs
+    np.testing.assert_allclose(H[1], H[0], rtol=1e-11, atol=1e-12 * np.abs(H[0]).max())
+    for name in ("rho2", "trace", "prior_sum"):
+        np.testing.assert_allclose(np.asarray(getattr(posts[1].stats, name)), np.asarray(getattr(posts[0].stats, name)),
+                                   rtol=1e-10)
     np.testing.assert_allclose(np.asarray(posts[1].w), np.asarray(posts[0].w), rtol=1e-8,
                                atol=1e-9 * float(jnp.abs(posts[0].w).max()))
     assert float(lip_bound(1, 3)(theta, nv)) == pytest.approx(float(lip_bound(5, 3)(theta, nv)), rel=1e-11)
+
+
+def test_square_root_statistics_match_their_dense_definitions(data, lip):
+    X, Y, _ = data
+    k, theta, nv = lip
+    Z = X[::3]
+    post = sparse.sparse_posterior(k, theta, nv, X, Y, Z, chunk=5)
+    Kxz = np.asarray(operators.torque_gram(k, theta, jnp.asarray(X), jnp.asarray(Z)))
+    Kzz = np.asarray(operators.torque_gram(k, theta, jnp.asarray(Z)))
+    Kzz = Kzz + sparse.SPARSE_JITTER * np.diag(np.diag(Kzz))
+    s = 1.0 / np.repeat(np.asarray(nv), X.shape[0])
+    y = np.asarray(stacked(Y))
+    A = Kxz.T @ (s[:, None] * Kxz)
+    H, b = Kzz + A, Kxz.T @ (s * y)
+    R, r = np.asarray(post.stats.R), np.asarray(post.stats.r)
+    np.testing.assert_allclose(R.T @ R, H, rtol=1e-10, atol=1e-12 * np.abs(H).max())
+    np.testing.assert_allclose(R.T @ r, b, rtol=1e-9, atol=1e-11 * np.abs(b).max())
+    assert float(post.stats.rho2) == pytest.approx(float(y @ (s * y) - b @ np.linalg.solve(H, b)), rel=1e-8)
+    assert float(post.stats.trace) == pytest.approx(float(np.trace(np.linalg.solve(Kzz, A))), rel=1e-9)
+    np.testing.assert_allclose(np.asarray(post.w), np.linalg.solve(H, b), rtol=1e-7, atol=1e-9 * np.abs(post.w).max())
 
 
 def test_exact_form_reproduces_the_sparse_objective_for_every_w():
@@ -155,15 +178,21 @@ def test_exact_form_reproduces_the_sparse_objective_for_every_w():
     Kzz = G @ G.T
     y = rng.standard_normal(12)
     H, b, c = Kzz + B.T @ (B / S[:, None]), B.T @ (y / S), float(y @ (y / S))
-    K, yt, d, w_star = exact_form(H, b, c)
+    # the root as the sparse posterior builds it: QR of the stacked [chol(K_ZZ)ᵀ 0; S^-½B S^-½y]
+    T = np.linalg.qr(np.block([[np.linalg.cholesky(Kzz).T, np.zeros((6, 1))],
+                               [B / np.sqrt(S)[:, None], (y / np.sqrt(S))[:, None]]]), mode="r")
+    K, yt, d, w_star = exact_form(T[:6, :6], T[:6, 6], T[6, 6] ** 2)
     np.testing.assert_allclose(w_star, np.linalg.solve(H, b), rtol=1e-9)
+    assert T[6, 6] ** 2 == pytest.approx(c - b @ np.linalg.solve(H, b), rel=1e-9)
     for _ in range(3):
         w = rng.standard_normal(6)
         js = float((y - B @ w) @ ((y - B @ w) / S) + w @ Kzz @ w)
         je = float((yt - K @ w) @ (yt - K @ w) / d + w @ K @ w)
         assert je == pytest.approx(js, rel=1e-9)
     with pytest.raises(PdgpError):
-        exact_form(-np.eye(3), np.zeros(3), 1.0)
+        exact_form(np.zeros((3, 3)), np.zeros(3), 1.0)
+    with pytest.raises(PdgpError):
+        exact_form(np.eye(3), np.zeros(3), -1.0)
 
 
 def test_constrained_sparse_fit_on_the_two_link_arm_has_a_certificate(data):
@@ -218,7 +247,7 @@ def test_bad_inputs_raise_pdgp_errors(data, lip):
     with pytest.raises(PdgpError):
         sparse.sparse_posterior(k, theta, nv, X, Y[:, :1], X)
     with pytest.raises(PdgpError):
-        sparse.statistics(k, theta, nv, X, Y, X, chunk=0)
+        sparse.sparse_posterior(k, theta, nv, X, Y, X, chunk=0)
 
 
 def test_train_vfe_lowers_the_bound(data):

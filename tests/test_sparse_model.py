@@ -28,7 +28,8 @@ def sparse(data):
 
 
 def _dense_w(model, data):
-    """w = (K_ZZ + K_ZX Σ⁻¹ K_XZ)⁻¹ K_ZX Σ⁻¹ y with the whole K_XZ formed (no streaming)."""
+    """w = (K_ZZ + K_ZX Σ⁻¹ K_XZ)⁻¹ K_ZX Σ⁻¹ y with the whole K_XZ formed (no streaming); K_ZZ
+    carries the model's relative jitter (pdgp.sparse.SPARSE_JITTER on every diagonal entry)."""
     from pdgp import sparse as sp
 
     n = model.n_joints
@@ -37,6 +38,7 @@ def _dense_w(model, data):
     Z = model.X_train_
     Kxz = np.asarray(sp.cross_gram(model.kernel_, theta, X, Z))
     Kzz = np.asarray(sp.inducing_gram(model.kernel_, theta, Z))
+    Kzz = Kzz + sp.SPARSE_JITTER * np.diag(np.diag(Kzz))
     s_inv = np.repeat(np.exp(-2.0 * model.params_[-n:]), X.shape[0])
     y = data.tau.T.reshape(-1)
     H = Kzz + Kxz.T @ (s_inv[:, None] * Kxz)
@@ -59,7 +61,7 @@ def test_sparse_with_all_samples_inducing_equals_the_exact_fit(data):
     tau_e, tau_s = exact.predict(test.q, test.qd, test.qdd), sp0.predict(test.q, test.qd, test.qdd)
     np.testing.assert_allclose(tau_s, tau_e, rtol=0, atol=1e-6 * np.abs(tau_e).max())
     M_e = exact.inertia(test.q)
-    # (the model's K_ZZ jitter, pdgp.model.MODEL_SPARSE_JITTER, moves M̂ by ~1e-5 relative)
+    # (the model's K_ZZ jitter, pdgp.sparse.SPARSE_JITTER, moves M̂ slightly)
     np.testing.assert_allclose(sp0.inertia(test.q), M_e, rtol=0, atol=1e-4 * np.abs(M_e).max())
     # sparse_steps=0 keeps the hyper-parameters of the exact fit on the subset
     ref = GPInverseDynamics("lip", n_steps=0, progress=False)
@@ -99,11 +101,11 @@ def test_constrain_a_sparse_model_solves_the_sparse_erm(sparse, data):
         r = y - Kxz @ w
         return float(r @ (s_inv * r) + w @ Kzz @ w)
 
-    # exact_form drops H's numerical null space (eigenvalues below RANGE_RTOL·P·λ_max), where J_s
-    # still has a tiny curvature; a constrained w with large components there (this toy fit's
-    # M̂ needs a large correction) makes the reported J differ from J_s by ~5e-4 relative
-    np.testing.assert_allclose(result.objective_before, J(sparse.alpha_unconstrained_), rtol=1e-4)
-    np.testing.assert_allclose(result.objective_after, J(new.alpha_), rtol=2e-3)
+    # this toy fit's M̂ needs a large correction: the constrained w reaches |w| ~ 1e7 along K_ZZ's
+    # near-null space, where the jitter's wᵀ(ε diag K_ZZ)w is 15 % of J_s (so the dense reference
+    # carries the jitter) and rounding in Kw is amplified to ~1e-6 relative
+    np.testing.assert_allclose(result.objective_before, J(sparse.alpha_unconstrained_), rtol=1e-6)
+    np.testing.assert_allclose(result.objective_after, J(new.alpha_), rtol=2e-5)
     assert result.objective_after >= result.objective_before * (1 - 1e-9)
 
 

@@ -77,10 +77,6 @@ LIP_KERNELS = registry.ENERGY_KERNELS
 OPTIMIZERS = names.OPTIMIZERS
 #: default VFE-bound steps of a sparse fit (``sparse_steps``; 0 keeps the exact fit's hyper-parameters)
 SPARSE_STEPS = 20
-#: relative jitter (× mean diagonal of K_ZZ) of a sparse model's bound and posterior: the LIP
-#: Gram on the inducing set is often numerically singular (condition ~1e13 on the two-link arm),
-#: where pdgp.sparse's default 1e-10 let the bound's Cholesky fail (NaN)
-MODEL_SPARSE_JITTER = 1e-8
 #: a learned noise std never falls below this fraction of the largest per-joint torque std of
 #: the training subset (see ``noise_floor`` in :class:`GPInverseDynamics`)
 NOISE_FLOOR_RATIO = 1e-4
@@ -515,7 +511,7 @@ class GPInverseDynamics:
 
         def bound(p):
             full = expand(p)
-            return sp.vfe_bound(kern, full[:-n], jnp.exp(2.0 * full[-n:]), Xa, Ya, Zj, jitter=MODEL_SPARSE_JITTER)
+            return sp.vfe_bound(kern, full[:-n], jnp.exp(2.0 * full[-n:]), Xa, Ya, Zj)
 
         # plain jax.jit, as pdgp.sparse.train_vfe: on an ill-conditioned K_ZZ the loop emitters of
         # pdgp._xla were seen to turn the bound into NaN where XLA's defaults give a finite value
@@ -539,8 +535,8 @@ class GPInverseDynamics:
 
     def _sparse_form(self) -> dict:
         """The sparse posterior's constrained-problem pieces, computed once per fitted model (a
-        chunked pass over the likelihood samples): H = K_ZZ + K_ZX Σ⁻¹ K_XZ, b, c = yᵀΣ⁻¹y, the
-        unconstrained w, and :func:`pdgp.constraints.sparse.exact_form`'s (K, ỹ, d) (lazily)."""
+        chunked pass over the likelihood samples): the square root (R, r, ρ²) of H = K_ZZ + K_ZX Σ⁻¹ K_XZ
+        = RᵀR, b = Rᵀr, ρ² = yᵀΣ⁻¹y − bᵀH⁻¹b, the unconstrained w, and :func:`pdgp.constraints.sparse.exact_form`'s (K, ỹ, d) (lazily)."""
         cache = self._cache
         if "sparse" not in cache:
             from pdgp import sparse as sp
@@ -548,10 +544,9 @@ class GPInverseDynamics:
             n = self.n_joints
             theta = jnp.asarray(self.params_[:-n])
             post = sp.sparse_posterior(self.kernel_, theta, jnp.exp(2.0 * jnp.asarray(self.params_[-n:])),
-                                       self.X_likelihood_, self.Y_likelihood_, self.X_train_,
-                                       jitter=MODEL_SPARSE_JITTER)
-            cache["sparse"] = {"H": np.asarray(post.Kzz) + np.asarray(post.stats.A), "b": np.asarray(post.stats.b),
-                               "c": float(post.yy), "w": np.asarray(post.w, dtype=np.float64)}
+                                       self.X_likelihood_, self.Y_likelihood_, self.X_train_)
+            cache["sparse"] = {"R": np.asarray(post.stats.R), "r": np.asarray(post.stats.r),
+                               "rho2": float(post.stats.rho2), "w": np.asarray(post.w, dtype=np.float64)}
         return cache["sparse"]
 
     def _exact_form(self):
@@ -559,7 +554,7 @@ class GPInverseDynamics:
         if "exact" not in form:
             from pdgp.constraints.sparse import exact_form
 
-            K, y_tilde, d, _ = exact_form(form["H"], form["b"], form["c"])
+            K, y_tilde, d, _ = exact_form(form["R"], form["r"], form["rho2"])
             form["exact"] = (K, y_tilde, d)
         return form["exact"]
 

@@ -19,15 +19,31 @@ Collapsed variational bound (Titsias 2009), here as the quantity to *minimise*:
     V(θ, σ) = −log N(y | 0, Q_XX + Σ) + ½ tr(Σ⁻¹ (K_XX − Q_XX))  ≥  −log p(y | θ, σ)  (the exact NLL),
 
 with equality when Z = X. Only the diagonal of K_XX enters (the prior variance of each torque,
-:func:`prior_diag`). With L Lᵀ = K_ZZ + jitter·I, A = K_ZX Σ⁻¹ K_XZ, C = L⁻¹ A L⁻ᵀ,
-L_B L_Bᵀ = I + C, b = K_ZX Σ⁻¹ y and e = L_B⁻¹ L⁻¹ b (matrix determinant lemma and Woodbury):
+:func:`prior_diag`). With H = K_ZZ + A, A = K_ZX Σ⁻¹ K_XZ, b = K_ZX Σ⁻¹ y (matrix determinant
+lemma and Woodbury):
 
-    V = ½ (N n log 2π + Σ log σ² + yᵀΣ⁻¹y − eᵀe) + Σ log diag L_B + ½ (Σ_{a,j} k_jj(x_a)/σ_j² − tr C).
+    V = ½ (N n log 2π + Σ log σ² + ρ²) + ½ log|H| − ½ log|K_ZZ| + ½ (Σ_{a,j} k_jj(x_a)/σ_j² − tr(K_ZZ⁻¹A)),
+    ρ² = yᵀΣ⁻¹y − bᵀH⁻¹b.
 
-Streaming. A, b and the prior-diagonal sums are accumulated over chunks of training samples
-(:func:`statistics`), so no N×N (or n·N × n·N) matrix is ever formed; memory is O(P² + chunk·n·P).
-Their θ- and noise-gradient is a custom VJP that recomputes each chunk's K_cZ inside a backward
-scan (nothing per chunk is stored), so the bound and its gradient have the same memory bound.
+Whitened accumulation, never A. H and A are never formed: with learned noise at its floor
+(σ² ≈ 5e-6) and prior variances up to 1e3, A spans 17 orders of magnitude on the Panda, and
+whitening an accumulated A by L (L Lᵀ = K_ZZ + jitter·diag K_ZZ) amplified its rounding into 94
+negative eigenvalues (docs/sparse.md). Instead each chunk's whitened Nyström features
+Φ_c = K_cZ L⁻ᵀ (‖φ_r‖² = k_rᵀK_ZZ⁻¹k_r ≤ k_rr) are computed first, and C = Σ_c Φ_cᵀΣ_c⁻¹Φ_c,
+c = Σ_c Φ_cᵀΣ_c⁻¹y_c are accumulated: C's rounding is ε·‖C‖ (≈ 1e-4 on the Panda), far below the
+identity of B = I + C, whose Cholesky factor L_B always exists (the SGPR form of GPflow). Then
+
+    ½log|H| − ½log|K_ZZ| = Σ log diag L_B,  e = L_B⁻¹c,  ρ² = yᵀΣ⁻¹y − eᵀe,  tr(K_ZZ⁻¹A) = tr C,
+    w = L⁻ᵀL_B⁻ᵀe,
+
+and the square root R = L_BᵀLᵀ (RᵀR = H, Rᵀe = b) is what the constrained problem reads
+(:class:`RootStatistics`, :mod:`pdgp.constraints.sparse`).
+
+Streaming. No N×N (or n·N × n·N) matrix is ever formed; memory is O(P² + chunk·n·P) with
+:func:`default_chunk` samples per chunk. The θ- and noise-gradient of (C, c, prior sums) is a
+custom VJP (``_whitened_bwd``) that recomputes each chunk's K_cZ inside a backward scan (nothing
+per chunk is stored) and works in whitened units throughout; the P×P algebra after it (L, L_B,
+e) is differentiated by JAX.
 
 Kernels: any kernel :mod:`pdgp.operators` knows (LIP, lip-chain, energy kernels through
 autodiff) and :class:`~pdgp.kernels.RBFKernel` (independent GPs per joint: a block-diagonal
@@ -49,7 +65,8 @@ from pdgp.errors import PdgpError
 from pdgp.kernels.lip import features, pair_features
 from pdgp.kernels.rbf import RBFKernel
 
-#: relative jitter (× mean diagonal of K_ZZ) added before its Cholesky factorisation
+#: relative jitter on every diagonal entry of K_ZZ (K_ZZ + jitter·diag K_ZZ) before its Cholesky
+#: factorisation: the one jitter of every sparse bound, posterior and model
 SPARSE_JITTER = 1e-10
 #: kernel pairs (training sample × inducing sample) per chunk of K_XZ; the chunk has
 #: max(1, SPARSE_CHUNK_PAIRS // M) training samples
@@ -137,101 +154,124 @@ def _weights(inv_noise, mc):
     """Σ⁻¹ of a chunk's rows (joint-major, n·c), zero on padding."""
     return (mc[:, None] * inv_noise[None, :]).T.reshape(-1)
 
+def _jittered(Kzz, jitter):
+    """K_ZZ + jitter·diag(K_ZZ): a relative jitter on every diagonal entry (the per-joint prior
+    variances differ by orders of magnitude, so one absolute value cannot suit every block)."""
+    d = jnp.diag(Kzz)
+    return Kzz + jnp.diag(jitter * jnp.maximum(d, 1e-12 * jnp.max(d)))
 
-def _statistics_fwd_pass(kernel, chunk, theta, inv_noise, X, Y, Z):
+
+# --------------------------------------------------------------------------- whitened statistics
+def _whitened_chunk(kernel, theta, L, xc, Z):
+    """Φ_c = K_cZ L⁻ᵀ (n·c, P), the chunk's whitened (Nyström) features, and its prior diagonal."""
+    K, diag = _chunk_pieces(kernel, theta, xc, Z)
+    return jax.scipy.linalg.solve_triangular(L, K.T, lower=True).T, diag
+
+
+def _whitened_pass(kernel, chunk, theta, inv_noise, L, X, Y, Z):
     n = kernel.n_joints
-    P = n * Z.shape[0]
+    P = L.shape[0]
     Xc, Yc, Mc = _chunked_data(X, Y, chunk)
 
     def step(carry, xs):
-        A, b, d = carry
+        C, c, d = carry
         xc, yc, mc = xs
-        K, diag = _chunk_pieces(kernel, theta, xc, Z)
+        F, diag = _whitened_chunk(kernel, theta, L, xc, Z)
         s = _weights(inv_noise, mc)
-        SK = s[:, None] * K
-        return (A + K.T @ SK, b + SK.T @ yc.T.reshape(-1), d + jnp.sum(mc[:, None] * diag, axis=0)), None
+        SF = s[:, None] * F
+        return (C + F.T @ SF, c + SF.T @ yc.T.reshape(-1), d + jnp.sum(mc[:, None] * diag, axis=0)), None
 
     init = (jnp.zeros((P, P)), jnp.zeros(P), jnp.zeros(n))
-    (A, b, d), _ = jax.lax.scan(step, init, (Xc, Yc, Mc))
-    return 0.5 * (A + A.T), b, d
+    (C, c, d), _ = jax.lax.scan(step, init, (Xc, Yc, Mc))
+    return 0.5 * (C + C.T), c, d
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
-def _statistics(kernel, chunk, theta, inv_noise, X, Y, Z):
-    return _statistics_fwd_pass(kernel, chunk, theta, inv_noise, X, Y, Z)
+def _whitened(kernel, chunk, theta, inv_noise, L, X, Y, Z):
+    return _whitened_pass(kernel, chunk, theta, inv_noise, L, X, Y, Z)
 
 
-def _statistics_fwd(kernel, chunk, theta, inv_noise, X, Y, Z):
-    return _statistics_fwd_pass(kernel, chunk, theta, inv_noise, X, Y, Z), (theta, inv_noise, X, Y, Z)
+def _whitened_fwd(kernel, chunk, theta, inv_noise, L, X, Y, Z):
+    return _whitened_pass(kernel, chunk, theta, inv_noise, L, X, Y, Z), (theta, inv_noise, L, X, Y, Z)
 
 
-def _statistics_bwd(kernel, chunk, res, cot):
-    """Cotangents of (θ, Σ⁻¹) from those of (A, b, d), one chunk at a time in a scan.
+def _whitened_bwd(kernel, chunk, res, cot):
+    """Cotangents of (θ, Σ⁻¹, L) from those of (C, c, d), one chunk at a time in a scan (each
+    chunk's K_cZ and Φ_c are recomputed; nothing per chunk is stored).
 
-    With s the chunk's row weights: ∂⟨Ā, KᵀSK⟩ = ⟨S K (Ā + Āᵀ), dK⟩ + Σ_r ds_r k_rᵀĀk_r and
-    ∂⟨b̄, KᵀSy⟩ = ⟨S y b̄ᵀ, dK⟩ + Σ_r ds_r y_r k_r b̄; the K and prior-diagonal cotangents are
-    pulled back to θ through the chunk's own VJP. X, Y, Z are data (zero cotangents)."""
-    theta, inv_noise, X, Y, Z = res
-    A_bar, b_bar, d_bar = cot
-    A_sym = A_bar + A_bar.T
+    With s the chunk's row weights: ∂⟨C̄, ΦᵀSΦ⟩ = ⟨S Φ (C̄ + C̄ᵀ), dΦ⟩ + Σ_r ds_r φ_rᵀC̄φ_r and
+    ∂⟨c̄, ΦᵀSy⟩ = ⟨S y c̄ᵀ, dΦ⟩ + Σ_r ds_r y_r φ_r·c̄; Φ = K L⁻ᵀ gives dΦ = (dK − Φ dLᵀ) L⁻ᵀ, so
+    K̄ = Φ̄ L⁻¹ (pulled back to θ through the chunk's own VJP) and L̄ = −Σ_c K̄_cᵀ Φ_c (lower
+    triangle). Every intermediate is in whitened units (‖φ_r‖² ≤ k_rr), none carries K_ZZ⁻¹.
+    X, Y, Z are data (zero cotangents)."""
+    theta, inv_noise, L, X, Y, Z = res
+    C_bar, c_bar, d_bar = cot
+    C_sym = C_bar + C_bar.T
     n = kernel.n_joints
     Xc, Yc, Mc = _chunked_data(X, Y, chunk)
 
     def step(carry, xs):
-        g_theta, g_inv = carry
+        g_theta, g_inv, g_L = carry
         xc, yc, mc = xs
         (K, _diag), pull = jax.vjp(lambda th: _chunk_pieces(kernel, th, xc, Z), theta)
+        F = jax.scipy.linalg.solve_triangular(L, K.T, lower=True).T
         s = _weights(inv_noise, mc)
         y = yc.T.reshape(-1)
-        KA = K @ A_sym
-        Kb = K @ b_bar
-        K_cot = s[:, None] * KA + (s * y)[:, None] * b_bar[None, :]
+        FC = F @ C_sym
+        Fc = F @ c_bar
+        F_cot = s[:, None] * FC + (s * y)[:, None] * c_bar[None, :]
+        K_cot = jax.scipy.linalg.solve_triangular(L, F_cot.T, lower=True, trans=1).T  # Φ̄ L⁻¹
         diag_cot = mc[:, None] * d_bar[None, :]
         g_theta = g_theta + pull((K_cot, diag_cot))[0]
-        per_row = 0.5 * jnp.sum(KA * K, axis=1) + y * Kb  # ∂/∂s_r
+        per_row = 0.5 * jnp.sum(FC * F, axis=1) + y * Fc  # ∂/∂s_r
         g_inv = g_inv + jnp.sum(per_row.reshape(n, -1) * mc[None, :], axis=1)
-        return (g_theta, g_inv), None
+        return (g_theta, g_inv, g_L - K_cot.T @ F), None
 
-    (g_theta, g_inv), _ = jax.lax.scan(step, (jnp.zeros_like(theta), jnp.zeros_like(inv_noise)), (Xc, Yc, Mc))
-    return g_theta, g_inv, jnp.zeros_like(X), jnp.zeros_like(Y), jnp.zeros_like(Z)
-
-
-_statistics.defvjp(_statistics_fwd, _statistics_bwd)
+    init = (jnp.zeros_like(theta), jnp.zeros_like(inv_noise), jnp.zeros_like(L))
+    (g_theta, g_inv, g_L), _ = jax.lax.scan(step, init, (Xc, Yc, Mc))
+    return g_theta, g_inv, jnp.tril(g_L), jnp.zeros_like(X), jnp.zeros_like(Y), jnp.zeros_like(Z)
 
 
-class Statistics(NamedTuple):
-    """Sufficient statistics of the training data for inducing set Z: A = K_ZX Σ⁻¹ K_XZ (P, P),
-    b = K_ZX Σ⁻¹ y (P,), prior_sum (n,) = Σ_a k_jj(x_a, x_a) per joint."""
+_whitened.defvjp(_whitened_fwd, _whitened_bwd)
 
-    A: jnp.ndarray
-    b: jnp.ndarray
+
+class RootStatistics(NamedTuple):
+    """The training data's statistics for inducing set Z, whitened and in square-root form:
+    L (P, P) with L Lᵀ = K_ZZ (jittered); L_B with L_B L_Bᵀ = B = I + C, C = L⁻¹AL⁻ᵀ; R = L_Bᵀ Lᵀ
+    (P, P) upper triangular with RᵀR = H = K_ZZ + A; r = L_B⁻¹L⁻¹b (P,) with Rᵀr = b;
+    ``rho2`` = yᵀΣ⁻¹y − bᵀH⁻¹b; ``trace`` = tr C = tr(K_ZZ⁻¹A); ``prior_sum`` (n,) =
+    Σ_a k_jj(x_a, x_a) per joint."""
+
+    R: jnp.ndarray
+    r: jnp.ndarray
+    rho2: jnp.ndarray
+    trace: jnp.ndarray
     prior_sum: jnp.ndarray
+    L: jnp.ndarray
+    LB: jnp.ndarray
 
 
-def statistics(kernel, theta, noise_var, X, Y, Z, *, chunk: int | None = None) -> Statistics:
-    """Streamed :class:`Statistics` over chunks of ``chunk`` training samples (default
-    :func:`default_chunk`); differentiable in θ and ``noise_var`` with the same memory bound."""
-    X, Y, Z = jnp.asarray(X), jnp.asarray(Y), jnp.asarray(Z)
-    chunk = default_chunk(Z.shape[0]) if chunk is None else int(chunk)
-    if chunk < 1:
-        raise PdgpError(f"chunk must be a positive number of samples, got {chunk}")
-    A, b, d = _statistics(kernel, chunk, jnp.asarray(theta), 1.0 / jnp.asarray(noise_var),
-                          jax.lax.stop_gradient(X), jax.lax.stop_gradient(Y), jax.lax.stop_gradient(Z))
-    return Statistics(A, b, d)
+def _statistics(kernel, chunk, theta, noise_var, Kzz, X, Y, Z) -> RootStatistics:
+    """:class:`RootStatistics` (differentiable in θ, ``noise_var`` and K_ZZ through the custom VJP
+    of the whitened pass and JAX's own rules for the P×P algebra)."""
+    inv = 1.0 / noise_var
+    L = jnp.linalg.cholesky(Kzz)
+    C, c, d = _whitened(kernel, chunk, theta, inv, L, jax.lax.stop_gradient(X), jax.lax.stop_gradient(Y),
+                        jax.lax.stop_gradient(Z))
+    LB = jnp.linalg.cholesky(jnp.eye(C.shape[0]) + C)
+    e = jax.scipy.linalg.solve_triangular(LB, c, lower=True)
+    rho2 = jnp.sum(Y * Y * inv[None, :]) - jnp.dot(e, e)
+    return RootStatistics(LB.T @ L.T, e, rho2, jnp.trace(C), d, L, LB)
+
+
+def _resolve_chunk(chunk, n_inducing):
+    chunk = default_chunk(n_inducing) if chunk is None else chunk
+    if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
+        raise PdgpError(f"chunk must be a positive number of samples, got {chunk!r}")
+    return int(chunk)
 
 
 # --------------------------------------------------------------------------- the bound
-def _factors(Kzz, A, jitter):
-    """(L, L_B, C): L Lᵀ = K_ZZ + jitter·mean(diag)·I, C = L⁻¹ A L⁻ᵀ, L_B L_Bᵀ = I + C."""
-    P = Kzz.shape[0]
-    L = jnp.linalg.cholesky(Kzz + jitter * jnp.mean(jnp.diag(Kzz)) * jnp.eye(P))
-    LiA = jax.scipy.linalg.solve_triangular(L, A, lower=True)
-    C = jax.scipy.linalg.solve_triangular(L, LiA.T, lower=True)
-    C = 0.5 * (C + C.T)
-    LB = jnp.linalg.cholesky(jnp.eye(P) + C)
-    return L, LB, C
-
-
 def vfe_bound(kernel, theta, noise_var, X, Y, Z, *, chunk: int | None = None, jitter: float = SPARSE_JITTER):
     """The negative collapsed variational bound V(θ, σ²) of the module docstring (a scalar,
     ≥ the exact NLL, equal to it for Z = X up to the jitter). Y is (N, n); ``noise_var`` (n,).
@@ -239,17 +279,12 @@ def vfe_bound(kernel, theta, noise_var, X, Y, Z, *, chunk: int | None = None, ji
     X, Y, Z = jnp.asarray(X), jnp.asarray(Y), jnp.asarray(Z)
     noise_var = jnp.asarray(noise_var)
     N, n = Y.shape
-    inv = 1.0 / noise_var
-    st = statistics(kernel, theta, noise_var, X, Y, Z, chunk=chunk)
-    Kzz = inducing_gram(kernel, theta, Z)
-    L, LB, C = _factors(Kzz, st.A, jitter)
-    c = jax.scipy.linalg.solve_triangular(L, st.b, lower=True)
-    e = jax.scipy.linalg.solve_triangular(LB, c, lower=True)
-    yy = jnp.sum(Y * Y * inv[None, :])
-    fit = 0.5 * (yy - jnp.dot(e, e))
-    complexity = jnp.sum(jnp.log(jnp.diag(LB))) + 0.5 * N * jnp.sum(jnp.log(noise_var))
-    trace = 0.5 * (jnp.dot(st.prior_sum, inv) - jnp.trace(C))
-    return fit + complexity + trace + 0.5 * N * n * jnp.log(2.0 * jnp.pi)
+    chunk = _resolve_chunk(chunk, Z.shape[0])
+    Kzz = _jittered(inducing_gram(kernel, theta, Z), jitter)
+    st = _statistics(kernel, chunk, jnp.asarray(theta), noise_var, Kzz, X, Y, Z)
+    complexity = jnp.sum(jnp.log(jnp.diag(st.LB))) + 0.5 * N * jnp.sum(jnp.log(noise_var))
+    trace = 0.5 * (jnp.dot(st.prior_sum, 1.0 / noise_var) - st.trace)
+    return 0.5 * st.rho2 + complexity + trace + 0.5 * N * n * jnp.log(2.0 * jnp.pi)
 
 
 def vfe_loss(kernel, params, X, Y, Z, *, noise_floor: float = 0.0, chunk: int | None = None,
@@ -271,6 +306,7 @@ def train_vfe(kernel, params0, X, Y, Z, *, max_steps: int = 100, noise_floor: fl
     log σ (apply the floor as :func:`vfe_loss` does: ``noise_variances(kernel, params, noise_floor)``)."""
     X, Y, Z = jnp.asarray(X, dtype=jnp.float64), jnp.asarray(Y, dtype=jnp.float64), jnp.asarray(Z, dtype=jnp.float64)
     _check_shapes(kernel, X, Y, Z)
+    chunk = _resolve_chunk(chunk, Z.shape[0])
     vg = jax.jit(jax.value_and_grad(lambda p: vfe_loss(kernel, p, X, Y, Z, noise_floor=noise_floor, chunk=chunk,
                                                        jitter=jitter)))
     return gp.train(None, params0, X.shape[0], method="lbfgs", max_steps=max_steps, progress=progress, tol=tol,
@@ -294,44 +330,36 @@ def _check_shapes(kernel, X, Y, Z):
 
 # --------------------------------------------------------------------------- the posterior
 class SparsePosterior(NamedTuple):
-    """Posterior on inducing set Z: ``w`` (P,) with τ̂(x) = K_xZ w; the factors L (of K_ZZ +
-    jitter) and L_B (of I + L⁻¹AL⁻ᵀ) for variances; ``stats`` the streamed :class:`Statistics`
-    (the constrained problem's Hessian is K_ZZ + A and its linear term b); ``yy`` = yᵀΣ⁻¹y."""
+    """Posterior on inducing set Z: ``w`` (P,) with τ̂(x) = K_xZ w; ``Kzz`` the jittered K_ZZ and
+    ``stats`` its :class:`RootStatistics` (R with RᵀR = K_ZZ + A, r, ρ², L = chol K_ZZ): the
+    constrained problem's objective is ‖Rw − r‖² + ρ² (:func:`sparse_objective`)."""
 
     w: jnp.ndarray
-    L: jnp.ndarray
-    LB: jnp.ndarray
     Kzz: jnp.ndarray
-    stats: Statistics
-    yy: float
+    stats: RootStatistics
 
 
 @functools.partial(jax.jit, static_argnums=(0, 6))
 def _posterior(kernel, theta, noise_var, X, Y, Z, chunk, jitter):
-    st = statistics(kernel, theta, noise_var, X, Y, Z, chunk=chunk)
-    Kzz = inducing_gram(kernel, theta, Z)
-    L, LB, _ = _factors(Kzz, st.A, jitter)
-    c = jax.scipy.linalg.solve_triangular(L, st.b, lower=True)
-    e = jax.scipy.linalg.solve_triangular(LB, c, lower=True)
-    v = jax.scipy.linalg.solve_triangular(LB, e, lower=True, trans=1)
-    w = jax.scipy.linalg.solve_triangular(L, v, lower=True, trans=1)
-    yy = jnp.sum(Y * Y / noise_var[None, :])
-    return w, L, LB, Kzz, st, yy
+    Kzz = _jittered(inducing_gram(kernel, theta, Z), jitter)
+    st = _statistics(kernel, chunk, theta, noise_var, Kzz, X, Y, Z)
+    v = jax.scipy.linalg.solve_triangular(st.LB, st.r, lower=True, trans=1)
+    w = jax.scipy.linalg.solve_triangular(st.L, v, lower=True, trans=1)
+    return w, Kzz, st
 
 
 def sparse_posterior(kernel, theta, noise_var, X, Y, Z, *, chunk: int | None = None,
                      jitter: float = SPARSE_JITTER) -> SparsePosterior:
-    """w = (K_ZZ + K_ZX Σ⁻¹ K_XZ)⁻¹ K_ZX Σ⁻¹ y as L⁻ᵀ L_B⁻ᵀ L_B⁻¹ L⁻¹ b (module docstring), K_XZ
-    streamed in chunks. Raises PdgpError when a factorisation fails (NaN)."""
+    """w = H⁻¹b = L⁻ᵀL_B⁻ᵀe (module docstring), K_XZ streamed in chunks into the whitened
+    statistics. Raises PdgpError when K_ZZ's Cholesky factorisation fails (NaN)."""
     X, Y, Z = jnp.asarray(X, dtype=jnp.float64), jnp.asarray(Y, dtype=jnp.float64), jnp.asarray(Z, dtype=jnp.float64)
     _check_shapes(kernel, X, Y, Z)
-    chunk = default_chunk(Z.shape[0]) if chunk is None else int(chunk)
-    w, L, LB, Kzz, st, yy = _posterior(kernel, jnp.asarray(theta), jnp.asarray(noise_var), X, Y, Z, chunk,
-                                       float(jitter))
+    chunk = _resolve_chunk(chunk, Z.shape[0])
+    w, Kzz, st = _posterior(kernel, jnp.asarray(theta), jnp.asarray(noise_var), X, Y, Z, chunk, float(jitter))
     if not bool(jnp.all(jnp.isfinite(w))):
-        raise PdgpError("sparse posterior: a Cholesky factorisation failed (NaN); raise the jitter or check "
-                        "for duplicated inducing inputs or an extreme hyper-parameter")
-    return SparsePosterior(w, L, LB, Kzz, st, float(yy))
+        raise PdgpError("sparse posterior: the Cholesky factorisation of K_ZZ failed (NaN); raise the jitter or "
+                        "check for duplicated inducing inputs or an extreme hyper-parameter")
+    return SparsePosterior(w, Kzz, st)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 5))
@@ -352,19 +380,19 @@ def sparse_predict(kernel, theta, Z, w, Xs, *, chunk: int | None = None):
 
 def sparse_variance(kernel, theta, post: SparsePosterior, Z, Xs):
     """Latent predictive variance (Q, n) of the VFE/DTC posterior:
-    k(x, x) − k_xZ K_ZZ⁻¹ k_Zx + k_xZ (K_ZZ + A)⁻¹ k_Zx (no noise)."""
+    k(x, x) − k_xZ K_ZZ⁻¹ k_Zx + k_xZ H⁻¹ k_Zx = k(x, x) − ‖v‖² + ‖L_B⁻¹v‖², v = L⁻¹k_Zx (no noise)."""
     Xs = jnp.asarray(Xs)
     n = kernel.n_joints
     Kxz = cross_gram(kernel, theta, Xs, Z)  # (n·Q, P)
-    V = jax.scipy.linalg.solve_triangular(post.L, Kxz.T, lower=True)
-    U = jax.scipy.linalg.solve_triangular(post.LB, V, lower=True)
+    V = jax.scipy.linalg.solve_triangular(post.stats.L, Kxz.T, lower=True)
+    U = jax.scipy.linalg.solve_triangular(post.stats.LB, V, lower=True)
     var = prior_diag(kernel, theta, Xs).T.reshape(-1) - jnp.sum(V * V, axis=0) + jnp.sum(U * U, axis=0)
     return jnp.maximum(var, 0.0).reshape(n, -1).T
 
 
 def sparse_objective(post: SparsePosterior, w) -> float:
-    """J(w) = (y − K_XZ w)ᵀ Σ⁻¹ (y − K_XZ w) + wᵀ K_ZZ w = wᵀ(K_ZZ + A)w − 2bᵀw + yᵀΣ⁻¹y,
-    from the streamed statistics (the constrained problem's objective)."""
+    """J(w) = (y − K_XZ w)ᵀ Σ⁻¹ (y − K_XZ w) + wᵀ K_ZZ w = ‖Rw − r‖² + ρ² (the constrained
+    problem's objective, from the square root; no cancellation between wᵀHw and yᵀΣ⁻¹y)."""
     w = np.asarray(w, dtype=float)
-    H = np.asarray(post.Kzz) + np.asarray(post.stats.A)
-    return float(w @ (H @ w) - 2.0 * np.asarray(post.stats.b) @ w + post.yy)
+    res = np.asarray(post.stats.R) @ w - np.asarray(post.stats.r)
+    return float(res @ res + float(post.stats.rho2))

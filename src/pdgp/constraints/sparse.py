@@ -2,22 +2,26 @@
 
 The sparse objective over the inducing coefficients w (P,) (see :mod:`pdgp.sparse`) is
 
-    J_s(w) = (y − K_XZ w)ᵀ Σ⁻¹ (y − K_XZ w) + wᵀ K_ZZ w = wᵀ H w − 2 bᵀw + c,
-    H = K_ZZ + K_ZX Σ⁻¹ K_XZ,  b = K_ZX Σ⁻¹ y,  c = yᵀ Σ⁻¹ y,
+    J_s(w) = (y − K_XZ w)ᵀ Σ⁻¹ (y − K_XZ w) + wᵀ K_ZZ w = wᵀ H w − 2 bᵀw + c = ‖R w − r‖² + ρ²,
+    H = K_ZZ + K_ZX Σ⁻¹ K_XZ = RᵀR,  b = K_ZX Σ⁻¹ y = Rᵀr,  c = yᵀ Σ⁻¹ y = ‖r‖² + ρ²,
 
-subject to M̂(q_r)(w) ⪰ εI. `Problem` (and the solvers, which read its ``gram``, ``targets`` and
-``noise``) is written for the exact form J(α) = (ỹ − Kα)ᵀ D⁻¹ (ỹ − Kα) + αᵀKα, whose quadratic form
-is K D⁻¹ K + K and linear term K D⁻¹ ỹ. Every J_s is such a J, *identically in w*: with
-H = V diag(λ) Vᵀ and one scalar noise d > 0, take
+subject to M̂(q_r)(w) ⪰ εI. The sparse posterior gives the square root (R, r, ρ²) from its whitened
+statistics and never forms H (accumulated, it is numerically indefinite on the Panda,
+docs/sparse.md), so everything here starts from the root: with R = U diag(s) Vᵀ (SVD), H = V diag(λ) Vᵀ with λ = s² and β = Vᵀb = s ∘ (Uᵀr), both
+accurate where forming H would round its small eigenvalues away.
+
+`Problem` (and the solvers, which read its ``gram``, ``targets`` and ``noise``) is written for the
+exact form J(α) = (ỹ − Kα)ᵀ D⁻¹ (ỹ − Kα) + αᵀKα, whose quadratic form is K D⁻¹ K + K and linear
+term K D⁻¹ ỹ. Every J_s is such a J, *identically in w*: with one scalar noise d > 0, take
 
     K = V diag(k) Vᵀ,  k_i = 2λ_i / (1 + √(1 + 4λ_i/d))   (so k_i²/d + k_i = λ_i: K D⁻¹K + K = H),
     ỹ = d K⁺ b                                               (so K D⁻¹ ỹ = b),
 
-and d the root of d·Σ_i β_i²/k_i² = c (β = Vᵀb; so ỹᵀD⁻¹ỹ = c). The left side grows from
-bᵀH⁺b (d → 0) to ∞, and c − bᵀH⁺b = min J_s ≥ 0, so the root exists (a J_s that interpolates,
-min J_s = 0 to round-off, takes the smallest d of the search). Eigen-directions with
-λ_i ≤ RANGE_RTOL·max(P, 10)·λ_max are H's numerical null space (w there changes no prediction)
-and are dropped. Then J(α) = J_s(α) for every α, the maps are the sparse model's M̂ maps on Z, and
+and d the root of d·Σ_i β_i²/k_i² = c (so ỹᵀD⁻¹ỹ = c). The left side grows from bᵀH⁺b = ‖U_kᵀr‖²
+(d → 0) to ∞, and c − bᵀH⁺b = ρ² + ‖r − U_k U_kᵀ r‖² = min J_s ≥ 0, so the root exists (a J_s that
+interpolates, min J_s = 0 to round-off, takes the smallest d of the search). Directions with
+s_i ≤ RANGE_RTOL·max(P, 10)·s_max are R's numerical null space (w there changes no prediction) and
+are dropped. Then J(α) = J_s(α) for every α, the maps are the sparse model's M̂ maps on Z, and
 `solve_sdp` — whitening, constraint generation, certificates — and adaptive placement run as for
 an exact model. The objective the results report is J_s itself (``objective_note``).
 """
@@ -34,25 +38,33 @@ from pdgp.errors import PdgpError
 SPARSE_OBJECTIVE = "sparse: (y - K_XZ w)^T S^-1 (y - K_XZ w) + w^T K_ZZ w"
 
 
-def exact_form(hessian, linear, constant):
-    """(K (P, P), ỹ (P,), d, w*) with (ỹ − Kw)ᵀ(ỹ − Kw)/d + wᵀKw = wᵀHw − 2bᵀw + c for every w
-    (module docstring); w* = H⁺b, the unconstrained minimiser."""
-    H = np.asarray(hessian, dtype=float)
-    b = np.asarray(linear, dtype=float)
-    c = float(constant)
-    if H.ndim != 2 or H.shape[0] != H.shape[1] or b.shape != (H.shape[0],):
-        raise PdgpError(f"hessian must be (P, P) and linear (P,), got {H.shape} and {b.shape}")
-    if not (np.all(np.isfinite(H)) and np.all(np.isfinite(b)) and np.isfinite(c)):
-        raise PdgpError("hessian, linear and constant must be finite")
-    P = H.shape[0]
-    lam, V = np.linalg.eigh(0.5 * (H + H.T))
-    top = float(lam[-1]) if P else 0.0
+def exact_form(root, root_rhs, residual):
+    """(K (P, P), ỹ (P,), d, w*) with (ỹ − Kw)ᵀ(ỹ − Kw)/d + wᵀKw = ‖Rw − r‖² + ρ² for every w
+    (module docstring): ``root`` R (P, P) with RᵀR = H (any square root: triangular from the
+    sparse posterior, L_BᵀLᵀ, or any Cholesky factor's transpose), ``root_rhs`` r with Rᵀr = b,
+    ``residual`` ρ² = c − bᵀH⁻¹b ≥ 0; w* = H⁺b, the unconstrained minimiser."""
+    R = np.asarray(root, dtype=float)
+    r = np.asarray(root_rhs, dtype=float)
+    rho2 = float(residual)
+    if R.ndim != 2 or R.shape[0] != R.shape[1] or r.shape != (R.shape[0],):
+        raise PdgpError(f"root must be (P, P) and root_rhs (P,), got {R.shape} and {r.shape}")
+    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(r)) and np.isfinite(rho2)):
+        raise PdgpError("root, root_rhs and residual must be finite")
+    if rho2 < 0:
+        raise PdgpError(f"residual must be >= 0 (a sum of squares), got {rho2}")
+    P = R.shape[0]
+    U, s, Vt = np.linalg.svd(R)
+    top = float(s[0]) if P else 0.0
     if not top > 0:
-        raise PdgpError("the sparse problem's Hessian K_ZZ + K_ZX S^-1 K_XZ is not positive definite")
-    keep = lam > RANGE_RTOL * max(P, 10) * top
-    lam, V = lam[keep], V[:, keep]
-    beta = V.T @ b
-    w_star = V @ (beta / lam)
+        raise PdgpError("the sparse problem's Hessian K_ZZ + K_ZX S^-1 K_XZ is zero")
+    keep = s > RANGE_RTOL * max(P, 10) * top
+    U, s, V = U[:, keep], s[keep], Vt[keep].T
+    u = U.T @ r
+    lam, beta = s * s, s * u
+    w_star = V @ (u / s)
+    c = rho2 + float(r @ r)
+    floor = float(u @ u)  # the d → 0 limit of the left side, bᵀH⁺b
+    gap_min = rho2 + float(np.sum((r - U @ u) ** 2))  # c − floor without cancellation
 
     def k_of(d):
         return 2.0 * lam / (1.0 + np.sqrt(1.0 + 4.0 * lam / d))
@@ -61,9 +73,9 @@ def exact_form(hessian, linear, constant):
         d = np.exp(log_d)
         return np.log(d * np.sum((beta / k_of(d)) ** 2)) - np.log(c)
 
-    floor = float(beta @ (beta / lam))  # the d → 0 limit of the left side
-    lo, hi = np.log(top) - 80.0, np.log(top) + 10.0
-    if not (c > floor and gap(lo) < 0):
+    lam_top = top * top
+    lo, hi = np.log(lam_top) - 80.0, np.log(lam_top) + 10.0
+    if not (gap_min > 0 and c > floor and gap(lo) < 0):
         d = np.exp(lo)  # J_s interpolates (min J_s ≈ 0): the smallest d of the search
     else:
         while gap(hi) < 0:
@@ -75,18 +87,18 @@ def exact_form(hessian, linear, constant):
     return 0.5 * (K + K.T), y_tilde, d, w_star
 
 
-def sparse_problem(hessian, linear, constant, maps, margin: float = DEFAULT_MARGIN, w_star=None) -> Problem:
-    """The sparse constrained problem as a `Problem` (module docstring): ``hessian`` H = K_ZZ +
-    K_ZX Σ⁻¹ K_XZ, ``linear`` b = K_ZX Σ⁻¹ y, ``constant`` c = yᵀΣ⁻¹y (from
-    :class:`pdgp.sparse.SparsePosterior`: ``Kzz + stats.A``, ``stats.b``, ``yy``), ``maps``
+def sparse_problem(root, root_rhs, residual, maps, margin: float = DEFAULT_MARGIN, w_star=None) -> Problem:
+    """The sparse constrained problem as a `Problem` (module docstring), from the square root of
+    :class:`pdgp.sparse.SparsePosterior` (``stats.R``, ``stats.r``, ``stats.rho2``): ``maps``
     (N_c, n, n, P) the M̂ maps on Z, ``w_star`` the unconstrained w (default H⁺b). Solve with
     `solve_sdp` / `solve_adaptive`; ``problem.with_maps`` keeps the form and its whitening."""
-    K, y_tilde, d, w_default = exact_form(hessian, linear, constant)
+    K, y_tilde, d, w_default = exact_form(root, root_rhs, residual)
     w0 = w_default if w_star is None else np.asarray(w_star, dtype=float)
     return make_problem(K, y_tilde, d, maps, margin, alpha_star=w0, objective_note=SPARSE_OBJECTIVE)
 
 
 def sparse_problem_from_posterior(post, maps, margin: float = DEFAULT_MARGIN) -> Problem:
     """:func:`sparse_problem` of a :class:`pdgp.sparse.SparsePosterior` (its w as w*)."""
-    H = np.asarray(post.Kzz) + np.asarray(post.stats.A)
-    return sparse_problem(H, np.asarray(post.stats.b), post.yy, maps, margin, w_star=np.asarray(post.w))
+    st = post.stats
+    return sparse_problem(np.asarray(st.R), np.asarray(st.r), float(st.rho2), maps, margin,
+                          w_star=np.asarray(post.w))
