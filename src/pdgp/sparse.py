@@ -154,6 +154,7 @@ def _weights(inv_noise, mc):
     """Σ⁻¹ of a chunk's rows (joint-major, n·c), zero on padding."""
     return (mc[:, None] * inv_noise[None, :]).T.reshape(-1)
 
+
 def _jittered(Kzz, jitter):
     """K_ZZ + jitter·diag(K_ZZ): a relative jitter on every diagonal entry (the per-joint prior
     variances differ by orders of magnitude, so one absolute value cannot suit every block)."""
@@ -169,6 +170,8 @@ def _whitened_chunk(kernel, theta, L, xc, Z):
 
 
 def _whitened_pass(kernel, chunk, theta, inv_noise, L, X, Y, Z):
+    """(C (P, P), c (P,), prior sums (n,)): C = Σ_c Φ_cᵀΣ_c⁻¹Φ_c and c = Σ_c Φ_cᵀΣ_c⁻¹y_c over
+    chunks of ``chunk`` training samples (module docstring)."""
     n = kernel.n_joints
     P = L.shape[0]
     Xc, Yc, Mc = _chunked_data(X, Y, chunk)
