@@ -32,6 +32,8 @@ XS = np.concatenate([_TEST.q, _TEST.qd, _TEST.qdd], axis=1)
 KERNEL = LIPKernel(2)
 THETA = jnp.asarray(0.2 * np.random.default_rng(0).standard_normal(KERNEL.n_params) - 1.0)
 NOISE = jnp.asarray([1e-2, 4e-3])
+#: K_ZZ jitter of the Z = X comparisons with the exact GP (the library's SPARSE_JITTER shifts them by ~1e-8)
+TINY_JITTER = 1e-12
 
 
 @pytest.fixture(scope="module")
@@ -45,9 +47,9 @@ def lip():
 
 
 @functools.cache
-def lip_bound(chunk: int, z_step: int):
-    """The LIP bound (θ, σ²) -> V with Z = X[::z_step], compiled once per (chunk, z_step)."""
-    return jax.jit(lambda th, v: sparse.vfe_bound(KERNEL, th, v, X, Y, X[::z_step], chunk=chunk))
+def lip_bound(chunk: int, z_step: int, jitter: float = sparse.SPARSE_JITTER):
+    """The LIP bound (θ, σ²) -> V with Z = X[::z_step], compiled once per (chunk, z_step, jitter)."""
+    return jax.jit(lambda th, v: sparse.vfe_bound(KERNEL, th, v, X, Y, X[::z_step], chunk=chunk, jitter=jitter))
 
 
 def stacked(Y):
@@ -59,11 +61,12 @@ def test_lip_with_every_sample_inducing_equals_the_exact_gp(data, lip):
     k, theta, nv = lip
     K = operators.torque_gram(k, theta, jnp.asarray(X))
     alpha, _ = gp.posterior_alpha(K, stacked(Y), jnp.repeat(nv, N))
-    post = sparse.sparse_posterior(k, theta, nv, X, Y, X, chunk=5)  # ragged last chunk
+    # Z = X is the exact GP up to the jitter on K_ZZ: a tiny one here, to compare to rounding
+    post = sparse.sparse_posterior(k, theta, nv, X, Y, X, chunk=5, jitter=TINY_JITTER)  # ragged last chunk
     exact = np.asarray(operators.torque_maps(k, theta, jnp.asarray(Xs), jnp.asarray(X)) @ alpha)
     pred = np.asarray(sparse.sparse_predict(k, theta, X, post.w, Xs))
     np.testing.assert_allclose(pred, exact, rtol=0, atol=1e-8 * np.abs(exact).max())
-    bound = float(lip_bound(5, 1)(theta, nv))
+    bound = float(lip_bound(5, 1, TINY_JITTER)(theta, nv))
     assert bound == pytest.approx(float(gp.nll(K, stacked(Y), jnp.repeat(nv, N))), rel=1e-8)
 
 
@@ -72,7 +75,7 @@ def test_rbf_with_every_sample_inducing_equals_the_independent_gps(data):
     k = RBFKernel(2)
     params = jnp.asarray(k.init_params(X, Y))
     theta, nv = sparse.split_params(k, params)
-    post = sparse.sparse_posterior(k, theta, nv, X, Y, X, chunk=7)
+    post = sparse.sparse_posterior(k, theta, nv, X, Y, X, chunk=7, jitter=TINY_JITTER)
     pred = np.asarray(sparse.sparse_predict(k, theta, X, post.w, Xs))
     nll = 0.0
     for j in range(2):  # one exact GP per joint
@@ -82,7 +85,7 @@ def test_rbf_with_every_sample_inducing_equals_the_independent_gps(data):
                                    rtol=1e-8, atol=1e-10)
         nll += float(gp.nll(Kj, jnp.asarray(Y[:, j]), jnp.full(N, nv[j])))
     # equal up to the jitter on K_ZZ (Q_XX = K (K + εI)⁻¹ K)
-    assert float(jax.jit(lambda p: sparse.vfe_loss(k, p, X, Y, X, chunk=7))(params)) == pytest.approx(nll, rel=1e-7)
+    assert float(jax.jit(lambda p: sparse.vfe_loss(k, p, X, Y, X, chunk=7, jitter=TINY_JITTER))(params)) == pytest.approx(nll, rel=1e-7)
     var = np.asarray(sparse.sparse_variance(k, theta, post, X, Xs))
     for j in range(2):  # with Z = X the VFE variance is the exact one
         Kj = np.asarray(k.gram_joint(theta, j, jnp.asarray(X), jnp.asarray(X)))

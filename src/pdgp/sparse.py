@@ -67,7 +67,7 @@ from pdgp.kernels.rbf import RBFKernel
 
 #: relative jitter on every diagonal entry of K_ZZ (K_ZZ + jitter·diag K_ZZ) before its Cholesky
 #: factorisation: the one jitter of every sparse bound, posterior and model
-SPARSE_JITTER = 1e-10
+SPARSE_JITTER = 1e-8
 #: kernel pairs (training sample × inducing sample) per chunk of K_XZ; the chunk has
 #: max(1, SPARSE_CHUNK_PAIRS // M) training samples
 SPARSE_CHUNK_PAIRS = 8192
