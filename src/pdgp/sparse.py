@@ -163,10 +163,9 @@ def _jittered(Kzz, jitter):
 
 
 # --------------------------------------------------------------------------- whitened statistics
-def _whitened_chunk(kernel, theta, L, xc, Z):
-    """Φ_c = K_cZ L⁻ᵀ (n·c, P), the chunk's whitened (Nyström) features, and its prior diagonal."""
-    K, diag = _chunk_pieces(kernel, theta, xc, Z)
-    return jax.scipy.linalg.solve_triangular(L, K.T, lower=True).T, diag
+def _whiten(L, K):
+    """Φ = K L⁻ᵀ (rows × P): whitened (Nyström) features of kernel rows K."""
+    return jax.scipy.linalg.solve_triangular(L, K.T, lower=True).T
 
 
 def _whitened_pass(kernel, chunk, theta, inv_noise, L, X, Y, Z):
@@ -179,7 +178,8 @@ def _whitened_pass(kernel, chunk, theta, inv_noise, L, X, Y, Z):
     def step(carry, xs):
         C, c, d = carry
         xc, yc, mc = xs
-        F, diag = _whitened_chunk(kernel, theta, L, xc, Z)
+        K, diag = _chunk_pieces(kernel, theta, xc, Z)
+        F = _whiten(L, K)
         s = _weights(inv_noise, mc)
         SF = s[:, None] * F
         return (C + F.T @ SF, c + SF.T @ yc.T.reshape(-1), d + jnp.sum(mc[:, None] * diag, axis=0)), None
@@ -217,7 +217,7 @@ def _whitened_bwd(kernel, chunk, res, cot):
         g_theta, g_inv, g_L = carry
         xc, yc, mc = xs
         (K, _diag), pull = jax.vjp(lambda th: _chunk_pieces(kernel, th, xc, Z), theta)
-        F = jax.scipy.linalg.solve_triangular(L, K.T, lower=True).T
+        F = _whiten(L, K)
         s = _weights(inv_noise, mc)
         y = yc.T.reshape(-1)
         FC = F @ C_sym
@@ -245,13 +245,17 @@ class RootStatistics(NamedTuple):
     ``rho2`` = yᵀΣ⁻¹y − bᵀH⁻¹b; ``trace`` = tr C = tr(K_ZZ⁻¹A); ``prior_sum`` (n,) =
     Σ_a k_jj(x_a, x_a) per joint."""
 
-    R: jnp.ndarray
     r: jnp.ndarray
     rho2: jnp.ndarray
     trace: jnp.ndarray
     prior_sum: jnp.ndarray
     L: jnp.ndarray
     LB: jnp.ndarray
+
+    @property
+    def R(self):
+        """The square root R = L_BᵀLᵀ of H (derived from the two factors, not stored)."""
+        return self.LB.T @ self.L.T
 
 
 def _statistics(kernel, chunk, theta, noise_var, Kzz, X, Y, Z) -> RootStatistics:
@@ -264,7 +268,7 @@ def _statistics(kernel, chunk, theta, noise_var, Kzz, X, Y, Z) -> RootStatistics
     LB = jnp.linalg.cholesky(jnp.eye(C.shape[0]) + C)
     e = jax.scipy.linalg.solve_triangular(LB, c, lower=True)
     rho2 = jnp.sum(Y * Y * inv[None, :]) - jnp.dot(e, e)
-    return RootStatistics(LB.T @ L.T, e, rho2, jnp.trace(C), d, L, LB)
+    return RootStatistics(e, rho2, jnp.trace(C), d, L, LB)
 
 
 def _resolve_chunk(chunk, n_inducing):
