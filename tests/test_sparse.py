@@ -262,3 +262,22 @@ def test_train_vfe_lowers_the_bound(data):
     assert res.trace[-1] < res.trace[0]
     assert res.trace[-1] == pytest.approx(float(sparse.vfe_loss(k, jnp.asarray(res.params), X, Y, X[::3])), rel=1e-9)
     np.testing.assert_allclose(sparse.noise_variances(k, res.params), np.exp(2 * res.params[-2:]))
+
+
+def test_train_vfe_moves_a_noise_started_at_its_floor(data):
+    # an exact fit's σ at the floor has free log σ ≈ −15, where dσ²/dp = 2 exp(2p) vanishes: the
+    # training starts it at noise_start (σ = √2·floor) and the bound then raises it
+    X, Y, _ = data
+    k = RBFKernel(2)
+    floor = 1e-3
+    p0 = np.asarray(k.init_params(X, Y), dtype=np.float64).copy()
+    p0[-2:] = -15.0
+    np.testing.assert_array_equal(sparse.noise_start(p0[-2:], 0.0), p0[-2:])
+    lifted = p0.copy()
+    lifted[-2:] = sparse.noise_start(p0[-2:], floor)
+    np.testing.assert_allclose(lifted[-2:], np.log(floor))
+    res = sparse.train_vfe(k, p0, X, Y, X[::3], max_steps=10, noise_floor=floor)
+    start = float(sparse.vfe_loss(k, jnp.asarray(lifted), X, Y, X[::3], noise_floor=floor))
+    assert res.trace[0] == pytest.approx(start, rel=1e-9)
+    # the simulated noise is 0.01 N·m
+    assert np.all(np.sqrt(sparse.noise_variances(k, res.params, floor)) > 10 * floor)

@@ -427,7 +427,9 @@ class GPInverseDynamics:
             params, trace, used = np.asarray(params0), [float(value(jnp.asarray(params0)))], 0
         sparse_info = None
         if self.sparse:
-            params, sparse_info = self._sparse_train(kern, expand, np.asarray(params), X_all, arrays["tau"], X)
+            n_free_noise = {"learned": n, "shared": 1, "fixed": 0}[kind]
+            params, sparse_info = self._sparse_train(kern, expand, np.asarray(params), X_all, arrays["tau"], X,
+                                                     n_free_noise, floor)
         params = expand(np.asarray(params), np)
         t_train = time.perf_counter() - t1
         self.kernel_ = kern
@@ -500,13 +502,18 @@ class GPInverseDynamics:
             info["eval_seconds"] += list(res.eval_seconds)
         return params, trace, used, revived
 
-    def _sparse_train(self, kern, expand, free, X_all, Y_all, Z):
+    def _sparse_train(self, kern, expand, free, X_all, Y_all, Z, n_free_noise, floor):
         """Continue from the exact fit's free parameters by ``sparse_steps`` L-BFGS steps on the
         VFE bound over every sample (:func:`pdgp.sparse.vfe_bound`; the noise settings act
-        through ``expand``, as in the exact fit). Returns (free parameters, info dict)."""
+        through ``expand``, as in the exact fit). The last ``n_free_noise`` free entries (learned
+        log σ under the floor) start at :func:`pdgp.sparse.noise_start`, off the floor's flat
+        part. Returns (free parameters, info dict)."""
         from pdgp import sparse as sp
 
         n = kern.n_joints
+        free = np.asarray(free, dtype=np.float64).copy()
+        if self.sparse_steps > 0 and n_free_noise > 0:
+            free[-n_free_noise:] = sp.noise_start(free[-n_free_noise:], floor)
         Xa, Ya, Zj = jnp.asarray(X_all), jnp.asarray(Y_all), jnp.asarray(Z)
 
         def bound(p):

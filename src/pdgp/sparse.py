@@ -303,6 +303,20 @@ def vfe_loss(kernel, params, X, Y, Z, *, noise_floor: float = 0.0, chunk: int | 
     return vfe_bound(kernel, theta, noise_floor**2 + var, X, Y, Z, chunk=chunk, jitter=jitter)
 
 
+def noise_start(free_log_sd, noise_floor: float) -> np.ndarray:
+    """Where the bound's training starts a floored learned noise: max(p_j, log noise_floor) for
+    each free log σ entry p_j (σ_j² = noise_floor² + exp(2p_j), so σ_j ≥ √2·noise_floor).
+
+    Why: under the floored parameterisation dσ²/dp = 2 exp(2p). An exact fit on the subset
+    commonly learns σ at its floor (on the default simulated Panda: 5 of 7 joints, p ≈ −12 to −17),
+    where that derivative is 1e-10 to 1e-15 of floor², so gradient steps on the bound never move
+    that σ: 10 L-BFGS steps from there kept σ = 0.0021 N·m on those joints (simulated noise
+    0.01), bound 2.90e5 → 1.42e5; from max(p, log floor), σ reached 0.010–0.013 on every joint and
+    the bound −1.00e5 (docs/sparse.md). With ``noise_floor`` = 0 the entries are returned unchanged."""
+    p = np.asarray(free_log_sd, dtype=np.float64)
+    return p.copy() if noise_floor <= 0 else np.maximum(p, np.log(noise_floor))
+
+
 def train_vfe(kernel, params0, X, Y, Z, *, max_steps: int = 100, noise_floor: float = 0.0,
               chunk: int | None = None, jitter: float = SPARSE_JITTER, progress: bool = False,
               tol: float = 1e-7) -> gp.TrainResult:
@@ -310,9 +324,14 @@ def train_vfe(kernel, params0, X, Y, Z, *, max_steps: int = 100, noise_floor: fl
     its stopping rules and NaN handling). ``params0``: the starting model parameter vector (last n
     entries log σ_j; e.g. ``pdgp.model.lip_init_params`` on the inducing samples, or an exact
     fit's ``params_``). Returns the :class:`~pdgp.gp.TrainResult`; its ``params`` hold the free
-    log σ (apply the floor as :func:`vfe_loss` does: ``noise_variances(kernel, params, noise_floor)``)."""
+    log σ (apply the floor as :func:`vfe_loss` does: ``noise_variances(kernel, params, noise_floor)``).
+    With ``noise_floor`` > 0 the free log σ entries start at :func:`noise_start` (lifted off the
+    floor's flat part, where their gradient vanishes)."""
     X, Y, Z = jnp.asarray(X, dtype=jnp.float64), jnp.asarray(Y, dtype=jnp.float64), jnp.asarray(Z, dtype=jnp.float64)
     _check_shapes(kernel, X, Y, Z)
+    n = kernel.n_joints
+    params0 = np.asarray(params0, dtype=np.float64).copy()
+    params0[-n:] = noise_start(params0[-n:], noise_floor)
     chunk = _resolve_chunk(chunk, Z.shape[0])
     vg = jax.jit(jax.value_and_grad(lambda p: vfe_loss(kernel, p, X, Y, Z, noise_floor=noise_floor, chunk=chunk,
                                                        jitter=jitter)))
