@@ -145,6 +145,8 @@ def _cases(d: Path):
         ["reproduce", "--out", f("out/rep"), "--optimizer", "sgd"],
         ["reproduce", "--out", f("out/rep"), "--steps", "0"],
         ["reproduce", "--out", f("out/rep"), "--known-noise", "--holdout-noise"],
+        ["reproduce", "--out", f("out/rep"), "--sparse-steps", "3"],
+        ["reproduce", "--out", f("out/rep"), "--sparse", "--sparse-steps", "-1"],
         ["reproduce", "--out", f("out/rep"), "--jobs", "0"],
         ["reproduce", "--out", f("out/rep"), "--margin", "-1"],
         ["reproduce", "--out", f("out/rep"), "--margin", "nan"],

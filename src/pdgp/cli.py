@@ -427,7 +427,7 @@ def cmd_reproduce(args) -> int:
                   kernel=args.kernel, known_noise=args.known_noise, constraint_box=args.constraint_box,
                   holdout_noise=args.holdout_noise, robot_friction=args.friction, friction_term=args.friction_term,
                   physics=args.physics, prior_urdf=args.prior_urdf, sparse=args.sparse,
-                  **overrides).with_optimizer(args.optimizer, args.steps)
+                  sparse_steps=args.sparse_steps, **overrides).with_optimizer(args.optimizer, args.steps)
     results = reproduce(config, args.out)
     print(f"wrote {Path(args.out) / 'results.json'}, report.md, nmse.png, min_eig.png, tracking.png "
           f"in {results['timings']['total']:.0f} s")
@@ -643,6 +643,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sparse", action="store_true",
                    help="fit the LIP-family models as sparse inducing-point models: the informative subset is the "
                         "inducing set, every training sample is in the likelihood")
+    p.add_argument("--sparse-steps", type=_nonnegative_int, default=None,
+                   help="with --sparse: L-BFGS steps on the variational bound after the exact fit on the inducing "
+                        "set (default: the estimator's)")
     p.set_defaults(func=cmd_reproduce)
 
     return parser

@@ -103,8 +103,10 @@ class ReproduceConfig:
     prior_urdf: str | None = None
     # fit the LIP-family models as sparse inducing-point models (GPInverseDynamics(sparse=True)):
     # inducing set = the informative subset, every training sample in the likelihood, the exact
-    # fit's hyper-parameters continued on the variational bound (its default sparse_steps)
+    # fit's hyper-parameters continued on the variational bound for sparse_steps L-BFGS steps
+    # (None: GPInverseDynamics's default, pdgp.model.SPARSE_STEPS)
     sparse: bool = False
+    sparse_steps: int | None = None
     constraint_sets: tuple = ("train", "random:200", "random:400", "adaptive")
     # where random:N draws and adaptive searches: "train" (the training range of each joint, the
     # paper's region) or "limits" (the robot's joint limits: M̂ ⪰ εI asked over its whole range)
@@ -301,6 +303,8 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
     ccfg = ControlConfig.from_bandwidth(config.control_omega, n_joints=robot.n_joints)  # so does a bad ω
     _check_optimizer(config.optimizer)
     box = constraint_box_of(config.constraint_box, robot)
+    if config.sparse_steps is not None and not config.sparse:
+        raise PdgpError("sparse_steps needs sparse=True")
     if config.known_noise and config.holdout_noise:
         raise PdgpError("known_noise and holdout_noise exclude each other (two sources for one noise)")
     if config.known_noise and not config.noise > 0:
@@ -342,6 +346,8 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
         with clock.stage(f"fit_{kind}"):
             log(f"fitting {kind}: hyper-parameters by marginal likelihood")
             sparse = {"sparse": True} if config.sparse and kind == config.kernel else {}
+            if sparse and config.sparse_steps is not None:
+                sparse["sparse_steps"] = config.sparse_steps
             term = {"friction": lip_friction_term(config)} if kind == config.kernel else {}
             models[kind] = GPInverseDynamics(kernel=kind, optimizer=config.optimizer, seed=config.seed,
                                              progress=progress, **fit_opts, **sparse, **term).fit(
