@@ -307,12 +307,11 @@ def noise_start(free_log_sd, noise_floor: float) -> np.ndarray:
     """Where the bound's training starts a floored learned noise: max(p_j, log noise_floor) for
     each free log σ entry p_j (σ_j² = noise_floor² + exp(2p_j), so σ_j ≥ √2·noise_floor).
 
-    Why: under the floored parameterisation dσ²/dp = 2 exp(2p). An exact fit on the subset
-    commonly learns σ at its floor (on the default simulated Panda: 5 of 7 joints, p ≈ −12 to −17),
-    where that derivative is 1e-10 to 1e-15 of floor², so gradient steps on the bound never move
-    that σ: 10 L-BFGS steps from there kept σ = 0.0021 N·m on those joints (simulated noise
-    0.01), bound 2.90e5 → 1.42e5; from max(p, log floor), σ reached 0.010–0.013 on every joint and
-    the bound −1.00e5 (docs/sparse.md). With ``noise_floor`` = 0 the entries are returned unchanged."""
+    Why: under the floored parameterisation dσ²/dp = 2 exp(2p). An exact fit on the subset often
+    learns σ at its floor (p → −∞; p ≈ −12 to −17 on the default simulated Panda), where that
+    derivative is 1e-10 to 1e-15 of floor², so gradient steps on the bound would never move that σ
+    although the bound over every sample wants it larger (docs/sparse.md, "The noise's start").
+    With ``noise_floor`` = 0 the entries are returned unchanged."""
     p = np.asarray(free_log_sd, dtype=np.float64)
     return p.copy() if noise_floor <= 0 else np.maximum(p, np.log(noise_floor))
 
