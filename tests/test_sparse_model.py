@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from pdgp import GPInverseDynamics, load_model
+from pdgp.model import SPARSE_STEPS
 from pdgp.cli import main
 from pdgp.data import save_dataset
 from pdgp.errors import PdgpError
@@ -65,7 +66,7 @@ def test_sparse_with_all_samples_inducing_equals_the_exact_fit(data):
     np.testing.assert_allclose(sp0.inertia(test.q), M_e, rtol=0, atol=1e-4 * np.abs(M_e).max())
     # sparse_steps=0 keeps the hyper-parameters of the exact fit on the subset
     ref = GPInverseDynamics("lip", n_steps=0, progress=False)
-    assert ref.sparse is False and ref.get_params()["sparse_steps"] == 20
+    assert ref.sparse is False and ref.get_params()["sparse_steps"] == SPARSE_STEPS
 
 
 def test_sparse_fit_streams_the_likelihood_and_trains_the_bound(sparse, data):

@@ -559,7 +559,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "is in the likelihood (pdgp.sparse, docs/sparse.md)")
     p.add_argument("--sparse-steps", type=_nonnegative_int, default=None,
                    help="with --sparse: L-BFGS steps on the variational bound after the exact fit on the inducing "
-                        "set (default 20; 0 keeps the exact fit's hyper-parameters)")
+                        "set (default 10; 0 keeps the exact fit's hyper-parameters)")
     p.add_argument("--out", required=True, help="model file to write")
     p.set_defaults(func=cmd_fit)
 
