@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from pdgp import GPInverseDynamics, load_model
-from pdgp.model import SPARSE_STEPS
 from pdgp.cli import main
 from pdgp.data import save_dataset
 from pdgp.errors import PdgpError
 from pdgp.evaluation import evaluate, inertia_accuracy
+from pdgp.model import SPARSE_STEPS
 
 from twolink import TwoLinkArm, make_dataset
 
