@@ -19,7 +19,8 @@ its α* = (K + Σ)⁻¹ y on 250 samples, measured the same way.
 
 Inputs are seeded random states of a 7-joint arm (q, q̇, q̈ uniform) with random torques: the cost
 does not depend on the values. The bound is checked finite; nothing else is asserted (not a test).
-Prints a table and writes JSON (default benchmarks/results/sparse.json).
+Prints a table (with each time's ratio to the exact-250 row of the same run) and writes JSON
+(default benchmarks/results/sparse.json).
 """
 
 from __future__ import annotations
@@ -145,14 +146,23 @@ def main(argv=None) -> int:
         print(f"{kind:>6} N={N:>6} P={row['P']:>5} bound+grad {row['bound_grad_s']:8.2f} s  posterior "
               f"{row['posterior_s']:8.2f} s  compile+first {row['compile_and_first_bound_grad_s']:7.1f} s  "
               f"peak {row['peak_rss_mb']:7.0f} MB  (median of {r})", flush=True)
-    header = f"{'model':>7} {'N':>6} {'P':>5} {'bound+grad s':>13} {'posterior s':>12} {'compile s':>10} {'peak MB':>8} {'runs':>5}"
+    # ratios against the exact-250 row measured in this run (None without it)
+    ref = next((r for r in rows if r["kind"] == "exact" and "error" not in r), None)
+    for row in rows:
+        if ref is not None and "error" not in row:
+            row["bound_grad_vs_exact"] = row["bound_grad_s"] / ref["bound_grad_s"]
+            row["posterior_vs_exact"] = row["posterior_s"] / ref["posterior_s"]
+    header = (f"{'model':>7} {'N':>6} {'P':>5} {'bound+grad s':>13} {'× exact':>8} {'posterior s':>12} {'× exact':>8} "
+              f"{'compile s':>10} {'peak MB':>8} {'runs':>5}")
     print("\n" + header)
     for row in rows:
         if "error" in row:
             print(f"{row['kind']:>7} {row['N']:>6}  failed: {row['error']}")
             continue
-        print(f"{row['kind']:>7} {row['N']:>6} {row['P']:>5} {row['bound_grad_s']:>13.2f} {row['posterior_s']:>12.2f} "
-              f"{row['compile_and_first_bound_grad_s']:>10.1f} {row['peak_rss_mb']:>8.0f} {row['repeats']:>5}")
+        ratio = (f"{row['bound_grad_vs_exact']:>8.2f}", f"{row['posterior_vs_exact']:>8.2f}") if ref else (f"{'—':>8}",) * 2
+        print(f"{row['kind']:>7} {row['N']:>6} {row['P']:>5} {row['bound_grad_s']:>13.2f} {ratio[0]} "
+              f"{row['posterior_s']:>12.2f} {ratio[1]} {row['compile_and_first_bound_grad_s']:>10.1f} "
+              f"{row['peak_rss_mb']:>8.0f} {row['repeats']:>5}")
     meta = {"machine": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version(),
             "load_average_at_end": os.getloadavg(), "note": "exact = the exact GP on 250 samples; sparse = every "
             "sample in the bound, inducing set of --inducing samples; times are medians of 'repeats' runs"}
