@@ -76,8 +76,7 @@ LIP_KERNELS = registry.ENERGY_KERNELS
 #: hyper-parameter optimisers of `GPInverseDynamics` (pdgp.gp.train's methods)
 OPTIMIZERS = names.OPTIMIZERS
 #: default VFE-bound steps of a sparse fit (``sparse_steps``; 0 keeps the exact fit's hyper-parameters).
-#: 10, not 20: on the default Panda protocol 20 steps cost 21 of the full reproduce's 32 minutes
-#: and did not give a uniformly better model (docs/sparse.md, "Steps on the bound")
+#: (why 10 and not 20: docs/sparse.md, "Steps on the bound")
 SPARSE_STEPS = 10
 #: a learned noise std never falls below this fraction of the largest per-joint torque std of
 #: the training subset (see ``noise_floor`` in :class:`GPInverseDynamics`)
