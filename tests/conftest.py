@@ -20,3 +20,54 @@ _CACHE = os.path.join(tempfile.gettempdir(), f"pdgp-jax-cache-{_RUN}") if _RUN e
 os.makedirs(_CACHE, exist_ok=True)
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _CACHE)
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+
+
+# --- round-off checks (issue 35) -------------------------------------------------------------
+# Another CPU's arithmetic (another BLAS kernel, another summation order) differs from this one's
+# by about a unit of round-off per operation. A test that compares with a reference value must not
+# depend on those last bits: the tests that take the ``roundoff`` fixture run three times, as
+# given and with every input array multiplied by 1 + ROUNDOFF·u (u uniform in [−1, 1], a fixed
+# seed) on 1 and on 2 BLAS threads (threadpoolctl), so a machine-dependent test fails on any one
+# machine. OPENBLAS_CORETYPE / OPENBLAS_L2_SIZE are left as the machine sets them.
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from threadpoolctl import threadpool_limits  # noqa: E402
+
+#: relative size of the input perturbation: a few units of float64 round-off (2.2e-16) times the
+#: depth of a typical computation, the size of the difference between two machines' results
+ROUNDOFF = 1e-13
+#: the seed of the perturbation: the same command checks the same perturbed inputs
+ROUNDOFF_SEED = 20261222
+
+
+class Roundoff:
+    """One variant of a round-off check: ``perturb(x)`` is x·(1 + ROUNDOFF·u) (x itself when
+    ``exact``), under a BLAS thread limit of ``threads`` (None: the machine's)."""
+
+    def __init__(self, name: str, exact: bool, threads: int | None):
+        self.name, self.exact, self.threads = name, exact, threads
+        self._rng = np.random.default_rng(ROUNDOFF_SEED)
+
+    def perturb(self, x):
+        if self.exact:
+            return x
+        a = np.asarray(x, dtype=float)
+        return a * (1.0 + ROUNDOFF * self._rng.uniform(-1.0, 1.0, a.shape))
+
+    def __repr__(self) -> str:
+        return f"Roundoff({self.name})"
+
+
+ROUNDOFF_VARIANTS = {"as-given": (True, None), "perturbed-1-thread": (False, 1), "perturbed-2-threads": (False, 2)}
+
+
+@pytest.fixture(params=list(ROUNDOFF_VARIANTS))
+def roundoff(request):
+    exact, threads = ROUNDOFF_VARIANTS[request.param]
+    variant = Roundoff(request.param, exact, threads)
+    if threads is None:
+        yield variant
+    else:
+        with threadpool_limits(limits=threads, user_api="blas"):
+            yield variant

@@ -1,8 +1,8 @@
 """Option objects of the constrained solve (issue 23, item 3): `SdpOptions` and `AdaptiveOptions`.
 
-An option object, a dict of its fields and the old flat keywords give the same solve (checked
-against the golden outputs frozen before the refactor), and a bad or unknown setting is a
-PdgpError naming it.
+An option object, a dict of its fields and the old flat keywords give the same solve -- the same
+arithmetic in one process, so the same bits; that solve's correctness is test_sdp_certified's --
+and a bad or unknown setting is a PdgpError naming it.
 """
 
 from __future__ import annotations
@@ -12,7 +12,6 @@ import inspect
 
 import numpy as np
 import pytest
-from test_sdp_golden import CONSTRAINS, SOLVES, _compare, _FakeModel, golden, summary  # noqa: F401
 
 import pdgp  # noqa: F401  (float64 for JAX)
 from pdgp.constraints import (
@@ -23,8 +22,10 @@ from pdgp.constraints import (
     solve_adaptive,
     solve_sdp,
 )
-from pdgp.constraints.synthetic import make_synthetic
 from pdgp.errors import PdgpError
+
+from sdp_fixtures import CONSTRAINS, SOLVES, model_for
+from test_sdp_certified import _untimed
 
 
 def test_sdp_options_keep_the_documented_defaults():
@@ -55,32 +56,33 @@ def test_adaptive_options_are_solve_adaptive_s_settings():
     assert set(inspect.signature(solve_adaptive).parameters) == per_call
 
 
+def _same_solve(a, b, name):
+    np.testing.assert_array_equal(a.alpha, b.alpha, err_msg=name)
+    assert _untimed(a.to_dict()) == _untimed(b.to_dict()), name
+
+
 @pytest.mark.parametrize("name", ["hard_warm_add5", "hard_cold_add5_keep", "hard_whole_blocks"])
-def test_an_options_object_a_dict_and_keywords_give_the_golden_solve(golden, name):  # noqa: F811
+def test_an_options_object_a_dict_and_keywords_give_one_solve(name):
     build, kwargs = SOLVES[name]
-    problem = build()
-    _compare(summary(solve_sdp(problem, SdpOptions(**kwargs)), problem.maps), golden[name], name)
-    _compare(summary(solve(problem, "sdp", options=dict(kwargs)), problem.maps), golden[name], name)
+    flat = solve_sdp(build(), **kwargs)
+    _same_solve(solve_sdp(build(), SdpOptions(**kwargs)), flat, name)
+    _same_solve(solve(build(), "sdp", options=dict(kwargs)), flat, name)
     # keywords override the object's fields
     other = SdpOptions(max_add=1, warm_start=None, subspace_dim=3, drop_inactive=False)
-    _compare(summary(solve_sdp(problem, other, **SdpOptions(**kwargs).to_dict()), problem.maps), golden[name], name)
+    _same_solve(solve_sdp(build(), other, **SdpOptions(**kwargs).to_dict()), flat, name)
+    assert _untimed(solve_sdp(build(), other).to_dict()) != _untimed(flat.to_dict())  # the override mattered
 
 
-def test_constrain_takes_option_objects_and_the_old_flat_keys_alike(golden):  # noqa: F811
-    sm = make_synthetic(n=3, noise=0.2, seed=1)
+def test_constrain_takes_option_objects_and_the_old_flat_keys_alike():
     spec = CONSTRAINS["model_adaptive"]
     objects = {"points": "adaptive", "seed": 0, "options": SdpOptions(),
                "adaptive": AdaptiveOptions(**spec["adaptive"])}
     flat = {"points": "adaptive", "seed": 0, **{k: v for k, v in spec["adaptive"].items() if k != "max_rounds"},
             "adaptive_rounds": spec["adaptive"]["max_rounds"]}
-    for kwargs in (objects, flat):
-        model = _FakeModel(sm)
-        new, res = constrain(model, solver="sdp", **kwargs)
-        q = np.asarray(new.constraints_["q_points"])
-        got = summary(res, np.asarray(model.inertia_maps(q)))
-        got["n_points"] = int(q.shape[0])
-        got["adaptive_rounds"] = new.constraints_["adaptive"]["rounds"]
-        _compare(got, golden["model_adaptive"], "model_adaptive")
+    (new_a, res_a), (new_b, res_b) = (constrain(model_for(), solver="sdp", **kw) for kw in (objects, flat))
+    _same_solve(res_a, res_b, "model_adaptive")
+    np.testing.assert_array_equal(new_a.constraints_["q_points"], new_b.constraints_["q_points"])
+    assert new_a.constraints_["adaptive"]["rounds"] == new_b.constraints_["adaptive"]["rounds"] == 3
 
 
 @pytest.mark.parametrize("kwargs, word", [
@@ -94,7 +96,7 @@ def test_bad_sdp_settings_are_refused_by_name(kwargs, word):
     problem = SOLVES["small"][0]()
     for call in (lambda: SdpOptions.from_kwargs(**kwargs), lambda: solve_sdp(problem, **kwargs),
                  lambda: solve(problem, "sdp", **kwargs),
-                 lambda: constrain(_FakeModel(make_synthetic(n=3, noise=0.2, seed=1)), points="random:5", **kwargs)):
+                 lambda: constrain(model_for(), points="random:5", **kwargs)):
         with pytest.raises(PdgpError, match=word):
             call()
 
@@ -108,7 +110,7 @@ def test_bad_adaptive_settings_are_refused_by_name(kwargs, word):
     with pytest.raises(PdgpError, match=word):
         AdaptiveOptions.from_kwargs(**kwargs)
     with pytest.raises(PdgpError, match=word):
-        constrain(_FakeModel(make_synthetic(n=3, noise=0.2, seed=1)), points="adaptive", adaptive=kwargs)
+        constrain(model_for(), points="adaptive", adaptive=kwargs)
 
 
 def test_an_sdp_options_object_is_refused_for_ipopt():
