@@ -1,8 +1,7 @@
 """Joint friction: the models against their published formulas, the simulator and the datasets
-against an independent computation of Gaz et al.'s friction, and the frictionless code path bit for
-bit unchanged."""
+against an independent computation of Gaz et al.'s friction (the frictionless code path against
+its stored reference: test_simulation_reference)."""
 
-import hashlib
 from types import SimpleNamespace
 
 import numpy as np
@@ -151,40 +150,6 @@ def test_controller_compensates_friction_through_the_hook(robots):
     assert model_friction(object()) is None and true_friction(plain) is None
 
 
-# sha256 of a short simulation (data and a closed-loop run) computed by the code before friction
-# existed (commit 6855553) on this project's machine; the frictionless path must reproduce it bit
-# for bit. (A different BLAS or PyBullet build could change the last bits: recompute with the
-# parent commit there.)
-FRICTIONLESS_REFERENCE = {
-    "panda": "e0a8253ed110bb45f4a1263544fe0f35db452ee8468895f2e5f647ab0fd48258",
-    "panda-pybullet": "a60b565f2bf29978ece01b820119da8cfc0c0e58935d043b441503401e7c19c6",
-}
-
-
-@pytest.mark.parametrize("name", sorted(FRICTIONLESS_REFERENCE))
-def test_without_friction_every_simulation_is_bit_for_bit_unchanged(name, tmp_path):
-    from pdgp.data import load_dataset
-    from pdgp.trajectories import ExcitationConfig, simulate_datasets
-
-    robot = pdgp.load_robot(name)
-    cfg = ExcitationConfig(n_sines=5, duration=2.0, rate=100.0)
-    simulate_datasets(robot, tmp_path, seed=1, noise=0.01, n_test=2, n_control=1, config=cfg, progress=False)
-    h = hashlib.sha256()
-    for f in ("train", "test", "control"):
-        d = load_dataset(tmp_path / f"{f}.npz")
-        for a in ("q", "qd", "qdd", "tau", "tau_true", "t", "traj"):
-            h.update(np.ascontiguousarray(getattr(d, a)).tobytes())
-    ctl = load_dataset(tmp_path / "control.npz")
-    for run in run_feedback_linearisation(true_dynamics(robot), robot, [d for _, d in ctl.trajectories()],
-                                          ControlConfig(), progress=False):
-        h.update(np.ascontiguousarray(run.errors).tobytes())
-    assert h.hexdigest() == FRICTIONLESS_REFERENCE[name]
-    import json
-
-    meta = json.loads((tmp_path / "meta.json").read_text())
-    assert "friction" not in meta and "friction" not in meta["torques"]
-
-
 def test_frictional_simulation_records_its_model(tmp_path):
     import json
 
@@ -220,7 +185,6 @@ def test_cli_friction_flags(tmp_path, capsys):
 
 def test_reproduce_wires_friction_into_simulation_control_and_report(tmp_path, monkeypatch):
     from pdgp import cli, experiments
-    from pdgp.control import ControlConfig
     from pdgp.report import markdown_report
     from pdgp.trajectories import ExcitationConfig, simulate_datasets
 
@@ -241,7 +205,17 @@ def test_reproduce_wires_friction_into_simulation_control_and_report(tmp_path, m
     # compensated, the frictional arm tracks as the rigid one does (not bit for bit: it has friction)
     assert with_friction["succeeded"] == frictionless["succeeded"] == 1
     assert with_friction["abs_error_p95"] < 1.1 * frictionless["abs_error_p95"]
-    assert with_friction["abs_error_median"] != frictionless["abs_error_median"]
+    # compensation leaves the median error within 5 % of the rigid arm's (measured 0.55 %: the friction
+    # torque is fed forward from the velocity at the start of each 1 ms step) ...
+    rigid_median = frictionless["abs_error_median"]
+    assert abs(with_friction["abs_error_median"] - rigid_median) <= 0.05 * rigid_median
+    # ... while the arm really is frictional: uncompensated, it tracks the same references ≥ 5× worse (measured 16×)
+    from pdgp.data import load_dataset
+
+    frictional = pdgp.load_robot("panda", friction=True)
+    refs = [d for _, d in load_dataset(tmp_path / "control.npz").trajectories()]
+    bare = run_feedback_linearisation(true_dynamics(frictional), frictional, refs, ControlConfig(), progress=False)
+    assert bare[0].abs_error_median >= 5 * rigid_median
     # the report says the data are frictional, and only then
     results = {"config": ReproduceConfigLike(robot_friction=True), "models": {}, "constraints": {}, "control": {},
                "data": {}, "versions": {}, "timings": {}, "control_config": {}}
