@@ -107,7 +107,7 @@ def test_report_says_whether_the_adaptive_probe_passed(runs):
 def test_unknown_robot_fails_before_anything_is_written(tmp_path):
     out = tmp_path / "never"
     with pytest.raises(PdgpError, match="unknown robot"):
-        reproduce(ReproduceConfig.quick_mode(robot="ur5"), out, progress=False, log=lambda *_: None)
+        reproduce(ReproduceConfig.quick_mode(robot="kuka"), out, progress=False, log=lambda *_: None)
     assert not out.exists()
 
 

@@ -142,7 +142,7 @@ def test_mismatched_rows_rejected(robot):
 
 def test_unknown_robot():
     with pytest.raises(PdgpError, match="unknown robot"):
-        pdgp.load_robot("ur5")
+        pdgp.load_robot("kuka")
 
 
 @pytest.mark.parametrize("name", ["panda", "panda-pybullet"])

@@ -22,6 +22,8 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
 # the robots shipped with pdgp (pdgp.names.ROBOTS: parsing arguments imports neither JAX nor PyBullet)
 ROBOT_NAMES = names.ROBOTS
+#: what every robot option accepts, for its help string
+ROBOT_CHOICES = f"one of {', '.join(ROBOT_NAMES)}, or a URDF file's path (docs/robots.md)"
 
 
 class _Parser(argparse.ArgumentParser):
@@ -72,6 +74,22 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _robot(text: str) -> str:
+    """A shipped robot's name or a path ending in .urdf (the file is read and checked when loaded)."""
+    if text in ROBOT_NAMES or text.lower().endswith(".urdf"):
+        return text
+    raise argparse.ArgumentTypeError(f"expected {ROBOT_CHOICES}; got {text!r}")
+
+
+def _robot_margin(robot_arg):
+    """The default --margin of a robot argument: its inertia_margin (None without --robot)."""
+    if robot_arg is None:
+        return None
+    from pdgp.robot import load_robot
+
+    return load_robot(robot_arg).inertia_margin
+
+
 def _noise_std(text: str):
     return text if text in ("shared", "holdout") else _positive_float(text)
 
@@ -105,11 +123,10 @@ def cmd_robot(args) -> int:
         raise PdgpError("--perturb SEED and --out FILE go together (write a perturbed copy of the robot's URDF)")
     if args.perturb is not None:
         from pdgp.rigid_body import perturb_urdf
-        from pdgp.robot import robot_spec, robot_urdf_path
 
         _check_output_file(args.out, "--out")
-        done = perturb_urdf(robot_urdf_path(args.name), args.perturb, args.out,
-                            joint_names=robot_spec(args.name)["joint_names"])
+        robot = load_robot(args.name)  # checked, so a bad file fails before anything is written
+        done = perturb_urdf(robot.urdf_path, args.perturb, args.out, joint_names=list(robot.joint_names))
         print(f"wrote {args.out}: {args.name} with masses x "
               + ", ".join(f"{k} {v:.3f}" for k, v in done["mass_factor"].items() if k not in done["removed_links"])
               + f"; centres of mass moved; removed {', '.join(done['removed_links']) or 'nothing'} (seed {done['seed']})")
@@ -122,10 +139,11 @@ def cmd_robot(args) -> int:
     print(facts["description"])
     if facts["friction_model"]:
         print(f"friction (simulated with --friction): {facts['friction_model']['model']}; {facts['friction_model'].get('source', '')}")
-    print(f"{'joint':<14}{'lower':>9}{'upper':>9}{'vel':>7}{'acc':>7}{'effort':>8}")
+    w = max([14] + [len(name) + 1 for name in facts["joint_names"]])
+    print(f"{'joint':<{w}}{'lower':>9}{'upper':>9}{'vel':>7}{'acc':>7}{'effort':>8}")
     for k, name in enumerate(facts["joint_names"]):
         print(
-            f"{name:<14}{facts['lower'][k]:>9.4f}{facts['upper'][k]:>9.4f}{facts['velocity_limit'][k]:>7.3f}"
+            f"{name:<{w}}{facts['lower'][k]:>9.4f}{facts['upper'][k]:>9.4f}{facts['velocity_limit'][k]:>7.3f}"
             f"{facts['acceleration_limit'][k]:>7.1f}{facts['effort_limit'][k]:>8.1f}"
         )
     return 0
@@ -230,6 +248,12 @@ def _fit_greybox(args) -> int:
     opts = {} if args.noise_std is None else {"noise_std": args.noise_std}
     if args.steps is not None:
         opts["residual_steps"] = args.steps
+    if args.robot is not None:
+        from pdgp.robot import load_robot
+
+        robot = load_robot(args.robot)  # a URDF given by path is checked here (pdgp.urdf.read_arm)
+        if robot.n_joints != data.n_joints:
+            raise PdgpError(f"--robot {args.robot} has {robot.n_joints} joints, the data {data.n_joints}")
     box = _box_of_choice(args.constraint_box, args.robot, "--constraint-box")
     model = GreyBoxInverseDynamics(args.urdf if args.urdf is not None else (args.robot or "panda"),
                                    friction_features=args.friction != "none", seed=args.seed, residual=args.residual,
@@ -237,11 +261,7 @@ def _fit_greybox(args) -> int:
     if args.constraints != "none":
         from pdgp.greybox_lip import constrain_greybox
 
-        margin = args.margin
-        if margin is None and args.robot is not None:
-            from pdgp.robot import robot_spec
-
-            margin = robot_spec(args.robot).get("inertia_margin")
+        margin = args.margin if args.margin is not None else _robot_margin(args.robot)
         copts = {} if margin is None else {"margin": margin}
         adaptive = {k: v for k, v in (("max_rounds", args.adaptive_rounds), ("probe", args.probe)) if v is not None}
         model, result = constrain_greybox(model, points=args.constraints, seed=args.seed, box=box,
@@ -307,11 +327,7 @@ def cmd_fit(args) -> int:
         model = model.refit(data, noise_std=noise)
     status = 0
     if args.constraints != "none":
-        margin = args.margin
-        if margin is None and args.robot is not None:
-            from pdgp.robot import robot_spec
-
-            margin = robot_spec(args.robot).get("inertia_margin")
+        margin = args.margin if args.margin is not None else _robot_margin(args.robot)
         copts = {} if margin is None else {"margin": margin}
         if args.constraints == "adaptive":
             # unset options keep the library's defaults (pdgp.constraints.points)
@@ -422,11 +438,12 @@ def cmd_reproduce(args) -> int:
 
     make = ReproduceConfig.quick_mode if args.quick else ReproduceConfig.full
     # unset options keep ReproduceConfig's (or quick mode's) values
-    overrides = {k: v for k, v in (("subset", args.subset), ("control_omega", args.omega)) if v is not None}
+    overrides = {k: v for k, v in (("subset", args.subset), ("control_omega", args.omega), ("physics", args.physics))
+                 if v is not None}
     config = make(seed=args.seed, jobs=args.jobs, robot=args.robot, margin=args.margin, n_train=args.n_train,
                   kernel=args.kernel, known_noise=args.known_noise, constraint_box=args.constraint_box,
                   holdout_noise=args.holdout_noise, robot_friction=args.friction, friction_term=args.friction_term,
-                  physics=args.physics, prior_urdf=args.prior_urdf, sparse=args.sparse,
+                  prior_urdf=args.prior_urdf, sparse=args.sparse,
                   sparse_steps=args.sparse_steps, **overrides).with_optimizer(args.optimizer, args.steps)
     results = reproduce(config, args.out)
     print(f"wrote {Path(args.out) / 'results.json'}, report.md, nmse.png, min_eig.png, tracking.png "
@@ -465,7 +482,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
 
     p = sub.add_parser("robot", help="print the robot's joints, limits and model file")
-    p.add_argument("--name", choices=list(ROBOT_NAMES), default="panda")
+    p.add_argument("--name", type=_robot, metavar=names.ROBOT_METAVAR, default="panda",
+                   help=f"the robot: {ROBOT_CHOICES} (default panda)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.add_argument("--perturb", type=_nonnegative_int, default=None, metavar="SEED",
                    help="write a deliberately wrong copy of the robot's URDF to --out: masses ±30 %%, centres of "
@@ -475,7 +493,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("simulate", help="simulate excitation trajectories: train/test/control datasets")
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--robot", choices=list(ROBOT_NAMES), default="panda")
+    p.add_argument("--robot", type=_robot, metavar=names.ROBOT_METAVAR, default="panda",
+                   help=f"the simulated robot: {ROBOT_CHOICES} (default panda)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--noise", type=_nonnegative_float, default=0.01, help="torque noise σ in N·m (default 0.01)")
     p.add_argument("--n-train", type=_positive_int, default=1, help=N_TRAIN_HELP)
@@ -536,9 +555,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --constraints adaptive: random configurations a pass is claimed on (default 100000)")
     p.add_argument("--constraint-box", choices=list(CONSTRAINT_BOXES), default="train",
                    help="where random:N draws and adaptive searches; " + BOX_HELP + " (default train)")
-    p.add_argument("--robot", choices=list(ROBOT_NAMES), default=None,
-                   help="the robot the data come from; sets the default --margin and the limits of "
-                        "--constraint-box limits")
+    p.add_argument("--robot", type=_robot, metavar=names.ROBOT_METAVAR, default=None,
+                   help="the robot the data come from (" + ROBOT_CHOICES + "); sets the default --margin, "
+                        "the limits of --constraint-box limits and, with --physics rigid-body, the prior")
     p.add_argument("--physics", choices=["none", "rigid-body"], default="none",
                    help="rigid-body: the grey-box model (pdgp.greybox) — physically consistent inertial "
                         "parameters from --urdf (or --robot's URDF) + a GP residual without kinetic part; "
@@ -567,8 +586,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", required=True)
     p.add_argument("--data", required=True)
     p.add_argument("--json", default=None, help="write the full result here")
-    p.add_argument("--robot", choices=list(ROBOT_NAMES), default=None,
-                   help="the robot simulated data come from: also report the eigenvalues of M⁻¹M̂ against its "
+    p.add_argument("--robot", type=_robot, metavar=names.ROBOT_METAVAR, default=None,
+                   help="the robot simulated data come from (" + ROBOT_CHOICES + "): also report the eigenvalues of M⁻¹M̂ against its "
                         "true inertia M (their range and the fraction of states inside (0.1, 10))")
     p.set_defaults(func=cmd_evaluate)
 
@@ -579,7 +598,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--box", choices=list(CONSTRAINT_BOXES), default=None,
                    help="the box to probe; " + BOX_HELP + " (default: the box the model's constraints were "
                         "placed in, else train)")
-    p.add_argument("--robot", choices=list(ROBOT_NAMES), default=None, help="the robot of --box limits")
+    p.add_argument("--robot", type=_robot, metavar=names.ROBOT_METAVAR, default=None, help="the robot of --box limits (" + ROBOT_CHOICES + ")")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_verify)
 
@@ -587,7 +606,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", required=True, help="model file, or 'true' for the simulator's own dynamics")
     p.add_argument("--data", required=True, help="reference trajectories (.npz at 100 Hz)")
     p.add_argument("--seconds", type=_nonnegative_float, default=None, help="track only the first S seconds")
-    p.add_argument("--robot", choices=list(ROBOT_NAMES), default="panda", help="the simulated robot (default panda)")
+    p.add_argument("--robot", type=_robot, metavar=names.ROBOT_METAVAR, default="panda", help=f"the simulated robot: {ROBOT_CHOICES} (default panda)")
     p.add_argument("--omega", type=_positive_float, default=None, help=OMEGA_HELP)
     p.add_argument("--friction", action="store_true",
                    help="the simulated robot has its joint friction; the controller adds the model's friction "
@@ -600,9 +619,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="the same protocol, shrunk to a few minutes")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jobs", type=_positive_int, default=1)
-    p.add_argument("--robot", choices=list(ROBOT_NAMES), default="panda",
+    p.add_argument("--robot", type=_robot, metavar=names.ROBOT_METAVAR, default="panda",
                    help="panda: identified inertias (default); panda-pybullet: pybullet_data's model, "
-                        "placeholder inertias, the paper's PyBullet setup")
+                        "placeholder inertias, the paper's PyBullet setup; ur5: the UR5 (6 joints); or a URDF "
+                        "file's path (docs/robots.md)")
     p.add_argument("--margin", type=_nonnegative_float, default=None,
                    help="require M ⪰ margin·I at the constraint points (default: the robot's inertia_margin)")
     p.add_argument("--n-train", type=_positive_int, default=1, help=N_TRAIN_HELP)
@@ -632,8 +652,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "--quick) or Adam epochs (default 1000)")
     from pdgp.experiments import PHYSICS
 
-    p.add_argument("--physics", choices=list(PHYSICS), default="none",
-                   help="rigid-body: also fit the grey-box model (the robot's kinematics, physically consistent "
+    p.add_argument("--physics", choices=list(PHYSICS), default=None,
+                   help="none (default of the full protocol) or rigid-body (default with --quick): also fit the grey-box model (the robot's kinematics, physically consistent "
                         "inertial parameters, joint friction with --friction, a residual GP without kinetic part) "
                         "on the LIP subset, evaluated and flown as greybox; its M̂ is positive definite by construction")
     p.add_argument("--prior-urdf", default=None, metavar="PATH",

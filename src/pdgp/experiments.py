@@ -58,7 +58,8 @@ class ReproduceConfig:
     """The protocol. `full()` is the paper's; `quick()` keeps its shape and shrinks its sizes."""
 
     seed: int = 0
-    # a robot shipped with pdgp (pdgp.robot.ROBOTS); "panda-pybullet" is the paper's PyBullet model
+    # a robot shipped with pdgp (pdgp.robot.ROBOTS; "panda-pybullet" is the paper's PyBullet model,
+    # "ur5" a 6-joint arm) or a URDF file's path (pdgp.robot.load_robot)
     robot: str = "panda"
     # simulate the robot with the joint friction of its JSON (pdgp.robot.load_robot(friction=True)):
     # the data record the motor torque (rigid body + friction), the control experiment's arm has
@@ -140,9 +141,12 @@ class ReproduceConfig:
 
     @staticmethod
     def quick_mode(**overrides) -> ReproduceConfig:
+        """The quick protocol; unlike `full()` it fits the grey-box model too (physics "rigid-body",
+        seconds), so the first report a user opens (`make run`) has a learned model that tracks."""
         base = ReproduceConfig(
             n_test=10, n_control=3, control_seconds=10.0, subset=80, train_steps=20,
             adaptive_probe=10_000, adaptive_rounds=3, solver_time_limit=None, solver_max_rounds=10, quick=True,
+            physics="rigid-body",
         )
         return replace(base, **overrides)
 
@@ -480,11 +484,10 @@ def _fit_greybox(config: ReproduceConfig, robot, prior_rb, train, subset_index, 
     Its `verify` probes config.adaptive_probe configurations in `box` (None: the training range)."""
     from pdgp.greybox import GreyBoxInverseDynamics
     from pdgp.rigid_body import RigidBodyModel, perturb_urdf
-    from pdgp.robot import robot_urdf_path
 
     if prior_rb is None:
         prior_path = out / PRIOR_URDF_NAME
-        done = perturb_urdf(robot_urdf_path(config.robot), config.seed, prior_path,
+        done = perturb_urdf(robot.urdf_path, config.seed, prior_path,
                             joint_names=list(robot.joint_names))
         prior = {"source": "perturbed", **{k: v for k, v in done.items() if k != "urdf"}}
         prior_rb = RigidBodyModel(prior_path, joint_names=list(robot.joint_names), gravity=robot.gravity_constant)

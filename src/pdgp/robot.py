@@ -68,15 +68,35 @@ def _robot_dir(name: str) -> Path:
 
 
 def connect_pybullet(urdf_path: str | Path, gravity: float):
-    """A new DIRECT client with the URDF loaded as a fixed-base body; returns (client, body)."""
+    """A new DIRECT client with the URDF loaded as a fixed-base body; returns (client, body).
+
+    PyBullet loads the file's dynamics copy (pdgp.urdf.dynamics_text: no visual or collision
+    meshes, which dynamics do not need and which PyBullet refuses the file for when it cannot
+    find them), written next to nothing: a temporary file, removed once loaded.
+    """
+    import os
+    import tempfile
+
+    from pdgp.urdf import dynamics_text
+
+    text = dynamics_text(urdf_path)
     client = pybullet.connect(pybullet.DIRECT)
     pybullet.setGravity(0.0, 0.0, -gravity, physicsClientId=client)
-    body = pybullet.loadURDF(
-        str(urdf_path),
-        useFixedBase=True,
-        flags=pybullet.URDF_USE_INERTIA_FROM_FILE,
-        physicsClientId=client,
-    )
+    fd, tmp = tempfile.mkstemp(suffix=".urdf", prefix="pdgp-")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        body = pybullet.loadURDF(
+            tmp,
+            useFixedBase=True,
+            flags=pybullet.URDF_USE_INERTIA_FROM_FILE,
+            physicsClientId=client,
+        )
+    except pybullet.error:
+        pybullet.disconnect(physicsClientId=client)
+        raise PdgpError(f"PyBullet cannot load URDF {urdf_path}") from None
+    finally:
+        os.unlink(tmp)
     return client, body
 
 
@@ -93,9 +113,15 @@ class Robot:
     JSON describes, whether applied or not (what `--friction` turns on).
     """
 
-    def __init__(self, name: str, urdf_path: Path, joint_names, acceleration_limit, gravity: float = 9.81,
+    def __init__(self, name: str, urdf_path: Path, joint_names=None, acceleration_limit=None, gravity: float = 9.81,
                  inertia_margin: float | None = None, friction=None, description: str = "",
                  friction_spec: dict | None = None):
+        from pdgp.urdf import acceleration_limit_rule, read_arm
+
+        arm = read_arm(urdf_path, joint_names)  # the checks every robot passes (pdgp.urdf)
+        joint_names = arm.joint_names
+        if acceleration_limit is None:
+            acceleration_limit = acceleration_limit_rule(arm.velocity_limit)
         self.name = name
         self.description = str(description)
         self.friction_model = friction
@@ -255,6 +281,23 @@ class Robot:
         out = np.linalg.solve(m, (tau - bias)[..., None])[..., 0]
         return out[0] if single else out
 
+    def min_inertia_eigenvalue(self, n: int | None = None, seed: int | None = None) -> float:
+        """min λ_min(M(q)) over n configurations uniform within the joint limits (default: pdgp.urdf's
+        MARGIN_PROBE, MARGIN_SEED); PdgpError naming the joint whose M_jj vanishes when M is singular."""
+        from pdgp.urdf import MARGIN_PROBE, MARGIN_SEED
+
+        rng = np.random.default_rng(MARGIN_SEED if seed is None else seed)
+        m = self.mass_matrix(self.random_configurations(MARGIN_PROBE if n is None else n, rng))
+        eig = np.linalg.eigvalsh(m)[:, 0]
+        scale = max(float(np.abs(np.diagonal(m, axis1=1, axis2=2)).max()), 1e-300)
+        if not eig.min() > 1e-12 * scale:
+            diag = np.diagonal(m, axis1=1, axis2=2).min(axis=0)
+            j = int(np.argmin(diag))
+            raise PdgpError(f"URDF {self.urdf_path}: M(q) is singular (min eigenvalue {eig.min():.3g}); the links "
+                            f"joint {self.joint_names[j]} moves carry {'no' if diag[j] <= 1e-12 * scale else 'too little'} "
+                            "inertia about its axis")
+        return float(eig.min())
+
     def random_configurations(self, n: int, rng: np.random.Generator, margin: float = 0.0) -> np.ndarray:
         """n configurations uniform within the position limits, shrunk by `margin` (rad) each side."""
         return rng.uniform(self.lower + margin, self.upper - margin, size=(n, self.n_joints))
@@ -274,17 +317,24 @@ class Robot:
         return f"Robot({self.name!r}, n_joints={self.n_joints}, urdf={str(self.urdf_path)!r})"
 
 
+def is_urdf_path(name_or_path) -> bool:
+    """True for a robot given as a URDF file (a Path, or a string ending in .urdf) rather than a name."""
+    return isinstance(name_or_path, Path) or (isinstance(name_or_path, str) and name_or_path.lower().endswith(".urdf"))
+
+
 def robot_spec(name: str) -> dict:
     """The JSON description of a shipped robot (limits, margin, model file), without loading it."""
     if name not in ROBOTS:
-        raise PdgpError(f"unknown robot {name!r}; expected one of {list(ROBOTS)}")
+        raise PdgpError(f"unknown robot {name!r}; expected one of {list(ROBOTS)} or a path to a .urdf file")
     return json.loads((_robot_dir(name) / f"{name}.json").read_text())
 
 
-def robot_urdf_path(name: str) -> Path:
-    """The URDF file of a shipped robot (in pdgp's robots folder, or pybullet_data's)."""
-    spec = robot_spec(name)
-    folder = _robot_dir(name)
+def robot_urdf_path(name_or_path) -> Path:
+    """The URDF file of a robot: a shipped one's (in pdgp's robots folder, or pybullet_data's), or the path given."""
+    if is_urdf_path(name_or_path):
+        return Path(name_or_path)
+    spec = robot_spec(name_or_path)
+    folder = _robot_dir(name_or_path)
     if spec.get("urdf_package") == "pybullet_data":
         import pybullet_data
 
@@ -292,17 +342,38 @@ def robot_urdf_path(name: str) -> Path:
     return folder / spec["urdf"]
 
 
-def load_robot(name: str = "panda", friction: bool = False) -> Robot:
-    """Load a robot shipped with pdgp by name (one of ROBOTS; default "panda").
+def load_robot(name_or_path: str | Path = "panda", friction: bool = False) -> Robot:
+    """Load a robot: one shipped with pdgp by name (one of ROBOTS; default "panda"), or any URDF file.
+
+    Both go through the same reader and checks (pdgp.urdf.read_arm: a fixed-base serial chain of
+    revolute joints with limits and physical inertials; PdgpError, a ValueError, otherwise). A URDF
+    given by path has: every revolute joint as an arm joint, the file's position / velocity / effort
+    limits, the acceleration limit of pdgp.urdf.acceleration_limit_rule, the inertia margin of
+    pdgp.urdf.inertia_margin_rule (a fifth of its true smallest eigenvalue of M, measured here) and
+    no friction model. A shipped robot's JSON may set each of these instead.
 
     friction=True gives it the joint friction model of its JSON (see the module docstring);
     the default False gives the frictionless rigid body, exactly as before friction existed.
     """
     from pdgp.friction import friction_from_dict
 
-    spec = robot_spec(name)
     if not isinstance(friction, bool):
         raise PdgpError(f"friction must be True or False, got {friction!r}")
+    if is_urdf_path(name_or_path):
+        from pdgp.urdf import inertia_margin_rule
+
+        path = Path(name_or_path)
+        if friction:
+            raise PdgpError(f"robot {path} (a URDF) has no friction model; friction is for the shipped robots' JSON")
+        robot = Robot(name=path.stem, urdf_path=path, gravity=9.81,
+                      description=f"from URDF {path}: limits from the file, acceleration limit and inertia margin "
+                                  "by pdgp's rules (docs/robots.md)")
+        robot.inertia_margin = inertia_margin_rule(robot.min_inertia_eigenvalue())
+        return robot
+    if not isinstance(name_or_path, str):
+        raise PdgpError(f"robot must be a name or a URDF path, got {type(name_or_path).__name__}")
+    name = name_or_path
+    spec = robot_spec(name)
     if friction and "friction" not in spec:
         raise PdgpError(f"robot {name!r} has no friction model in its JSON")
     friction_model = friction_from_dict(spec["friction"], len(spec["joint_names"])) if friction else None
@@ -310,7 +381,7 @@ def load_robot(name: str = "panda", friction: bool = False) -> Robot:
         name=spec["name"],
         urdf_path=robot_urdf_path(name),
         joint_names=spec["joint_names"],
-        acceleration_limit=spec["acceleration_limit"],
+        acceleration_limit=spec.get("acceleration_limit"),
         gravity=spec["gravity"],
         inertia_margin=spec.get("inertia_margin"),
         friction=friction_model,
