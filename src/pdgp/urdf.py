@@ -3,7 +3,7 @@
 `read_arm(path)` is the one reader behind every robot pdgp loads (`pdgp.robot.load_robot`, shipped
 by name or given as a path). It accepts any **fixed-base serial chain of revolute joints**:
 
-* **the arm**: every ``revolute`` joint of the file (or the `joint_names` a shipped robot's JSON
+* **the arm**: every ``revolute`` (and ``continuous``, refused below) joint of the file (or the `joint_names` a shipped robot's JSON
   lists), in chain order; they must lie on one path from the root (a serial chain);
 * **held joints**: every other movable joint (a gripper's prismatic fingers) lies below the last
   arm joint and is held fixed at the middle of its range (0 where it has none), as the Panda's are;
@@ -181,7 +181,8 @@ def read_arm(path, joint_names=None) -> UrdfArm:
 
     movable = [nm for nm, j in by_name.items() if j.get("type") in MOVABLE_TYPES]
     if joint_names is None:
-        arm = [nm for nm in movable if by_name[nm].get("type") == "revolute"]
+        # continuous joints count as arm joints, so that one is refused rather than held fixed
+        arm = [nm for nm in movable if by_name[nm].get("type") in ("revolute", "continuous")]
         if not arm:
             kinds = sorted({by_name[nm].get("type") for nm in movable})
             raise PdgpError(f"URDF {path} has no revolute joint" + (f" (its movable joints are {', '.join(kinds)})"
