@@ -57,9 +57,9 @@ def test_cli_lists_every_shipped_robot(capsys):
     assert cli.ROBOT_NAMES == ROBOTS
     assert cli.main(["robot", "--name", "panda-pybullet", "--json"]) == 0
     assert '"n_movable_joints_in_urdf": 9' in capsys.readouterr().out
-    assert cli.main(["control", "--model", "true", "--data", "x.npz", "--robot", "ur5"]) == 2
+    assert cli.main(["control", "--model", "true", "--data", "x.npz", "--robot", "kuka"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "invalid choice" in err[0]
+    assert len(err) == 1 and "or a URDF file's path" in err[0]
 
 
 @pytest.mark.parametrize("name", ["panda", "panda-nohand", "panda-pybullet"])
