@@ -73,7 +73,8 @@ def test_energy_balance_separates_lagrangian_from_black_box_models(lip, lip_chai
     black_box = energy_balance(rbf, test.q, test.qd)
     assert black_box["median"] > 1e-2, black_box
     # zero velocity: nothing to balance, residual 0 rather than 0/0
-    assert energy_balance(lip, test.q[:3], 0 * test.qd[:3]) == {"max": 0.0, "median": 0.0}
+    at_rest = energy_balance(lip, test.q[:3], 0 * test.qd[:3])
+    assert (at_rest["max"], at_rest["median"], at_rest["n_at_rest"]) == (0.0, 0.0, 3)
     assert evaluate(lip, test)["energy_balance"] == energy_balance(lip, test.q, test.qd)
 
 

@@ -215,3 +215,46 @@ def test_a_name_that_is_neither_robot_nor_urdf_is_a_usage_error(capfd):
         pdgp.load_robot("kuka")
     with pytest.raises(PdgpError, match="no friction model"):
         pdgp.load_robot("ur5", friction=True)
+
+
+# -- the energy balance at rest (issue 36, item 6) -------------------------------------------------
+
+
+def _trajectory_with_stops(robot, rate=100.0):
+    """Moves between random waypoints (smoothstep, 1 s each) with a 0.5 s stop at every waypoint."""
+    rng = np.random.default_rng(3)
+    points = robot.random_configurations(4, rng, margin=0.3)
+    s = np.linspace(0.0, 1.0, int(rate), endpoint=False)
+    q, qd = [], []
+    for a, b in zip(points[:-1], points[1:]):
+        q.append(a + np.outer(3 * s**2 - 2 * s**3, b - a))
+        qd.append(np.outer((6 * s - 6 * s**2) * 1.0, b - a))  # d/dt with t = s seconds
+        q.append(np.repeat(b[None], int(rate / 2), axis=0))
+        qd.append(np.zeros((int(rate / 2), robot.n_joints)))
+    return np.concatenate(q), np.concatenate(qd)
+
+
+def test_energy_balance_is_sound_at_rest(pipeline):
+    """On a trajectory with stops (a third of its samples at rest), a model whose ĉ is exactly
+    conservative balances to ≤ 1e-6: the true arm, and the grey box fitted without a residual and
+    without friction (ĉ = Pinocchio's Coriolis term of π̂). The rest samples are counted, left out."""
+    from pdgp.evaluation import ENERGY_BALANCE_MIN_SPEED, energy_balance
+    from pdgp.greybox import GreyBoxInverseDynamics
+
+    robot_arg, d = pipeline
+    robot = pdgp.load_robot(robot_arg)
+    q, qd = _trajectory_with_stops(robot)
+    resting = int(np.count_nonzero(np.linalg.norm(qd, axis=1) < ENERGY_BALANCE_MIN_SPEED))
+    assert resting >= len(q) // 3
+
+    class Arm:
+        inertia = staticmethod(robot.mass_matrix)
+        coriolis = staticmethod(robot.coriolis)
+
+    data = pdgp.load_dataset(d / "data" / "train.npz")
+    greybox = GreyBoxInverseDynamics(robot_arg, residual="none").fit(data, subset=20)
+    for model in (Arm, greybox):
+        balance = energy_balance(model, q, qd)
+        assert balance["n_at_rest"] == resting
+        # central difference of M̂ (relative error ~1e-9) and float64 round-off: far below 1e-6
+        assert balance["max"] <= 1e-6, (model, balance)

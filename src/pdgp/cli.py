@@ -377,7 +377,8 @@ def cmd_evaluate(args) -> int:
     me = result["min_eig"]
     print(f"min eig of M: min {me['min']:.4g}, median {me['median']:.4g}, non-PD fraction {me['fraction_nonpositive']:.3g};"
           f" max asymmetry {result['asymmetry_max']:.3g}; energy balance of ĉ (max relative residual)"
-          f" {result['energy_balance']['max']:.3g}; {result['n_samples']} samples")
+          f" {result['energy_balance']['max']:.3g} ({result['energy_balance']['n_at_rest']} samples at rest,"
+          f" ‖q̇‖ < {result['energy_balance']['min_speed']:g} rad/s, left out); {result['n_samples']} samples")
     acc = result.get("inertia_accuracy")
     if acc is not None:
         print(f"eigenvalues of M⁻¹M̂ ({args.robot}'s M): range [{acc['range'][0]:.4g}, {acc['range'][1]:.4g}], "

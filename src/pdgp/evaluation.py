@@ -45,9 +45,13 @@ def inertia_consistency(inertia: np.ndarray) -> dict:
 
 #: step of the central difference of M̂ along q̇ in :func:`energy_balance`, in seconds
 ENERGY_BALANCE_STEP = 1e-5
+#: below this joint speed ‖q̇‖ (rad/s) a sample is at rest: :func:`energy_balance` counts it and
+#: leaves it out (both powers are O(‖q̇‖³) there and round-off, not the model, decides the ratio)
+ENERGY_BALANCE_MIN_SPEED = 1e-3
 
 
-def energy_balance(model, q: np.ndarray, qd: np.ndarray, step: float = ENERGY_BALANCE_STEP) -> dict:
+def energy_balance(model, q: np.ndarray, qd: np.ndarray, step: float = ENERGY_BALANCE_STEP,
+                   min_speed: float = ENERGY_BALANCE_MIN_SPEED) -> dict:
     """Whether the model's Coriolis term conserves its own kinetic energy T̂ = ½ q̇ᵀM̂q̇.
 
     Unforced and without gravity, dT̂/dt = q̇ᵀM̂q̈ + ½ q̇ᵀ(dM̂/dt)q̇ = −q̇ᵀĉ + ½ q̇ᵀ(dM̂/dt)q̇, so a model
@@ -55,8 +59,16 @@ def energy_balance(model, q: np.ndarray, qd: np.ndarray, step: float = ENERGY_BA
     passivity-based controllers use). A Lagrangian model has it by construction; a black-box one
     need not. Per sample the relative residual |q̇ᵀĉ − ½ q̇ᵀṀq̇| / (‖q̇‖‖ĉ‖ + ½ ‖q̇‖²‖Ṁ‖₂) (in [0, 1]),
     with Ṁ = dM̂/dt along q̇ by a central difference (M̂'s symmetric part; relative error ~1e-9)
-    and 0 where both terms vanish. Returns its ``max`` and ``median`` over the samples."""
+    and 0 where both terms vanish. Samples at rest, ‖q̇‖ < `min_speed` (ENERGY_BALANCE_MIN_SPEED),
+    are left out: both powers vanish as ‖q̇‖³ and the ratio of two round-offs means nothing.
+    Returns its ``max`` and ``median`` over the moving samples (0 when none moves), ``n_at_rest``
+    (the samples left out) and ``min_speed``."""
     q, qd = np.asarray(q, dtype=float), np.asarray(qd, dtype=float)
+    moving = np.linalg.norm(qd, axis=1) >= min_speed
+    n_at_rest = int(np.count_nonzero(~moving))
+    if not moving.any():
+        return {"max": 0.0, "median": 0.0, "n_at_rest": n_at_rest, "min_speed": float(min_speed)}
+    q, qd = q[moving], qd[moving]
     sym = lambda M: 0.5 * (M + np.swapaxes(M, -1, -2))  # noqa: E731
     M_dot = (sym(np.asarray(model.inertia(q + step * qd))) - sym(np.asarray(model.inertia(q - step * qd)))) / (2.0 * step)
     c = np.asarray(model.coriolis(q, qd))
@@ -68,7 +80,8 @@ def energy_balance(model, q: np.ndarray, qd: np.ndarray, step: float = ENERGY_BA
     scale = speed * np.linalg.norm(c, axis=1) + 0.5 * speed**2 * np.linalg.norm(M_dot, ord=2, axis=(1, 2))
     with np.errstate(divide="ignore", invalid="ignore"):
         residual = np.where(scale > 0, np.abs(coriolis_power - half_power) / scale, 0.0)
-    return {"max": float(residual.max()), "median": float(np.median(residual))}
+    return {"max": float(residual.max()), "median": float(np.median(residual)), "n_at_rest": n_at_rest,
+            "min_speed": float(min_speed)}
 
 
 def evaluate(model, dataset: Dataset, true_inertia=None) -> dict:
