@@ -66,7 +66,7 @@ def _cases(d: Path):
     f = lambda name: str(d / name)  # noqa: E731
     return [
         # robot
-        ["robot", "--name", "ur5"],
+        ["robot", "--name", "kuka"],
         ["robot", "stray"],
         # simulate
         ["simulate", "--out", f("a_file")],
@@ -150,13 +150,15 @@ def _cases(d: Path):
         ["reproduce", "--out", f("out/rep"), "--jobs", "0"],
         ["reproduce", "--out", f("out/rep"), "--margin", "-1"],
         ["reproduce", "--out", f("out/rep"), "--margin", "nan"],
-        ["reproduce", "--out", f("out/rep"), "--robot", "ur5"],
+        ["reproduce", "--out", f("out/rep"), "--robot", "kuka"],
+        ["reproduce", "--out", f("out/rep"), "--robot", f("missing.urdf")],
+        ["fit", "--data", good, "--physics", "rigid-body", "--robot", f("missing.urdf"), "--out", out_model],
         ["reproduce", "--out", f("out/rep"), "--n-train", "0"],
         ["reproduce", "--out", f("out/rep"), "--subset", "0"],
         ["reproduce", "--out", f("out/rep"), "--omega", "nan"],
         ["control", "--model", "true", "--data", good, "--omega", "0"],
         ["control", "--model", "true", "--data", good, "--omega", "-3"],
-        ["control", "--model", "true", "--data", good, "--robot", "ur5"],
+        ["control", "--model", "true", "--data", good, "--robot", "kuka"],
         # no command, unknown command
         [],
         ["dance"],

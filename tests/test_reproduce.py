@@ -14,6 +14,7 @@ TINY = dict(
     constraint_sets=("train", "random:20"), adaptive_probe=2000,
     control_models=("true", "lip", "lip-c-train", "lip-c-20"),
     solver_time_limit=None,  # a wall-clock budget that binds depends on the machine's load
+    physics="none",  # quick mode fits the grey box by default; its own runs below test it
 )
 
 
@@ -335,7 +336,7 @@ def test_constraint_box_limits_places_the_points_within_the_joint_limits(capture
 
 # -- --physics rigid-body: the grey-box model beside the LIP models -----------------------------------
 
-GREYBOX_TINY = {**TINY, "n_test": 2, "n_control": 1, "constraint_sets": ("train",),
+GREYBOX_TINY = {**{k: v for k, v in TINY.items() if k != "physics"}, "n_test": 2, "n_control": 1, "constraint_sets": ("train",),
                 "control_models": ("true", "lip", "lip-c-train", "greybox"), "adaptive_probe": 500}
 
 
@@ -441,7 +442,11 @@ def test_bad_physics_settings_fail_before_anything_is_written(tmp_path, capfd):
 def test_cli_passes_physics_and_prior_to_the_protocol(captured_protocol, tmp_path):
     seen = captured_protocol
     assert main(["reproduce", "--quick", "--out", str(tmp_path)]) == 0
+    assert (seen["config"].physics, seen["config"].prior_urdf) == ("rigid-body", None)  # quick mode's default
+    assert main(["reproduce", "--quick", "--out", str(tmp_path), "--physics", "none"]) == 0
     assert (seen["config"].physics, seen["config"].prior_urdf) == ("none", None)
+    assert main(["reproduce", "--out", str(tmp_path)]) == 0
+    assert seen["config"].physics == "none"  # the full protocol's default is unchanged
     assert main(["reproduce", "--quick", "--out", str(tmp_path), "--physics", "rigid-body",
                  "--prior-urdf", "wrong.urdf"]) == 0
     assert (seen["config"].physics, seen["config"].prior_urdf) == ("rigid-body", "wrong.urdf")

@@ -258,3 +258,12 @@ def test_energy_balance_is_sound_at_rest(pipeline):
         assert balance["n_at_rest"] == resting
         # central difference of M̂ (relative error ~1e-9) and float64 round-off: far below 1e-6
         assert balance["max"] <= 1e-6, (model, balance)
+
+
+def test_every_robot_option_takes_a_urdf_path():
+    parser = cli.build_parser()
+    for argv in (["robot", "--name"], ["simulate", "--out", "d", "--robot"], ["reproduce", "--out", "d", "--robot"],
+                 ["fit", "--data", "x", "--out", "m", "--robot"], ["evaluate", "--model", "m", "--data", "x", "--robot"],
+                 ["verify", "--model", "m", "--robot"], ["control", "--model", "m", "--data", "x", "--robot"]):
+        args = parser.parse_args(argv + ["my_arm.URDF"])
+        assert (args.name if argv[0] == "robot" else args.robot) == "my_arm.URDF"
