@@ -392,6 +392,10 @@ def cmd_verify(args) -> int:
 
     box = _box_of_choice(args.box, args.robot, "--box")
     model = load_model(args.model)
+    if box is not None and box[0].size != model.n_joints:
+        from pdgp.errors import PdgpError
+
+        raise PdgpError(f"--box limits: --robot {args.robot} has {box[0].size} joints, the model {model.n_joints}")
     if args.box == "train":  # the training range even for a model constrained over another box
         box = model.training_range()
     report = verify_model(model, probe=args.probe, seed=args.seed, box=box)
