@@ -150,6 +150,11 @@ def test_pipeline_runs_end_to_end(pipeline):
     assert result["min_eig"]["fraction_nonpositive"] == 0  # the grey box's M̂ is PD by construction
     control = json.loads((d / "control.json").read_text())
     assert control["total"] == 1
+    # another robot's limits for this model: one clear error
+    other = "panda"  # 7 joints: neither the arm's 3 nor the UR5's 6
+    assert cli.main(["verify", "--model", str(d / "gb.npz"), "--box", "limits", "--robot", other]) == 2
+    assert cli.main(["evaluate", "--model", str(d / "gb.npz"), "--data", str(d / "data" / "test.npz"),
+                     "--robot", other]) == 2
 
 
 def test_excitation_respects_the_urdf_limits(pipeline):
