@@ -429,7 +429,7 @@ def test_bad_physics_settings_fail_before_anything_is_written(tmp_path, capfd):
     with pytest.raises(PdgpError, match="physics must be one of"):
         reproduce(ReproduceConfig.quick_mode(physics="mujoco"), out, progress=False, log=lambda *_: None)
     with pytest.raises(PdgpError, match="needs physics 'rigid-body'"):
-        reproduce(ReproduceConfig.quick_mode(prior_urdf="x.urdf"), out, progress=False, log=lambda *_: None)
+        reproduce(ReproduceConfig.quick_mode(prior_urdf="x.urdf", physics="none"), out, progress=False, log=lambda *_: None)
     with pytest.raises(PdgpError, match="does not exist"):
         reproduce(ReproduceConfig.quick_mode(physics="rigid-body", prior_urdf=str(tmp_path / "no.urdf")), out,
                   progress=False, log=lambda *_: None)
