@@ -74,7 +74,12 @@ def robots():
 
 
 def test_every_shipped_robot_carries_a_friction_model():
-    for name in pdgp.robot.ROBOTS:
+    """Every shipped Panda; the UR5 has no published friction model and refuses friction=True."""
+    without = [name for name in pdgp.robot.ROBOTS if "friction" not in pdgp.robot.robot_spec(name)]
+    assert without == ["ur5"]
+    with pytest.raises(pdgp.PdgpError, match="no friction model"):
+        pdgp.load_robot("ur5", friction=True)
+    for name in (n for n in pdgp.robot.ROBOTS if n not in without):
         r = pdgp.load_robot(name, friction=True)
         qd = np.random.default_rng(2).uniform(-1, 1, (20, 7))
         tf = r.friction_torque(qd)
