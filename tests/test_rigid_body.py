@@ -23,8 +23,8 @@ from pdgp.robot import ROBOTS, robot_urdf_path
 def _states(robot, n, seed):
     rng = np.random.default_rng(seed)
     q = robot.random_configurations(n, rng)
-    qd = rng.uniform(-1, 1, (n, 7)) * robot.velocity_limit
-    qdd = rng.uniform(-1, 1, (n, 7)) * robot.acceleration_limit
+    qd = rng.uniform(-1, 1, (n, robot.n_joints)) * robot.velocity_limit
+    qdd = rng.uniform(-1, 1, (n, robot.n_joints)) * robot.acceleration_limit
     return q, qd, qdd
 
 
@@ -37,7 +37,8 @@ def test_regressor_times_nominal_parameters_is_rnea(pair):
     robot, rb = pair
     q, qd, qdd = _states(robot, 30, 0)
     y = rb.regressor(q, qd, qdd)
-    assert y.shape == (30, 7, 70) and rb.n_parameters == 70
+    n = robot.n_joints  # 7 for the Pandas, 6 for the UR5
+    assert y.shape == (30, n, 10 * n) and rb.n_parameters == 10 * n
     pi0 = rb.nominal_parameters()
     np.testing.assert_allclose(y @ pi0, rb.inverse_dynamics(q, qd, qdd), rtol=0, atol=1e-10)
     # Pinocchio against PyBullet: two engines, one URDF. PyBullet diagonalises each link's
@@ -46,7 +47,7 @@ def test_regressor_times_nominal_parameters_is_rnea(pair):
     np.testing.assert_allclose(y @ pi0, tau_pb, rtol=0, atol=1e-8 * max(1.0, np.abs(tau_pb).max()))
     np.testing.assert_allclose(rb.mass_matrix(q[:5]), robot.mass_matrix(q[:5]), rtol=0, atol=1e-9)
     # single states
-    assert rb.regressor(q[0], qd[0], qdd[0]).shape == (7, 70)
+    assert rb.regressor(q[0], qd[0], qdd[0]).shape == (n, 10 * n)
 
 
 def test_regressor_is_linear_in_other_parameters(pair):
@@ -61,7 +62,7 @@ def test_regressor_is_linear_in_other_parameters(pair):
 def test_pseudo_inertia_of_the_shipped_links_is_positive_semidefinite(pair):
     _, rb = pair
     j = rb.pseudo_inertias()
-    assert j.shape == (7, 4, 4)
+    assert j.shape == (rb.n_joints, 4, 4)
     np.testing.assert_array_equal(j, np.swapaxes(j, 1, 2))
     assert np.linalg.eigvalsh(j)[:, 0].min() > 0
 
