@@ -119,6 +119,17 @@ def _cases(d: Path):
         ["fit", "--data", f("three_joints.npz"), "--steps", "1", "--subset", "10", "--constraints", "random:5",
          "--constraint-box", "limits", "--robot", "panda", "--out", out_model],
         ["fit", "--data", good, "--model", "rbf", "--constraints", "train", "--steps", "1", "--out", out_model],
+        # constrain
+        ["constrain", "--model", f("nope.npz"), "--constraints", "train", "--out", out_model],
+        ["constrain", "--model", f("garbage.npz"), "--constraints", "train", "--out", out_model],
+        ["constrain", "--model", good, "--constraints", "train", "--out", out_model],
+        ["constrain", "--model", f("model.npz"), "--constraints", "none", "--out", out_model],
+        ["constrain", "--model", f("model.npz"), "--constraints", "random:0", "--out", out_model],
+        ["constrain", "--model", f("model.npz"), "--out", out_model],
+        ["constrain", "--model", f("model.npz"), "--constraints", "train", "--constraint-box", "limits",
+         "--out", out_model],
+        ["constrain", "--model", f("model.npz"), "--constraints", "random:5", "--constraint-box", "limits",
+         "--robot", "ur5", "--out", out_model],
         # evaluate
         ["evaluate", "--model", f("nope.npz"), "--data", good],
         ["evaluate", "--model", f("garbage.npz"), "--data", good],
@@ -230,6 +241,30 @@ def test_fit_takes_the_robots_margin(files, tmp_path):
         args = ["fit", "--data", data, "--steps", "1", "--subset", "20", "--constraints", "random:5", "--out", str(out)]
         assert main(args + extra) == 0
         assert load_model(out).constraints_["margin"] == expected
+
+
+def test_constrain_on_a_saved_model_is_the_one_step_fit(files, tmp_path, capsys):
+    """`pdgp fit` then `pdgp constrain` gives the model `pdgp fit --constraints` gives: the saved
+    model round-trips bit for bit, so the solve sees the same problem; no refit happens."""
+    from pdgp.model import load_model
+
+    data = str(files / "good.npz")
+    fit = ["fit", "--data", data, "--steps", "1", "--subset", "20", "--seed", "4"]
+    spec = ["--constraints", "random:5", "--margin", "0.002"]
+    one, plain, two = (str(tmp_path / f"{k}.npz") for k in ("one", "plain", "two"))
+    assert main(fit + spec + ["--out", one]) == 0
+    assert main(fit + ["--out", plain]) == 0
+    capsys.readouterr()
+    assert main(["constrain", "--model", plain, "--seed", "4"] + spec + ["--out", two]) == 0
+    assert "fit " not in capsys.readouterr().err  # no optimiser progress: nothing was refitted
+    a, b, p = load_model(one), load_model(two), load_model(plain)
+    np.testing.assert_array_equal(b.alpha_unconstrained_, p.alpha_unconstrained_)
+    np.testing.assert_array_equal(b.subset_index_, p.subset_index_)
+    np.testing.assert_array_equal(a.constraints_["q_points"], b.constraints_["q_points"])
+    # one process's deterministic arithmetic on the same bits; 1e-10 leaves room for a BLAS
+    # that splits its sums by thread count
+    np.testing.assert_allclose(b.alpha_, a.alpha_, rtol=1e-10, atol=1e-10 * np.abs(a.alpha_).max())
+    assert b.constraints_["margin"] == a.constraints_["margin"] == 0.002
 
 
 def test_fit_adaptive_reports_its_probe(files, tmp_path, capsys):

@@ -285,7 +285,6 @@ def _fit_greybox(args) -> int:
 
 
 def cmd_fit(args) -> int:
-    from pdgp.constraints import constrain
     from pdgp.data import load_dataset
     from pdgp.errors import PdgpError
     from pdgp.model import GPInverseDynamics
@@ -325,33 +324,69 @@ def cmd_fit(args) -> int:
         noise = holdout_noise_std(model, data)
         print("noise std held at the residual std outside the subset [N·m]: " + " ".join(f"{s:.3g}" for s in noise))
         model = model.refit(data, noise_std=noise)
-    status = 0
     if args.constraints != "none":
-        margin = args.margin if args.margin is not None else _robot_margin(args.robot)
-        copts = {} if margin is None else {"margin": margin}
-        if args.constraints == "adaptive":
-            # unset options keep the library's defaults (pdgp.constraints.points)
-            copts.update({k: v for k, v in (("adaptive_rounds", args.adaptive_rounds), ("probe", args.probe))
-                          if v is not None})
-        model, result = constrain(model, points=args.constraints, solver=args.solver, seed=args.seed,
-                                  box=box, **copts)
-        info = result.to_dict()
-        where = "" if args.constraints == "train" else (
-            f" within {args.robot}'s joint limits" if box is not None else " in the training range")
-        print(f"constraints {args.constraints}{where} ({args.solver}): {info['status']}, objective {info['objective_before']:.6g} -> "
-              f"{info['objective_after']:.6g}, max violation {info['max_violation']:.3g}, {info['wall_time_s']:.2f} s")
-        if not result.succeeded:
-            print(f"pdgp: constrained solve did not converge (status {info['status']}); no model written", file=sys.stderr)
+        model = _constrain_and_report(model, args, box)
+        if model is None:
             return 1
-        adaptive = model.constraints_.get("adaptive")
-        if adaptive is not None:
-            verdict = "passed" if adaptive["passed"] else "did NOT pass"
-            print(f"adaptive placement {verdict} its probe: {adaptive['rounds']} rounds, {adaptive['n_points']} points, "
-                  f"min λ_min(M) over {adaptive['probe_size']} configurations {adaptive['final_probe_min_eig']:.3g} "
-                  f"(accepted: >= {adaptive['accept']:.3g})")
     model.save(args.out)
     print(f"wrote {args.out}")
-    return status
+    return 0
+
+
+def _constrain_and_report(model, args, box):
+    """`constrain` with the CLI's constraint options, its outcome printed; None when the solve did
+    not converge (the caller writes no model)."""
+    from pdgp.constraints import constrain
+
+    margin = args.margin if args.margin is not None else _robot_margin(args.robot)
+    copts = {} if margin is None else {"margin": margin}
+    if args.constraints == "adaptive":
+        # unset options keep the library's defaults (pdgp.constraints.points)
+        copts.update({k: v for k, v in (("adaptive_rounds", args.adaptive_rounds), ("probe", args.probe))
+                      if v is not None})
+    model, result = constrain(model, points=args.constraints, solver=args.solver, seed=args.seed, box=box, **copts)
+    info = result.to_dict()
+    where = "" if args.constraints == "train" else (
+        f" within {args.robot}'s joint limits" if box is not None else " in the training range")
+    print(f"constraints {args.constraints}{where} ({args.solver}): {info['status']}, objective {info['objective_before']:.6g} -> "
+          f"{info['objective_after']:.6g}, max violation {info['max_violation']:.3g}, {info['wall_time_s']:.2f} s")
+    if not result.succeeded:
+        print(f"pdgp: constrained solve did not converge (status {info['status']}); no model written", file=sys.stderr)
+        return None
+    adaptive = model.constraints_.get("adaptive")
+    if adaptive is not None:
+        verdict = "passed" if adaptive["passed"] else "did NOT pass"
+        print(f"adaptive placement {verdict} its probe: {adaptive['rounds']} rounds, {adaptive['n_points']} points, "
+              f"min λ_min(M) over {adaptive['probe_size']} configurations {adaptive['final_probe_min_eig']:.3g} "
+              f"(accepted: >= {adaptive['accept']:.3g})")
+    return model
+
+
+def cmd_constrain(args) -> int:
+    """`pdgp constrain`: the constrained solve on a saved GP model, its hyper-parameters and subset
+    kept (no refit); the same model as `pdgp fit` with the same --constraints."""
+    from pdgp.errors import PdgpError
+    from pdgp.model import GPInverseDynamics, load_model
+
+    _check_output_file(args.out, "--out")
+    if args.constraints == "none":
+        raise PdgpError("--constraints none: nothing to solve (train, random:N or adaptive)")
+    model = load_model(args.model)
+    if not isinstance(model, GPInverseDynamics):
+        raise PdgpError(f"--model {args.model}: a {type(model).__name__} file; constrain takes a GP model "
+                        "(pdgp fit --model lip or lip-chain)")
+    if isinstance(model.kernel, str) and model.kernel not in names.ENERGY_KERNELS:
+        raise PdgpError(f"--model {args.model}: kernel {model.kernel!r}; constraints need lip or lip-chain "
+                        "(the RBF inertia is not symmetric)")
+    box = _box_of_choice(args.constraint_box, args.robot, "--constraint-box")
+    if box is not None and box[0].size != model.n_joints:
+        raise PdgpError(f"--constraint-box limits: --robot {args.robot} has {box[0].size} joints, the model {model.n_joints}")
+    model = _constrain_and_report(model, args, box)
+    if model is None:
+        return 1
+    model.save(args.out)
+    print(f"wrote {args.out}")
+    return 0
 
 
 def cmd_evaluate(args) -> int:
@@ -474,6 +509,25 @@ FRICTION_HELP = ("simulate the robot with the joint friction of its JSON (pdgp r
 OMEGA_HELP = "control bandwidth ω in rad/s: gains K_P = ω², K_D = 2ω on every joint (default 10)"
 
 
+def _constraint_options(p, required: bool = False) -> None:
+    """The constraint options `fit` and `constrain` share (one definition, one help text)."""
+    from pdgp.experiments import CONSTRAINT_BOXES
+
+    if required:
+        p.add_argument("--constraints", type=_constraints_spec, required=True, help="train | random:N | adaptive")
+    else:
+        p.add_argument("--constraints", type=_constraints_spec, default="none", help="none | train | random:N | adaptive")
+    p.add_argument("--solver", choices=list(names.SOLVERS), default=names.DEFAULT_SOLVER)
+    p.add_argument("--margin", type=_nonnegative_float, default=None,
+                   help="require M ⪰ margin·I (default: --robot's inertia_margin, else 1e-3)")
+    p.add_argument("--adaptive-rounds", type=_positive_int, default=None,
+                   help="with --constraints adaptive: placement rounds at most (default 40, as pdgp reproduce)")
+    p.add_argument("--probe", type=_positive_int, default=None,
+                   help="with --constraints adaptive: random configurations a pass is claimed on (default 100000)")
+    p.add_argument("--constraint-box", choices=list(CONSTRAINT_BOXES), default="train",
+                   help="where random:N draws and adaptive searches; " + BOX_HELP + " (default train)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from pdgp.data import DEFAULT_CUTOFF_HZ, edge_samples
     from pdgp.experiments import CONSTRAINT_BOXES
@@ -550,16 +604,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise-floor", type=_nonnegative_float, default=None,
                    help="lower bound on a learned noise std in N·m (0: none); default: 1e-4 × the "
                         "largest per-joint torque std of the subset")
-    p.add_argument("--constraints", type=_constraints_spec, default="none", help="none | train | random:N | adaptive")
-    p.add_argument("--solver", choices=list(names.SOLVERS), default=names.DEFAULT_SOLVER)
-    p.add_argument("--margin", type=_nonnegative_float, default=None,
-                   help="require M ⪰ margin·I (default: --robot's inertia_margin, else 1e-3)")
-    p.add_argument("--adaptive-rounds", type=_positive_int, default=None,
-                   help="with --constraints adaptive: placement rounds at most (default 40, as pdgp reproduce)")
-    p.add_argument("--probe", type=_positive_int, default=None,
-                   help="with --constraints adaptive: random configurations a pass is claimed on (default 100000)")
-    p.add_argument("--constraint-box", choices=list(CONSTRAINT_BOXES), default="train",
-                   help="where random:N draws and adaptive searches; " + BOX_HELP + " (default train)")
+    _constraint_options(p)
     p.add_argument("--robot", type=_robot, metavar=names.ROBOT_METAVAR, default=None,
                    help="the robot the data come from (" + ROBOT_CHOICES + "); sets the default --margin, "
                         "the limits of --constraint-box limits and, with --physics rigid-body, the prior")
@@ -595,6 +640,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the robot simulated data come from (" + ROBOT_CHOICES + "): also report the eigenvalues of M⁻¹M̂ against its "
                         "true inertia M (their range and the fraction of states inside (0.1, 10))")
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("constrain", help="the constrained solve on a saved GP model (no refit: its hyper-parameters "
+                                         "and subset are kept)")
+    p.add_argument("--model", required=True, help="a model file of pdgp fit --model lip or lip-chain")
+    p.add_argument("--out", required=True, help="the constrained model (.npz)")
+    p.add_argument("--seed", type=int, default=0, help="the seed of the constraint points (as pdgp fit --seed)")
+    _constraint_options(p, required=True)
+    p.add_argument("--robot", type=_robot, metavar=names.ROBOT_METAVAR, default=None,
+                   help="the robot the data come from (" + ROBOT_CHOICES + "); sets the default --margin and the "
+                        "limits of --constraint-box limits")
+    p.set_defaults(func=cmd_constrain)
 
     p = sub.add_parser("verify", help="min eigenvalue of M over a random probe and the constraint points")
     p.add_argument("--model", required=True)
