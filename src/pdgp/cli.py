@@ -324,18 +324,16 @@ def cmd_fit(args) -> int:
         noise = holdout_noise_std(model, data)
         print("noise std held at the residual std outside the subset [N·m]: " + " ".join(f"{s:.3g}" for s in noise))
         model = model.refit(data, noise_std=noise)
-    if args.constraints != "none":
-        model = _constrain_and_report(model, args, box)
-        if model is None:
-            return 1
-    model.save(args.out)
-    print(f"wrote {args.out}")
-    return 0
+    if args.constraints == "none":
+        model.save(args.out)
+        print(f"wrote {args.out}")
+        return 0
+    return _constrain_and_save(model, args, box)
 
 
-def _constrain_and_report(model, args, box):
-    """`constrain` with the CLI's constraint options, its outcome printed; None when the solve did
-    not converge (the caller writes no model)."""
+def _constrain_and_save(model, args, box) -> int:
+    """`constrain` with the CLI's constraint options, its outcome printed, the model written to
+    --out; exit status 1 and nothing written when the solve did not converge."""
     from pdgp.constraints import constrain
 
     margin = args.margin if args.margin is not None else _robot_margin(args.robot)
@@ -352,14 +350,16 @@ def _constrain_and_report(model, args, box):
           f"{info['objective_after']:.6g}, max violation {info['max_violation']:.3g}, {info['wall_time_s']:.2f} s")
     if not result.succeeded:
         print(f"pdgp: constrained solve did not converge (status {info['status']}); no model written", file=sys.stderr)
-        return None
+        return 1
     adaptive = model.constraints_.get("adaptive")
     if adaptive is not None:
         verdict = "passed" if adaptive["passed"] else "did NOT pass"
         print(f"adaptive placement {verdict} its probe: {adaptive['rounds']} rounds, {adaptive['n_points']} points, "
               f"min λ_min(M) over {adaptive['probe_size']} configurations {adaptive['final_probe_min_eig']:.3g} "
               f"(accepted: >= {adaptive['accept']:.3g})")
-    return model
+    model.save(args.out)
+    print(f"wrote {args.out}")
+    return 0
 
 
 def cmd_constrain(args) -> int:
@@ -381,12 +381,7 @@ def cmd_constrain(args) -> int:
     box = _box_of_choice(args.constraint_box, args.robot, "--constraint-box")
     if box is not None and box[0].size != model.n_joints:
         raise PdgpError(f"--constraint-box limits: --robot {args.robot} has {box[0].size} joints, the model {model.n_joints}")
-    model = _constrain_and_report(model, args, box)
-    if model is None:
-        return 1
-    model.save(args.out)
-    print(f"wrote {args.out}")
-    return 0
+    return _constrain_and_save(model, args, box)
 
 
 def cmd_evaluate(args) -> int:

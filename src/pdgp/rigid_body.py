@@ -44,6 +44,7 @@ import pinocchio as pin
 
 from pdgp.errors import PdgpError
 from pdgp.friction import friction_regressor
+from pdgp.urdf import parse_urdf
 
 #: Inertial parameters per body, in Pinocchio's order (see the module docstring).
 PARAMETER_NAMES = ("m", "mcx", "mcy", "mcz", "Ixx", "Ixy", "Iyy", "Ixz", "Iyz", "Izz")
@@ -280,12 +281,7 @@ def perturb_urdf(urdf_path, seed: int, out_path=None, *, mass_fraction: float = 
     if not (0 <= mass_fraction < 1) or not (com_shift >= 0):
         raise PdgpError(f"mass_fraction must be in [0, 1) and com_shift >= 0, got {mass_fraction!r}, {com_shift!r}")
     path = Path(urdf_path)
-    try:
-        root = ET.parse(path).getroot()
-    except (OSError, ET.ParseError) as exc:
-        raise PdgpError(f"cannot read URDF {path}: {exc}") from None
-    if root.tag != "robot":
-        raise PdgpError(f"{path} is not a URDF (root element <{root.tag}>)")
+    root = parse_urdf(path)
     rng = np.random.default_rng(int(seed))
     factors, shifts = {}, {}
     for link in root.findall("link"):

@@ -83,7 +83,8 @@ def inertia_margin_rule(min_eig: float) -> float:
     return float(f"{value:.0e}")
 
 
-def _parse(path) -> ET.Element:
+def parse_urdf(path) -> ET.Element:
+    """The root <robot> element of a URDF file, or one PdgpError saying why it cannot be read."""
     path = Path(path)
     if not path.is_file():
         raise PdgpError(f"URDF {path} does not exist")
@@ -98,7 +99,7 @@ def _parse(path) -> ET.Element:
 
 def dynamics_text(path) -> str:
     """The URDF at `path` without visual, collision, gazebo and transmission elements."""
-    root = _parse(path)
+    root = parse_urdf(path)
     for el in list(root):
         if el.tag in ("gazebo", "transmission"):
             root.remove(el)
@@ -154,7 +155,7 @@ def read_arm(path, joint_names=None) -> UrdfArm:
     `joint_names`: the arm joints (a shipped robot's JSON); default every revolute joint of the file.
     """
     path = Path(path)
-    root = _parse(path)
+    root = parse_urdf(path)
     joints = root.findall("joint")
     by_name, child_of, parent_joint = {}, {}, {}
     for j in joints:
