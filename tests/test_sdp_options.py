@@ -49,10 +49,10 @@ def test_adaptive_options_are_solve_adaptive_s_settings():
     assert o.to_dict() == {
         "n_initial": 50, "probe": 100_000, "search_probe": points.DEFAULT_SEARCH_PROBE, "chunk": 256,
         "add_per_round": points.DEFAULT_ADD_PER_ROUND, "refine": 5, "min_separation": points.DEFAULT_MIN_SEPARATION,
-        "max_rounds": points.DEFAULT_MAX_ROUNDS, "max_points": 2000, "accept": None, "refine_added": True,
-        "add_below": None}
+        "max_rounds": points.DEFAULT_MAX_ROUNDS, "max_points": 2000, "time_limit": points.DEFAULT_TIME_LIMIT,
+        "accept": None, "refine_added": True, "add_below": None}
     per_call = {"base", "maps_at", "lower", "upper", "solve", "options", "initial_points", "seed", "inertia_for",
-                "overrides"}
+                "progress", "overrides"}
     assert set(inspect.signature(solve_adaptive).parameters) == per_call
 
 
@@ -101,8 +101,19 @@ def test_bad_sdp_settings_are_refused_by_name(kwargs, word):
             call()
 
 
+def test_adaptive_placement_stops_at_its_time_limit_and_says_so():
+    """A placement that has not passed starts no round after ``time_limit`` seconds; its report
+    names the reason, and the same placement without the bound goes on to its round budget."""
+    spec = dict(CONSTRAINS["model_adaptive"]["adaptive"])
+    new_b, _ = constrain(model_for(), solver="sdp", points="adaptive", seed=0, adaptive={**spec, "time_limit": 0.0})
+    new_f, _ = constrain(model_for(), solver="sdp", points="adaptive", seed=0, adaptive=spec)
+    cut, done = new_b.constraints_["adaptive"], new_f.constraints_["adaptive"]
+    assert cut["rounds"] == 1 and not cut["passed"] and cut["stop_reason"] == "time limit"
+    assert done["rounds"] == spec["max_rounds"] and done["stop_reason"] == "max_rounds"
+
+
 @pytest.mark.parametrize("kwargs, word", [
-    ({"probe": 0}, "probe"), ({"n_initial": -1}, "n_initial"), ({"refine": -1}, "refine"),
+    ({"probe": 0}, "probe"), ({"time_limit": -1.0}, "time_limit"), ({"n_initial": -1}, "n_initial"), ({"refine": -1}, "refine"),
     ({"min_separation": -0.1}, "min_separation"), ({"accept": float("inf")}, "accept"),
     ({"refine_added": 1}, "refine_added"), ({"prob": 10}, "prob"),
 ])

@@ -265,7 +265,7 @@ def _fit_greybox(args) -> int:
         copts = {} if margin is None else {"margin": margin}
         adaptive = {k: v for k, v in (("max_rounds", args.adaptive_rounds), ("probe", args.probe)) if v is not None}
         model, result = constrain_greybox(model, points=args.constraints, seed=args.seed, box=box,
-                                          adaptive=adaptive or None, **copts)
+                                          adaptive=adaptive or None, progress=True, **copts)
         r = result.to_dict()
         print(f"joint constrained solve {args.constraints} (θ, α; clarabel {r['info']['clarabel_status']}): {r['status']}, "
               f"objective {r['objective_before']:.6g} -> {r['objective_after']:.6g}, min λ(M̂(q_r)) {r['min_eig']:.3g}, "
@@ -273,6 +273,10 @@ def _fit_greybox(args) -> int:
         if not result.succeeded:
             print(f"pdgp: joint constrained solve did not converge (status {r['status']}); no model written", file=sys.stderr)
             return 1
+        report = model.constraints_.get("adaptive")
+        if report is not None and not report["passed"]:
+            print(f"adaptive placement did NOT pass its probe (stopped: {report['stop_reason']}): {report['rounds']} "
+                  f"rounds, min λ_min(M̂) {report['final_probe_min_eig']:.3g} (accepted: >= {report['accept']:.3g})")
     info, check = model.fit_info_, model.verify(probe=1000)
     print(f"rigid-body prior {model.get_params()['prior']}: clarabel {info['solver_status']}, prior width "
           f"{info['prior_width']:.3g}, min λ(J_i) {check['min_pseudo_inertia_eig']:.3g} (unconstrained "
@@ -353,7 +357,7 @@ def _constrain_and_save(model, args, box) -> int:
         return 1
     adaptive = model.constraints_.get("adaptive")
     if adaptive is not None:
-        verdict = "passed" if adaptive["passed"] else "did NOT pass"
+        verdict = "passed" if adaptive["passed"] else f"did NOT pass (stopped: {adaptive['stop_reason']})"
         print(f"adaptive placement {verdict} its probe: {adaptive['rounds']} rounds, {adaptive['n_points']} points, "
               f"min λ_min(M) over {adaptive['probe_size']} configurations {adaptive['final_probe_min_eig']:.3g} "
               f"(accepted: >= {adaptive['accept']:.3g})")

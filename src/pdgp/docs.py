@@ -87,7 +87,7 @@ RESULTS_NOTES = {
                    "`min_eig`, `min_eig_before`, `n_active`, `n_constraints`, `iterations`, `wall_time_s`, "
                    "`margin`, `certificate` {`duality_gap`, `primal_residual`, `dual_residual`, …}, `info` "
                    "(solver details) and, for adaptive points, `adaptive` {`passed`, `rounds`, "
-                   "`points_added`, `n_points`, `probe_size`, `final_probe_min_eig`, `accept`}",
+                   "`points_added`, `n_points`, `probe_size`, `final_probe_min_eig`, `accept`, `stop_reason`}",
     "constraints.*": "one constrained fit's solve",
     "constraints.*.status": "`converged`, `infeasible`, `iteration_limit` or `failed`",
     "constraints.*.succeeded": "true only for a converged solve with a certificate; only such models are "

@@ -278,7 +278,14 @@ def residual_nll(p, Z, r, floor2, D2=None):
     return float(nll), grad
 
 
-def fit_residual_gp(Z, R, steps: int, noise_std) -> tuple[np.ndarray, np.ndarray]:
+def _phase_bar(progress: bool, total: int):
+    """One bar over the phases of a fit, its description naming the phase in progress."""
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, disable=not progress, leave=False, unit="phase")
+
+
+def fit_residual_gp(Z, R, steps: int, noise_std, progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Per joint ARD-RBF GP on standardised inputs Z (m, d) for residuals R (m, n), its noise std
     held at noise_std (n,) (the parametric model's evidence-learned σ_j).
 
@@ -287,16 +294,20 @@ def fit_residual_gp(Z, R, steps: int, noise_std) -> tuple[np.ndarray, np.ndarray
     0.016 % without the residual GP, 0.74 % with a learned noise, the GP fitting the noise). With
     σ_j held, a residual that is noise gets sf → 0. Init ℓ = 1, sf = std(r_j)/√2; L-BFGS-B on
     :func:`residual_nll` (`steps` iterations) over log ℓ, log sf. Returns (params (n, d + 2) =
-    [log ℓ, log sf, log σ_j], α (n, m))."""
+    [log ℓ, log sf, log σ_j], α (n, m)). ``progress``: a bar over the joints."""
     with threadpool_limits(limits=1, user_api="blas"):  # small matrices: one BLAS thread, no oversubscription
-        return _fit_residual_gp(np.asarray(Z, dtype=np.float64), R, steps, np.asarray(noise_std, dtype=np.float64))
+        return _fit_residual_gp(np.asarray(Z, dtype=np.float64), R, steps, np.asarray(noise_std, dtype=np.float64),
+                                progress)
 
 
-def _fit_residual_gp(Z, R, steps, noise_std):
+def _fit_residual_gp(Z, R, steps, noise_std, progress=False):
+    from tqdm.auto import tqdm
+
     m, d = Z.shape
     D2 = (Z.T[:, :, None] - Z.T[:, None, :]) ** 2
     params, alphas = [], []
-    for j in range(R.shape[1]):
+    for j in tqdm(range(R.shape[1]), desc="grey box: residual rbf (L-BFGS-B)", unit="joint", disable=not progress,
+                  leave=False):
         r = np.asarray(R[:, j], dtype=np.float64)
         log_sn = float(np.log(noise_std[j]))
         sd = max(float(np.std(r)), float(noise_std[j]) * 1e-3, 1e-12)
@@ -383,7 +394,7 @@ def _positive_or(name, value, allowed, vector_n=None):
     return float(arr) if arr.ndim == 0 else arr.copy()
 
 
-def _fit_lip_residual(q, qd, qdd, R, steps: int, seed: int):
+def _fit_lip_residual(q, qd, qdd, R, steps: int, seed: int, progress: bool = False):
     """pdgp's LIP GP (GPInverseDynamics("lip"), every given sample, `steps` L-BFGS steps of its own
     marginal likelihood, its default noise settings) fitted to the residual torques R (m, n)."""
     from pdgp.data import Dataset
@@ -392,7 +403,7 @@ def _fit_lip_residual(q, qd, qdd, R, steps: int, seed: int):
     m = q.shape[0]
     ds = Dataset(q=q, qd=qd, qdd=qdd, tau=R, tau_true=R, t=np.arange(m, dtype=np.float64),
                  traj=np.zeros(m, dtype=np.int64))
-    return GPInverseDynamics("lip", n_steps=steps, seed=seed, progress=False).fit(ds, subset="all")
+    return GPInverseDynamics("lip", n_steps=steps, seed=seed, progress=progress).fit(ds, subset="all")
 
 
 def _model_with(base, pi):
@@ -428,6 +439,8 @@ class GreyBoxInverseDynamics:
     constraint_margin : ε of M̂(q_r) ⪰ εI (default :data:`pdgp.constraints.problem.DEFAULT_MARGIN`).
     pseudo_inertia_margin : ε of D_i J_i D_i ⪰ ε I (:func:`scaled_pseudo_inertia`), default :data:`PSEUDO_INERTIA_MARGIN`.
     seed : seed of every random draw (`verify`'s probe); the fit itself draws nothing.
+    progress : a progress bar naming each phase of the fit (evidence, constrained MAP, residual,
+        constrained solve) and the residual's own training bars.
     nominal_parameters : π₀ (10n,) to use instead of the URDF's inertials (e.g. a previous
         identification); it need not be physically consistent (the LMIs repair it).
 
@@ -443,7 +456,7 @@ class GreyBoxInverseDynamics:
                  prior_width="ml", friction_prior_width="ml", coulomb_velocity="ml", noise_std=None,
                  residual: str = names.DEFAULT_GREYBOX_RESIDUAL, residual_steps: int = 100,
                  pseudo_inertia_margin: float = PSEUDO_INERTIA_MARGIN, seed: int = 0, nominal_parameters=None,
-                 constraints=None, constraint_margin: float | None = None):
+                 constraints=None, constraint_margin: float | None = None, progress: bool = True):
         self.prior = prior
         self.nominal_parameters = nominal_parameters
         self.joint_names = joint_names
@@ -459,10 +472,11 @@ class GreyBoxInverseDynamics:
         self.seed = seed
         self.constraints = constraints
         self.constraint_margin = constraint_margin
+        self.progress = progress
 
     _PARAM_NAMES = ("prior", "joint_names", "gravity_constant", "friction_features", "prior_width", "friction_prior_width",
                     "coulomb_velocity", "noise_std", "residual", "residual_steps", "pseudo_inertia_margin", "seed",
-                    "nominal_parameters", "constraints", "constraint_margin")
+                    "nominal_parameters", "constraints", "constraint_margin", "progress")
 
     def get_params(self, deep: bool = True) -> dict:
         """The constructor's settings (scikit-learn convention)."""
@@ -560,6 +574,8 @@ class GreyBoxInverseDynamics:
             r = tau.T - A_j @ theta0  # (n, m)
             return A_j, (np.einsum("jma,jmb->jab", A_j, A_j), np.einsum("jma,jm->ja", A_j, r), np.einsum("jm,jm->j", r, r))
 
+        bar = _phase_bar(self.progress, 3 + (self.residual == "lip" and self.constraints is not None))
+        bar.set_description("grey box: evidence")
         grid = [opts["coulomb_velocity"]] if (not n_f or opts["coulomb_velocity"] != "ml") else list(COULOMB_VELOCITY_GRID)
         if not n_f:
             grid = [float("nan")]
@@ -577,7 +593,11 @@ class GreyBoxInverseDynamics:
         theta_u = np.linalg.solve(H, g)
         m_s, ell = link_scales(pi0)
         margin = float(self.pseudo_inertia_margin)
+        bar.update()
+        bar.set_description("grey box: consistent MAP (clarabel)")
         sol = consistent_map(H, g, prior_std, n_f, m_s, ell, margin)
+        bar.update()
+        bar.set_description(f"grey box: residual {self.residual}")
         theta = sol["theta"]
         pi_hat = theta[:10 * n]
         J_eigs = np.linalg.eigvalsh(pseudo_inertia(pi_hat.reshape(n, 10)))
@@ -607,16 +627,17 @@ class GreyBoxInverseDynamics:
             R = tau - np.einsum("jma,a->mj", A_j, theta)
             self.residual_Z_ = (Z - self.z_mean_) / self.z_scale_
             self.residual_params_, self.residual_alpha_ = fit_residual_gp(
-                self.residual_Z_, R, int(self.residual_steps), noise)
+                self.residual_Z_, R, int(self.residual_steps), noise, progress=self.progress)
         else:
             if self.residual == "lip":
                 self.lip_ = _fit_lip_residual(q, qd, qdd, tau - np.einsum("jma,a->mj", A_j, theta),
-                                              int(self.residual_steps), int(self.seed))
+                                              int(self.residual_steps), int(self.seed), progress=self.progress)
                 self.tau_train_ = tau.copy()
                 self.constraints_ = {}
             self.residual_Z_ = np.zeros((0, 2 * n))
             self.residual_params_, self.residual_alpha_ = np.zeros((n, 2 * n + 2)), np.zeros((n, 0))
         self._build()
+        bar.update()
         self.fit_info_ = {
             "n_samples": int(m), "n_dataset": int(N), "seconds": time.perf_counter() - t0,
             "prior_width": float(w), "friction_prior_width": float(w_f) if n_f else None,
@@ -638,9 +659,13 @@ class GreyBoxInverseDynamics:
                 from pdgp.greybox_lip import constrain_greybox
 
                 margin_m = DEFAULT_MARGIN if self.constraint_margin is None else float(self.constraint_margin)
-                new, _ = constrain_greybox(self, points=self.constraints, margin=margin_m, seed=int(self.seed))
+                bar.set_description(f"grey box: constrained solve ({self.constraints})")
+                new, _ = constrain_greybox(self, points=self.constraints, margin=margin_m, seed=int(self.seed),
+                                           progress=self.progress)
                 self.__dict__.update({k: v for k, v in new.__dict__.items() if k.endswith("_")})
                 self._build()
+                bar.update()
+        bar.close()
         return self
 
     def _with_solution(self, theta, alpha, constraints_info: dict):

@@ -262,7 +262,7 @@ def _result(obj, sol, B, L, n_pi, margin, pi_ok, wall) -> ConstraintResult:
 
 
 def constrain_greybox(model, points="train", margin: float = DEFAULT_MARGIN, seed: int = 0, box=None, *,
-                      adaptive: AdaptiveOptions | dict | None = None):
+                      adaptive: AdaptiveOptions | dict | None = None, progress: bool = False):
     """The joint constrained solve of a grey-box model fitted with ``residual="lip"``.
 
     ``points``: "train" (the training configurations), "random:N" (uniform in ``box``, seeded),
@@ -271,7 +271,9 @@ def constrain_greybox(model, points="train", margin: float = DEFAULT_MARGIN, see
     M̂(q_r) ⪰ εI (inertia units). Returns (new_model, result): the model with the jointly
     re-estimated π̂, φ̂ and α (``constraints_`` records the solve; also when it did not converge
     -- check ``result.succeeded``) and the :class:`~pdgp.constraints.result.ConstraintResult`
-    (its ``alpha`` is z = [θ, α]).
+    (its ``alpha`` is z = [θ, α]). ``progress``: a bar over the adaptive rounds; the placement
+    stops after ``adaptive.time_limit`` seconds (default `pdgp.constraints.points.DEFAULT_TIME_LIMIT`)
+    and its report says so.
     """
     from pdgp.constraints.api import parse_points
     from pdgp.constraints.points import constraint_box
@@ -333,7 +335,7 @@ def constrain_greybox(model, points="train", margin: float = DEFAULT_MARGIN, see
             return model._with_solution(z[:p_all], z[p_all:], {}).inertia
 
         result, q_points, report = solve_adaptive(base, maps_at, lower, upper, adaptive_solve, seed=seed,
-                                                  inertia_for=inertia_for, options=adaptive)
+                                                  inertia_for=inertia_for, options=adaptive, progress=progress)
     else:
         q_points = spec
         maps = maps_at(q_points)

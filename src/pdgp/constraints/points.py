@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 import scipy.optimize
+from tqdm.auto import tqdm
 
 from pdgp.constraints._linalg import apply_maps, min_eigs
 from pdgp.constraints.options import Options, check_int, check_number
@@ -56,6 +57,12 @@ DEFAULT_SEARCH_PROBE = 20_000
 
 #: rounds at most; placement stops at the first pass, so the cap only binds where none comes
 DEFAULT_MAX_ROUNDS = 40
+
+#: Wall-clock bound on one adaptive placement, in seconds: checked after every round, so the round
+#: in progress finishes. The Panda's full protocol places its points in minutes; a model whose M̂
+#: cannot be lifted (a grey box's LIP residual on a short real log ran 50 min without a result)
+#: stops here with a report that says so instead of running unseen.
+DEFAULT_TIME_LIMIT = 1800.0
 
 #: probe configurations with λ_min below this multiple of ε are candidates for adding, not only the
 #: violated ones (see the module docstring, "Near misses")
@@ -156,6 +163,8 @@ class AdaptiveOptions(Options):
         min_separation: least distance, in the unit-cube-scaled box, between points added in one
             round (0: plain worst-first).
         max_rounds, max_points: budget.
+        time_limit: seconds after which no new round starts (None: no bound); the report's
+            ``stop_reason`` says "time limit" when it stopped the placement.
         accept: a probe passes when its min eigenvalue is ≥ accept; default (None) ε/2, because
             the constraint holds exactly at the points and λ_min may dip slightly between them.
         refine_added: move every point chosen for adding to the local minimum of λ_min(M̂) near it
@@ -174,6 +183,7 @@ class AdaptiveOptions(Options):
     min_separation: float = DEFAULT_MIN_SEPARATION
     max_rounds: int = DEFAULT_MAX_ROUNDS
     max_points: int = 2000
+    time_limit: float | None = DEFAULT_TIME_LIMIT
     accept: float | None = None
     refine_added: bool = True
     add_below: float | None = None
@@ -183,6 +193,7 @@ class AdaptiveOptions(Options):
             check_int(name, getattr(self, name))
         check_int("refine", self.refine, low=0)
         check_number("min_separation", self.min_separation, strict=False)
+        check_number("time_limit", self.time_limit, strict=False, optional=True)
         if self.accept is not None and not (isinstance(self.accept, (int, float, np.integer, np.floating))
                                             and np.isfinite(self.accept)):
             raise PdgpError(f"accept: expected a finite number or None, got {self.accept!r}")
@@ -204,13 +215,16 @@ class AdaptiveReport:
     final_probe_min_eig: float
     accept: float
     history: list[dict[str, Any]] = field(default_factory=list)
+    #: why placement ended: "passed", "max_rounds", "max_points", "time limit", "no new points" or
+    #: "solve <status>"
+    stop_reason: str = ""
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "passed": self.passed, "rounds": self.rounds, "points_added": self.points_added,
             "n_points": self.n_points, "probe_size": self.probe_size,
             "final_probe_min_eig": float(self.final_probe_min_eig), "accept": float(self.accept),
-            "history": self.history,
+            "stop_reason": self.stop_reason, "history": self.history,
         }
 
 
@@ -225,6 +239,7 @@ def solve_adaptive(
     initial_points: np.ndarray | None = None,
     seed: int = 0,
     inertia_for: Callable[[np.ndarray], Callable[[np.ndarray], np.ndarray]] | None = None,
+    progress: bool = False,
     **overrides,
 ) -> tuple[ConstraintResult, np.ndarray, AdaptiveReport]:
     """Adaptive constraint placement (see the module docstring).
@@ -239,6 +254,7 @@ def solve_adaptive(
         initial_points: starting points (default: ``options.n_initial`` random points).
         seed: seeds the initial points and each round's probe (seed + round).
         inertia_for: optional α -> (q -> M̂(q)) used for the probe instead of the maps (faster).
+        progress: a bar over the rounds with the points placed and the probe's min eigenvalue.
         overrides: `AdaptiveOptions` fields replacing those of ``options``
             (``solve_adaptive(..., probe=5_000)``); an unknown name raises PdgpError.
 
@@ -268,13 +284,18 @@ def solve_adaptive(
     same_point = 1e-9 * float(np.max(hi - lo) or 1.0)  # max-norm distance of a duplicate
     # a round adds a few dozen points to hundreds: only the new points' maps are computed
     maps = MapStore(np.asarray(maps_at(pts)))
+    start = time.perf_counter()
+    bar = tqdm(total=max_rounds, desc="adaptive placement", unit="round", disable=not progress, leave=False)
+    stop = ""
     while True:
         rounds += 1
         t0 = time.perf_counter()
         problem = base.with_maps(maps)
         result = solve(problem, active_prev)
+        bar.update()
         if not result.succeeded:
             history.append({"round": rounds, "n_points": int(pts.shape[0]), "status": result.status})
+            stop = f"solve {result.status}"
             break
         eig_pts = min_eigs(apply_maps(problem.maps, result.alpha))
         active_prev = np.flatnonzero(eig_pts - eps <= 1e-6 * max(eps, 1e-12) + 1e-9)
@@ -306,10 +327,15 @@ def solve_adaptive(
         history.append({"round": rounds, "n_points": int(pts.shape[0]), "status": result.status,
                         "probe_size": probed, "probe_min_eig": final_min, "solve_time_s": result.wall_time_s,
                         "round_time_s": time.perf_counter() - t0})
+        bar.set_postfix(points=int(pts.shape[0]), min_eig=f"{final_min:.3g}")
         if final_min >= accept:
-            passed = True
+            passed, stop = True, "passed"
             break
         if rounds >= max_rounds or pts.shape[0] >= max_points:
+            stop = "max_rounds" if rounds >= max_rounds else "max_points"
+            break
+        if opts.time_limit is not None and time.perf_counter() - start >= opts.time_limit:
+            stop = "time limit"
             break
         below = np.argsort(cand_v)
         below = below[cand_v[below] < add_below]
@@ -320,11 +346,13 @@ def solve_adaptive(
             new, _ = refine_worst(maps_at, result.alpha, new, lo, hi, inertia=inertia)
             new = _dedupe(new, pts, tol=same_point)
         if new.shape[0] == 0:
+            stop = "no new points"
             break
         pts = np.concatenate([pts, new])
         maps.append(np.asarray(maps_at(new)))
         added += new.shape[0]
-    report = AdaptiveReport(passed, rounds, added, int(pts.shape[0]), int(probed), final_min, accept, history)
+    bar.close()
+    report = AdaptiveReport(passed, rounds, added, int(pts.shape[0]), int(probed), final_min, accept, history, stop)
     return result, pts, report
 
 
