@@ -33,6 +33,7 @@ _LAZY = {
     "simulate_datasets": "pdgp.trajectories",
     "GPInverseDynamics": "pdgp.model",
     "load_model": "pdgp.model",
+    "DeLaN": "pdgp.delan",
 }
 
 __all__ = ["PdgpError", *_LAZY, "__version__"]

@@ -51,6 +51,8 @@ from pdgp.errors import PdgpError
 FORMAT_NAME = "pdgp-model"
 #: the file format of pdgp.greybox's models, which load_model hands to pdgp.greybox.load_greybox
 GREYBOX_FORMAT_NAME = "pdgp-greybox"
+#: the file format of pdgp.delan's models, which load_model hands to pdgp.delan.load_delan
+DELAN_FORMAT_NAME = "pdgp-delan"
 #: current version of the model file format written by :func:`save_model`
 FORMAT_VERSION = 3
 _ARRAYS = ("params", "X_train", "y_train", "alpha", "alpha_unconstrained", "q_lower", "q_upper",
@@ -134,7 +136,7 @@ def _read(path: Path):
         header = json.loads(raw["header"].astype(np.uint8).tobytes().decode("utf-8"))
     except (ValueError, UnicodeDecodeError) as exc:
         raise PdgpError(f"{path}: model header is not valid JSON: {exc}") from exc
-    if not isinstance(header, dict) or header.get("format") not in (FORMAT_NAME, GREYBOX_FORMAT_NAME):
+    if not isinstance(header, dict) or header.get("format") not in (FORMAT_NAME, GREYBOX_FORMAT_NAME, DELAN_FORMAT_NAME):
         raise PdgpError(f"{path} is not a pdgp model file (format {header.get('format') if isinstance(header, dict) else None!r})")
     return header, raw
 
@@ -166,6 +168,10 @@ def load_model(path):
         from pdgp.greybox import load_greybox
 
         return load_greybox(path)
+    if header.get("format") == DELAN_FORMAT_NAME:  # a DeLaN (pdgp.delan) reads itself
+        from pdgp.delan import load_delan
+
+        return load_delan(path)
     version = header.get("format_version")
     if not isinstance(version, int):
         raise PdgpError(f"{path}: model header has no integer format_version")

@@ -47,3 +47,20 @@ FRICTION_TERM_NAMES = {"viscous-coulomb": "friction"}
 #: "lip" (pdgp's LIP GP, with a kinetic part: M̂ = M(q; π̂) + M̂_LIP(q; α), pdgp.greybox_lip), "none"
 GREYBOX_RESIDUALS = ("rbf", "lip", "none")
 DEFAULT_GREYBOX_RESIDUAL = "rbf"
+
+#: the neural model kind beside the GP kernels (pdgp.delan.DeLaN, `pdgp fit --model delan`)
+DELAN_MODEL = "delan"
+#: DeLaN's defaults (pdgp.delan.DeLaN; the reference implementation's values but the epoch
+#: budget, the diagonal shift and the loss weighting, see its docstring and docs/delan.md)
+DELAN_HIDDEN = (64, 64)
+DELAN_ACTIVATION = "softplus"
+DELAN_LEARNING_RATE = 5e-4
+DELAN_WEIGHT_DECAY = 1e-5
+DELAN_BATCH_SIZE = 512
+DELAN_DIAGONAL_SHIFT = 1e-4
+DELAN_MAX_EPOCHS = 300
+DELAN_PATIENCE = 50
+DELAN_VALIDATION_SHARE = 0.1
+#: "std": each joint's squared error divided by its training torque variance; "none": the paper's plain sum
+DELAN_LOSS_WEIGHTINGS = ("std", "none")
+DELAN_LOSS_WEIGHTING = "std"
