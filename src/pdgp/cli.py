@@ -264,12 +264,45 @@ def _fit_greybox(args) -> int:
     return 0
 
 
+def _fit_delan(args) -> int:
+    """`pdgp fit --model delan`: pdgp.delan.DeLaN on every training sample (--steps: the epoch budget)."""
+    from pdgp.data import load_dataset
+    from pdgp.delan import DeLaN
+    from pdgp.errors import PdgpError
+
+    for flag, unused in (("--physics rigid-body", args.physics != "none"), ("--subset", args.subset is not None),
+                         ("--constraints", args.constraints != "none"), ("--sparse", args.sparse),
+                         ("--sparse-steps", args.sparse_steps is not None), ("--noise-std", args.noise_std is not None),
+                         ("--noise-floor", args.noise_floor is not None),
+                         ("--optimizer", args.optimizer != names.DEFAULT_OPTIMIZER),
+                         ("--residual", args.residual != names.DEFAULT_GREYBOX_RESIDUAL)):
+        if unused:
+            raise PdgpError(f"{flag} is for the GP models, not --model {names.DELAN_MODEL} (it trains on every sample; "
+                            "its M̂ is positive definite by construction)")
+    _check_output_file(args.out, "--out")
+    data = load_dataset(args.data)
+    opts = {} if args.steps is None else {"max_epochs": args.steps}
+    model = DeLaN(friction=args.friction, seed=args.seed, **opts).fit(data)
+    info, check = model.fit_info_, model.verify(probe=1000)
+    print(f"{names.DELAN_MODEL}: {info['epochs']} epochs in {info['train_seconds']:.1f} s on {info['n_train']} samples "
+          f"(best validation loss {info['val_loss_best']:.4g} at epoch {info['best_epoch']}, {info['n_validation']} held "
+          f"out); M̂ positive definite by construction (M̂ ⪰ {model.diagonal_shift:g}·I; min λ(M̂) on a "
+          f"1000-configuration probe {check['probe_min_eig']:.3g})")
+    model.save(args.out)
+    print(f"wrote {args.out}")
+    return 0
+
+
 def cmd_fit(args) -> int:
     from pdgp.constraints import constrain
     from pdgp.data import load_dataset
     from pdgp.errors import PdgpError
     from pdgp.model import GPInverseDynamics
 
+    if args.model == names.DELAN_MODEL:
+        return _fit_delan(args)
+    if args.subset is None:
+        args.subset = names.DEFAULT_SUBSET
     if args.physics == "rigid-body":
         return _fit_greybox(args)
     if args.residual != names.DEFAULT_GREYBOX_RESIDUAL:
@@ -449,6 +482,11 @@ FRICTION_HELP = ("simulate the robot with the joint friction of its JSON (pdgp r
                  "are motor torques, rigid body plus friction")
 
 
+MODEL_HELP = (f"the model: a GP kernel ({', '.join(names.KERNELS)}) or {names.DELAN_MODEL} (Deep Lagrangian Networks, "
+              "pdgp.delan: a network for the Cholesky factor of M̂, positive definite by construction, and one for the "
+              "potential energy, trained by Adam on every sample; docs/delan.md)")
+
+
 OMEGA_HELP = "control bandwidth ω in rad/s: gains K_P = ω², K_D = 2ω on every joint (default 10)"
 
 
@@ -513,11 +551,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("fit", help="fit a GP inverse-dynamics model, optionally constrained")
     p.add_argument("--data", required=True, help="training dataset (.npz)")
-    p.add_argument("--model", choices=list(KERNELS), default=names.DEFAULT_KERNEL)
-    p.add_argument("--subset", type=_subset, default=250, help="number of informative samples, or 'all'")
+    p.add_argument("--model", choices=[*KERNELS, names.DELAN_MODEL], default=names.DEFAULT_KERNEL,
+                   help=MODEL_HELP)
+    p.add_argument("--subset", type=_subset, default=None,
+                   help=f"number of informative samples, or 'all' (default {names.DEFAULT_SUBSET}; not for "
+                        f"--model {names.DELAN_MODEL}, which trains on every sample)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=_positive_int, default=None,
-                   help="hyper-parameter optimisation steps: L-BFGS iterations (default 200) or Adam epochs (default 300)")
+                   help="hyper-parameter optimisation steps: L-BFGS iterations (default 200) or Adam epochs (default "
+                        f"300); --model {names.DELAN_MODEL}: the epoch budget (default {names.DELAN_MAX_EPOCHS}, early "
+                        "stopping on the held-out share)")
     p.add_argument("--optimizer", choices=list(OPTIMIZERS), default="lbfgs", help=OPTIMIZER_HELP)
     p.add_argument("--noise-std", type=_noise_std, default=None,
                    help="known torque noise std in N·m, held fixed; 'shared' (one learned std for "
@@ -553,7 +596,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="joint friction term (bare flag: viscous-coulomb; default none): the GP models add a "
                         "per-joint viscous + smooth-Coulomb friction GP f(q̇), fitted jointly, read back by the "
                         "controller as feed-forward; with --physics rigid-body any value but none identifies "
-                        "viscous + Coulomb joint friction in the grey-box model")
+                        "viscous + Coulomb joint friction in the grey-box model; --model delan learns the same "
+                        "per-joint viscous + smooth-Coulomb term beside its networks")
     p.add_argument("--sparse", action="store_true",
                    help="inducing-point model: the --subset samples are the inducing set, every training sample "
                         "is in the likelihood (pdgp.sparse, docs/sparse.md)")

@@ -30,6 +30,10 @@ CONSTRAINT_BOXES = tuple(CONSTRAINT_BOX_REGIONS)
 #: the grey-box model, pdgp.greybox.GreyBoxInverseDynamics, named GREYBOX_NAME)
 PHYSICS = ("none", "rigid-body")
 GREYBOX_NAME = "greybox"
+#: the Deep Lagrangian Network's row (pdgp.delan.DeLaN; ReproduceConfig.delan)
+DELAN_NAME = "delan"
+#: DeLaN's epoch budget in quick mode: a smoke run of the row (seconds), not a trained network
+QUICK_DELAN_EPOCHS = 10
 #: the perturbed copy of the robot's URDF a rigid-body run writes into its output folder
 PRIOR_URDF_NAME = "prior.urdf"
 
@@ -107,6 +111,11 @@ class ReproduceConfig:
     # (None: GPInverseDynamics's default, pdgp.model.SPARSE_STEPS)
     sparse: bool = False
     sparse_steps: int | None = None
+    # Deep Lagrangian Networks (pdgp.delan.DeLaN, its defaults, the LIP models' friction term) beside
+    # the GPs, trained on EVERY training sample (the GPs use their subset); evaluated and flown as
+    # "delan". delan_epochs: its epoch budget (None: DeLaN's default, early stopping on a held-out share)
+    delan: bool = True
+    delan_epochs: int | None = None
     constraint_sets: tuple = ("train", "random:200", "random:400", "adaptive")
     # where random:N draws and adaptive searches: "train" (the training range of each joint, the
     # paper's region) or "limits" (the robot's joint limits: M̂ ⪰ εI asked over its whole range)
@@ -143,6 +152,7 @@ class ReproduceConfig:
         base = ReproduceConfig(
             n_test=10, n_control=3, control_seconds=10.0, subset=80, train_steps=20,
             adaptive_probe=10_000, adaptive_rounds=3, solver_time_limit=None, solver_max_rounds=10, quick=True,
+            delan_epochs=QUICK_DELAN_EPOCHS,
         )
         return replace(base, **overrides)
 
@@ -196,6 +206,14 @@ RESULTS_SCHEMA = {
                    "probe_min_eig": float, "probe_nonpositive": int},
         "fit": {"n_samples": int, "solver_status": str, "prior_width": float, "log_evidence": float},
     }),
+    # only with delan (pdgp.delan.DeLaN: trained on every training sample; its training time is timings.fit_delan)
+    "delan": OptionalSection({
+        "fit": {"n_dataset": int, "n_train": int, "n_validation": int, "epochs": int, "best_epoch": int,
+                "val_loss_best": float, "n_parameters": int},
+        "settings": dict,
+        "verify": {"inertia_pd_by_construction": bool, "probe_size": int, "probe_min_eig": float,
+                   "probe_nonpositive": int},
+    }),
 }
 
 
@@ -239,12 +257,12 @@ def constrained_name(points: str, kernel: str = "lip") -> str:
 
 def control_model_names(config: ReproduceConfig) -> tuple:
     """The models the control experiment flies: config.control_models, or by default the true
-    model, the unconstrained LIP-family model, every constrained one and, with physics
-    "rigid-body", the grey-box model."""
+    model, the unconstrained LIP-family model, every constrained one, with physics "rigid-body" the
+    grey-box model and with delan the DeLaN."""
     if config.control_models is not None:
         return tuple(config.control_models)
     return (("true", config.kernel) + tuple(constrained_name(p, config.kernel) for p in config.constraint_sets)
-            + ((GREYBOX_NAME,) if config.physics == "rigid-body" else ()))
+            + ((GREYBOX_NAME,) if config.physics == "rigid-body" else ()) + ((DELAN_NAME,) if config.delan else ()))
 
 
 def _versions() -> dict:
@@ -310,6 +328,9 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
     if config.known_noise and not config.noise > 0:
         raise PdgpError(f"known_noise needs a positive simulated noise, got noise={config.noise!r}")
     prior_rb = _check_physics(config, robot)
+    if config.delan_epochs is not None and (isinstance(config.delan_epochs, bool) or not isinstance(config.delan_epochs, int)
+                                            or config.delan_epochs < 1):
+        raise PdgpError(f"delan_epochs must be None or a positive integer, got {config.delan_epochs!r}")
     from pdgp.names import REPRODUCE_FRICTION_TERMS
 
     if config.friction_term not in REPRODUCE_FRICTION_TERMS:
@@ -397,6 +418,11 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
         with clock.stage(f"fit_{GREYBOX_NAME}"):
             models[GREYBOX_NAME], greybox = _fit_greybox(config, robot, prior_rb, train, subset_index, out, box, log)
 
+    delan = None
+    if config.delan:
+        with clock.stage(f"fit_{DELAN_NAME}"):
+            models[DELAN_NAME], delan = _fit_delan(config, train, box, log)
+
     generalisation = {}
     with clock.stage("generalisation"):
         for name, model in models.items():
@@ -444,6 +470,8 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
     }
     if greybox is not None:
         results[GREYBOX_NAME] = greybox
+    if delan is not None:
+        results[DELAN_NAME] = delan
     with clock.stage("report"):
         write_report(results, errors_for_plot, out, min_eigs=min_eigs, markdown=False)
     results["timings"] = {k: round(v, 3) for k, v in clock.timings.items()}
@@ -503,6 +531,26 @@ def _fit_greybox(config: ReproduceConfig, robot, prior_rb, train, subset_index, 
             f"{check['min_pseudo_inertia_eig']:.3g})")
     return model, {"prior_urdf": recorded, "prior": prior, "friction_features": bool(config.robot_friction),
                    "verify": check, "fit": fit}
+
+
+def _fit_delan(config: ReproduceConfig, train, box, log):
+    """The DeLaN of a run (pdgp.delan.DeLaN: its defaults, the seed, the LIP models' friction term,
+    config.delan_epochs) on EVERY training sample, and its results.json section: the fit record
+    (its wall-clock times left to results.json's timings), the settings and `verify` on config.adaptive_probe configurations
+    in `box` (None: the training range)."""
+    from pdgp.delan import DeLaN
+
+    opts = {} if config.delan_epochs is None else {"max_epochs": config.delan_epochs}
+    model = DeLaN(friction=lip_friction_term(config), seed=config.seed, **opts)
+    log(f"fitting {DELAN_NAME}: Deep Lagrangian Networks on all {len(train)} training samples "
+        f"(at most {model.max_epochs} epochs)")
+    model.fit(train)
+    info = model.fit_info_
+    log(f"  {DELAN_NAME}: {info['epochs']} epochs in {info['train_seconds']:.1f} s, best validation loss "
+        f"{info['val_loss_best']:.4g} (epoch {info['best_epoch']})")
+    settings = {k: (list(v) if isinstance(v, tuple) else v) for k, v in model.get_params().items() if k != "progress"}
+    fit = {k: v for k, v in info.items() if not k.endswith("_seconds")}  # timings aside: results.json's timings.fit_delan
+    return model, {"fit": fit, "settings": settings, "verify": model.verify(probe=config.adaptive_probe, box=box)}
 
 
 def _control_job(job, progress: bool = False):

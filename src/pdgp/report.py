@@ -115,6 +115,19 @@ def _greybox_paragraph(gb: dict) -> str:
             f"{v['probe_nonpositive']} not positive definite).")
 
 
+def _delan_paragraph(dl: dict, seconds) -> str:
+    """What the DeLaN row is: its data, its training and its verified positive definiteness."""
+    f, v, st = dl["fit"], dl["verify"], dl.get("settings", {})
+    return (f"**Deep Lagrangian Networks** (`delan`, pdgp.delan): networks {st.get('hidden')} ({st.get('activation')}) "
+            f"for the Cholesky factor of M̂ and the potential energy"
+            + (", with the viscous + smooth-Coulomb friction term" if st.get("friction", "none") != "none" else "")
+            + f"; trained on all {f['n_train']} training samples but {f['n_validation']} held out (the GPs use their "
+            f"subset): {f['epochs']} epochs (best validation loss {_fmt(f['val_loss_best'])} at epoch {f['best_epoch']}), "
+            f"training time {_fmt(seconds)} s. M̂ ⪰ {_fmt(st.get('diagonal_shift'))}·I by construction: "
+            f"{'yes' if v['inertia_pd_by_construction'] else 'NO'} (probe of {v['probe_size']} configurations: min "
+            f"λ_min(M̂) = {_fmt(v['probe_min_eig'])}, {v['probe_nonpositive']} not positive definite).")
+
+
 def markdown_report(results: dict) -> str:
     """report.md: the tables of the numbers, the configuration, the versions and the timings."""
     lines = ["# pdgp reproduction report", ""]
@@ -158,6 +171,8 @@ def markdown_report(results: dict) -> str:
             lines.append(f"| {name} | not evaluated: constrained solve {c.get('status')} (see below) |")
     if "greybox" in results:
         lines += ["", _greybox_paragraph(results["greybox"])]
+    if "delan" in results:
+        lines += ["", _delan_paragraph(results["delan"], results.get("timings", {}).get("fit_delan"))]
     from pdgp.experiments import CONSTRAINT_BOX_REGIONS
 
     where = CONSTRAINT_BOX_REGIONS.get(results["config"].get("constraint_box", "train"), "?")

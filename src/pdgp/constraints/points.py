@@ -408,6 +408,8 @@ def verify_model(model, probe: int = 100_000, seed: int = 0, chunk: int = 4096, 
         "margin": margin,
         "constrained": bool(info),
     }
+    if getattr(model, "inertia_pd_by_construction", None) is True:  # e.g. pdgp.delan.DeLaN: M̂ ⪰ εI at every q
+        report["inertia_pd_by_construction"] = True
     q_points = info.get("q_points")
     if q_points:
         cvals = probe_min_eigs(None, None, np.asarray(q_points, dtype=float), chunk, inertia=model.inertia)

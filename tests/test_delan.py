@@ -1,0 +1,211 @@
+"""Deep Lagrangian Networks (pdgp.delan, issue 37) on the analytic two-link arm: positive definite
+M̂, accuracy, energy balance of ĉ, the Euler–Lagrange route against M̂q̈ + ĉ + ĝ, file round trip,
+determinism, bad input. Small networks and few epochs, and few distinct shapes: compilation, not
+arithmetic, is most of the cost (every fit has N_DATA samples, every read-out N_STATES states, so
+the compiled programs are shared)."""
+
+import json
+
+import numpy as np
+import pytest
+
+import pdgp
+from pdgp.cli import main
+from pdgp.data import Dataset, save_dataset
+from pdgp.delan import DeLaN
+from pdgp.errors import PdgpError
+from pdgp.evaluation import energy_balance, nmse_percent
+
+from twolink import TwoLinkArm, make_dataset, sample_states
+
+#: the fixture's settings: a small network, a learning rate above the paper's (the arm's 400
+#: samples make an epoch 4 steps), 150 epochs: about 4 s of training on a 2-core CPU
+SMALL = dict(hidden=(32, 32), batch_size=128, learning_rate=3e-3, max_epochs=150, patience=150)
+N_DATA = 400
+N_STATES = 300
+
+
+@pytest.fixture(scope="module")
+def arm():
+    return TwoLinkArm()
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    return DeLaN(seed=0, **SMALL).fit(make_dataset(N_DATA, seed=0))
+
+
+@pytest.fixture(scope="module")
+def states():
+    # inside the training box (sample_states' defaults), drawn with another seed than the data
+    return sample_states(N_STATES, seed=7)
+
+
+def test_inertia_is_positive_definite_at_every_sampled_state(fitted):
+    q = np.random.default_rng(3).uniform(-4.0, 4.0, (N_STATES, 2))  # twice the training range: by construction
+    M = fitted.inertia(q)
+    assert np.array_equal(M, np.swapaxes(M, 1, 2))
+    lam = np.linalg.eigvalsh(M)[:, 0]
+    # M̂ = D L Lᵀ D + εI: λ_min ≥ ε, up to eigvalsh's round-off (~1e-16 · ‖M̂‖ ≈ 1e-16 here)
+    assert lam.min() >= fitted.diagonal_shift * (1 - 1e-9)
+    check = fitted.verify(probe=N_STATES)
+    assert check["inertia_pd_by_construction"] and check["probe_nonpositive"] == 0 and check["probe_below_shift"] == 0
+
+
+def test_torque_error_on_unseen_states_is_small(fitted, arm, states):
+    q, qd, qdd = states
+    nmse = nmse_percent(arm.inverse_dynamics(q, qd, qdd), fitted.predict(q, qd, qdd))
+    # measured: 0.37 % and 1.2 % (joints 1, 2; seed 0, 150 epochs). The bound, 10 %, leaves a
+    # factor ~8: a machine whose BLAS rounds differently takes another path through 600 Adam steps,
+    # and a broken torque (a sign, a missing term) gives ~100 %
+    assert np.all(nmse < 10.0), nmse
+
+
+def test_coriolis_conserves_the_models_kinetic_energy(fitted, states):
+    q, qd, _ = states
+    # pdgp.evaluation.energy_balance: |q̇ᵀĉ − ½ q̇ᵀṀq̇| relative, Ṁ by a central difference of
+    # step 1e-5 (error ~1e-10 relative); measured max 8e-10. An ĉ without the −½∂(q̇ᵀHq̇)/∂q
+    # term gives ~1
+    assert energy_balance(fitted, q, qd)["max"] < 1e-7
+
+
+def test_euler_lagrange_torque_equals_m_qdd_plus_c_plus_g(fitted, states):
+    q, qd, qdd = states
+    tau = fitted.predict(q, qd, qdd)  # d/dt ∂ℒ/∂q̇ − ∂ℒ/∂q by autodiff of ℒ alone
+    M, c, g = fitted.dynamics(q, qd)  # H, Ḣq̇ − ½∂(q̇ᵀHq̇)/∂q, ∂V/∂q: the other route
+    rebuilt = np.einsum("rij,rj->ri", M, qdd) + c + g
+    # two orders of float64 operations on torques of ~10 N·m: measured 9e-16 absolute
+    assert np.abs(tau - rebuilt).max() <= 1e-12 * max(1.0, np.abs(tau).max())
+    assert np.allclose(fitted.gravity(q), g, rtol=0, atol=1e-13)
+    assert np.allclose(fitted.coriolis(q, qd), c, rtol=0, atol=1e-13)
+    # one state gives unbatched shapes
+    M1, c1, g1 = fitted.dynamics(q[0], qd[0])
+    assert M1.shape == (2, 2) and c1.shape == g1.shape == (2,) and fitted.predict(q[0], qd[0], qdd[0]).shape == (2,)
+
+
+def test_save_load_round_trip_is_bit_for_bit(fitted, states, tmp_path):
+    q, qd, qdd = states
+    fitted.save(tmp_path / "d.npz")
+    back = pdgp.load_model(tmp_path / "d.npz")
+    assert isinstance(back, DeLaN) and back.get_params() == {**fitted.get_params(), "progress": False}
+    assert np.array_equal(back.predict(q, qd, qdd), fitted.predict(q, qd, qdd))
+    for a, b in zip(back.dynamics(q, qd), fitted.dynamics(q, qd)):
+        assert np.array_equal(a, b)
+    assert back.fit_info_ == json.loads(json.dumps(fitted.fit_info_))
+    with np.load(tmp_path / "d.npz", allow_pickle=False) as z:  # no object arrays anywhere
+        assert all(z[k].dtype != object for k in z.files)
+
+
+def test_a_modified_file_is_refused(fitted, tmp_path):
+    fitted.save(tmp_path / "d.npz")
+    with np.load(tmp_path / "d.npz") as z:
+        arrays = {k: np.array(z[k]) for k in z.files}
+    arrays["param_000"][0, 0] += 1.0
+    np.savez(tmp_path / "bad.npz", **arrays)
+    with pytest.raises(PdgpError, match="checksum"):
+        pdgp.load_model(tmp_path / "bad.npz")
+
+
+def test_same_seed_same_numbers_other_seed_other_numbers():
+    data = make_dataset(N_DATA, seed=1)
+    opts = dict(SMALL, max_epochs=3)
+    a, b = DeLaN(seed=5, **opts).fit(data), DeLaN(seed=5, **opts).fit(data)
+    q, qd, qdd = sample_states(N_STATES, seed=2)
+    assert np.array_equal(a.predict(q, qd, qdd), b.predict(q, qd, qdd))
+    assert np.array_equal(a.val_loss_, b.val_loss_)
+    c = DeLaN(seed=6, **opts).fit(data)
+    assert not np.array_equal(a.predict(q, qd, qdd), c.predict(q, qd, qdd))
+
+
+def test_friction_term_adds_to_the_torque_only(arm, fitted, states):
+    from pdgp.control import model_friction
+
+    data = make_dataset(N_DATA, seed=4)
+    tau = data.tau + 0.3 * data.qd + 0.5 * np.tanh(data.qd / 0.1)
+    data = Dataset(q=data.q, qd=data.qd, qdd=data.qdd, tau=tau, tau_true=tau, t=data.t, traj=data.traj)
+    model = DeLaN(friction="viscous-coulomb", seed=0, **dict(SMALL, max_epochs=2)).fit(data)
+    q, qd, qdd = states
+    assert model.has_friction and model_friction(model) == model.friction
+    M, c, g = model.dynamics(q, qd)
+    f = model.friction(qd)
+    assert np.abs(model.predict(q, qd, qdd) - (np.einsum("rij,rj->ri", M, qdd) + c + g + f)).max() < 1e-12
+    coeffs = model.friction_coefficients()
+    assert all(np.shape(x) == (2,) for x in coeffs) and np.all(coeffs.v_s > 0)
+    assert not fitted.has_friction and model_friction(fitted) is None
+    with pytest.raises(PdgpError, match="no friction term"):
+        fitted.friction(qd)
+
+
+@pytest.mark.parametrize("settings, match", [
+    ({"hidden": ()}, "hidden"), ({"hidden": (8, 0)}, "hidden"), ({"activation": "sigmoid"}, "activation"),
+    ({"diagonal_shift": 0.0}, "diagonal_shift"), ({"learning_rate": -1.0}, "learning_rate"),
+    ({"max_epochs": 0}, "max_epochs"), ({"validation_share": 0.9}, "validation_share"),
+    ({"friction": "coulomb"}, "friction"), ({"loss_weighting": "l1"}, "loss_weighting"), ({"seed": -1}, "seed"),
+])
+def test_bad_settings_raise_a_clear_error(settings, match):
+    with pytest.raises(ValueError, match=match):  # PdgpError is a ValueError
+        DeLaN(**settings)
+
+
+def test_bad_data_and_states_raise_a_clear_error(fitted):
+    data = make_dataset(20, seed=0)
+    bad = Dataset(q=data.q, qd=data.qd, qdd=data.qdd, tau=np.where(np.arange(20)[:, None] == 3, np.nan, data.tau),
+                  tau_true=data.tau_true, t=data.t, traj=data.traj)
+    with pytest.raises(PdgpError, match="tau contains NaN"):
+        DeLaN(**SMALL).fit(bad)
+    with pytest.raises(PdgpError, match="not fitted"):
+        DeLaN().predict(np.zeros(2), np.zeros(2), np.zeros(2))
+    with pytest.raises(PdgpError, match="3 joints, the model has 2"):
+        fitted.inertia(np.zeros((4, 3)))
+    with pytest.raises(PdgpError, match="same number of rows"):
+        fitted.dynamics(np.zeros((4, 2)), np.zeros((3, 2)))
+    with pytest.raises(PdgpError, match="NaN"):
+        fitted.predict([np.nan, 0.0], [0.0, 0.0], [0.0, 0.0])
+    with pytest.raises(PdgpError, match="does not exist"):
+        pdgp.load_model("/nonexistent/delan.npz")
+
+
+# -- the command line: fit, evaluate, verify, control take the model; misuse is exit 2, one line --
+
+def _panda_like(n=40, seed=0):
+    rng = np.random.default_rng(seed)
+    q, qd, qdd = (rng.uniform(-0.5, 0.5, (n, 7)) for _ in range(3))
+    q[:, 3] -= 1.5  # inside the Panda's joint-4 range [-3.07, -0.07]
+    q[:, 5] += 1.5  # and joint 6's [-0.02, 3.75]
+    tau = rng.standard_normal((n, 7))
+    return Dataset(q=q, qd=qd, qdd=qdd, tau=tau, tau_true=tau.copy(), t=np.arange(n) / 100.0,
+                   traj=np.zeros(n, dtype=np.int64))
+
+
+@pytest.fixture(scope="module")
+def cli_files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("delan_cli")
+    save_dataset(d / "data.npz", _panda_like())
+    return d
+
+
+def test_cli_fit_evaluate_verify_control_take_the_model(cli_files, capsys):
+    d = cli_files
+    assert main(["fit", "--data", str(d / "data.npz"), "--model", "delan", "--steps", "2", "--out", str(d / "m.npz")]) == 0
+    assert "positive definite by construction" in capsys.readouterr().out
+    assert main(["evaluate", "--model", str(d / "m.npz"), "--data", str(d / "data.npz"), "--json", str(d / "e.json")]) == 0
+    result = json.loads((d / "e.json").read_text())
+    assert result["min_eig"]["fraction_nonpositive"] == 0.0 and result["energy_balance"]["max"] < 1e-6
+    capsys.readouterr()
+    assert main(["verify", "--model", str(d / "m.npz"), "--probe", "40", "--json"]) == 0  # evaluate's shape
+    report = json.loads(capsys.readouterr().out)
+    assert report["inertia_pd_by_construction"] is True and report["probe_nonpositive"] == 0
+    assert main(["control", "--model", str(d / "m.npz"), "--data", str(d / "data.npz"), "--seconds", "0.1",
+                 "--json", str(d / "c.json")]) == 0
+    assert json.loads((d / "c.json").read_text())["total"] == 1
+
+
+@pytest.mark.parametrize("extra", [["--subset", "20"], ["--constraints", "train"], ["--sparse"],
+                                   ["--noise-std", "0.1"], ["--physics", "rigid-body"], ["--optimizer", "adam"]])
+def test_cli_refuses_gp_options_for_delan(cli_files, capfd, extra):
+    d = cli_files
+    out = d / "never.npz"
+    code = main(["fit", "--data", str(d / "data.npz"), "--model", "delan", *extra, "--out", str(out)])
+    err = [line for line in capfd.readouterr().err.splitlines() if line.strip()]
+    assert code == 2 and len(err) == 1 and "error" in err[0] and "Traceback" not in err[0]
+    assert not out.exists()
