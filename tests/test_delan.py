@@ -117,25 +117,6 @@ def test_same_seed_same_numbers_other_seed_other_numbers():
     assert not np.array_equal(a.predict(q, qd, qdd), c.predict(q, qd, qdd))
 
 
-def test_friction_term_adds_to_the_torque_only(arm, fitted, states):
-    from pdgp.control import model_friction
-
-    data = make_dataset(N_DATA, seed=4)
-    tau = data.tau + 0.3 * data.qd + 0.5 * np.tanh(data.qd / 0.1)
-    data = Dataset(q=data.q, qd=data.qd, qdd=data.qdd, tau=tau, tau_true=tau, t=data.t, traj=data.traj)
-    model = DeLaN(friction="viscous-coulomb", seed=0, **dict(SMALL, max_epochs=2)).fit(data)
-    q, qd, qdd = states
-    assert model.has_friction and model_friction(model) == model.friction
-    M, c, g = model.dynamics(q, qd)
-    f = model.friction(qd)
-    assert np.abs(model.predict(q, qd, qdd) - (np.einsum("rij,rj->ri", M, qdd) + c + g + f)).max() < 1e-12
-    coeffs = model.friction_coefficients()
-    assert all(np.shape(x) == (2,) for x in coeffs) and np.all(coeffs.v_s > 0)
-    assert not fitted.has_friction and model_friction(fitted) is None
-    with pytest.raises(PdgpError, match="no friction term"):
-        fitted.friction(qd)
-
-
 @pytest.mark.parametrize("settings, match", [
     ({"hidden": ()}, "hidden"), ({"hidden": (8, 0)}, "hidden"), ({"activation": "sigmoid"}, "activation"),
     ({"diagonal_shift": 0.0}, "diagonal_shift"), ({"learning_rate": -1.0}, "learning_rate"),
@@ -145,6 +126,14 @@ def test_friction_term_adds_to_the_torque_only(arm, fitted, states):
 def test_bad_settings_raise_a_clear_error(settings, match):
     with pytest.raises(ValueError, match=match):  # PdgpError is a ValueError
         DeLaN(**settings)
+
+
+def test_no_friction_term_no_friction_read_out(fitted, states):
+    from pdgp.control import model_friction
+
+    assert not fitted.has_friction and model_friction(fitted) is None
+    with pytest.raises(PdgpError, match="no friction term"):
+        fitted.friction(states[1])
 
 
 def test_bad_data_and_states_raise_a_clear_error(fitted):
@@ -184,10 +173,23 @@ def cli_files(tmp_path_factory):
     return d
 
 
-def test_cli_fit_evaluate_verify_control_take_the_model(cli_files, capsys):
+def test_cli_fit_evaluate_verify_take_the_model(cli_files, capsys):
+    """One 7-joint DeLaN with the friction term (one more compiled network only) through every command."""
+    from pdgp.control import model_friction
+
     d = cli_files
-    assert main(["fit", "--data", str(d / "data.npz"), "--model", "delan", "--steps", "2", "--out", str(d / "m.npz")]) == 0
+    assert main(["fit", "--data", str(d / "data.npz"), "--model", "delan", "--friction", "--steps", "2",
+                 "--out", str(d / "m.npz")]) == 0
     assert "positive definite by construction" in capsys.readouterr().out
+    model = pdgp.load_model(d / "m.npz")
+    data = _panda_like()
+    assert model.has_friction and model_friction(model) == model.friction
+    M, c, g = model.dynamics(data.q, data.qd)
+    f = model.friction(data.qd)  # the friction term adds to τ̂ only, not to M̂, ĉ, ĝ
+    tau = model.predict(data.q, data.qd, data.qdd)
+    assert np.abs(tau - (np.einsum("rij,rj->ri", M, data.qdd) + c + g + f)).max() <= 1e-12 * max(1.0, np.abs(tau).max())
+    coeffs = model.friction_coefficients()
+    assert all(np.shape(x) == (7,) for x in coeffs) and np.all(coeffs.v_s > 0)
     assert main(["evaluate", "--model", str(d / "m.npz"), "--data", str(d / "data.npz"), "--json", str(d / "e.json")]) == 0
     result = json.loads((d / "e.json").read_text())
     assert result["min_eig"]["fraction_nonpositive"] == 0.0 and result["energy_balance"]["max"] < 1e-6
@@ -195,9 +197,7 @@ def test_cli_fit_evaluate_verify_control_take_the_model(cli_files, capsys):
     assert main(["verify", "--model", str(d / "m.npz"), "--probe", "40", "--json"]) == 0  # evaluate's shape
     report = json.loads(capsys.readouterr().out)
     assert report["inertia_pd_by_construction"] is True and report["probe_nonpositive"] == 0
-    assert main(["control", "--model", str(d / "m.npz"), "--data", str(d / "data.npz"), "--seconds", "0.1",
-                 "--json", str(d / "c.json")]) == 0
-    assert json.loads((d / "c.json").read_text())["total"] == 1
+    # `pdgp control` flies a DeLaN in tests/test_reproduce.py (the protocol's control table)
 
 
 @pytest.mark.parametrize("extra", [["--subset", "20"], ["--constraints", "train"], ["--sparse"],

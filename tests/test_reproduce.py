@@ -12,8 +12,9 @@ from pdgp.experiments import ReproduceConfig, reproduce, validate_results
 TINY = dict(
     n_test=3, n_control=2, control_seconds=2.0, subset=30, train_steps=3,
     constraint_sets=("train", "random:20"), adaptive_probe=2000,
-    control_models=("true", "lip", "lip-c-train", "lip-c-20"),
+    control_models=("true", "lip", "lip-c-train", "lip-c-20", "delan"),
     solver_time_limit=None,  # a wall-clock budget that binds depends on the machine's load
+    delan_epochs=1,  # the row's plumbing (fit on every sample, evaluate, fly, report), not a trained network
 )
 
 
@@ -52,9 +53,14 @@ def test_reproduce_writes_report_and_figures(runs):
     assert set(on_disk["constraints"]) == {"lip-c-train", "lip-c-20"}
     # a constrained model is evaluated and flown exactly when its solve succeeded
     ok = {k for k, c in on_disk["constraints"].items() if c["succeeded"]}
-    assert set(on_disk["models"]) == {"rbf", "lip"} | ok
-    assert set(on_disk["control"]) == {"true", "lip"} | ok
-    assert {p.stem for p in (out / "models").glob("*.npz")} == {"rbf", "lip"} | ok
+    assert set(on_disk["models"]) == {"rbf", "lip", "delan"} | ok
+    assert set(on_disk["control"]) == {"true", "lip", "delan"} | ok
+    assert {p.stem for p in (out / "models").glob("*.npz")} == {"rbf", "lip", "delan"} | ok
+    # DeLaN: every training sample, M̂ positive definite by construction, its training time in the report
+    delan = on_disk["delan"]
+    assert delan["fit"]["n_train"] + delan["fit"]["n_validation"] == on_disk["data"]["train_samples"]
+    assert delan["verify"]["inertia_pd_by_construction"] and on_disk["models"]["delan"]["min_eig"]["min"] > 0
+    assert "fit_delan" in on_disk["timings"] and "**Deep Lagrangian Networks** (`delan`" in (out / "report.md").read_text()
     assert on_disk["control"]["true"]["succeeded"] == on_disk["control"]["true"]["total"] == 2
     report = (out / "report.md").read_text()
     assert "| lip-c-20 |" in report and "Software versions" in report
@@ -185,8 +191,8 @@ def test_models_are_named_after_the_lip_family_kernel():
 
     assert LIP_FAMILY_KERNELS == LIP_KERNELS
     assert control_model_names(ReproduceConfig()) == (
-        "true", "lip", "lip-c-train", "lip-c-200", "lip-c-400", "lip-c-adaptive")
-    assert control_model_names(ReproduceConfig(kernel="lip-chain", constraint_sets=("random:50",))) == (
+        "true", "lip", "lip-c-train", "lip-c-200", "lip-c-400", "lip-c-adaptive", "delan")
+    assert control_model_names(ReproduceConfig(kernel="lip-chain", constraint_sets=("random:50",), delan=False)) == (
         "true", "lip-chain", "lip-chain-c-50")
     assert constrained_name("adaptive", "lip-chain") == "lip-chain-c-adaptive"
     assert control_model_names(ReproduceConfig(control_models=("true",))) == ("true",)

@@ -246,7 +246,7 @@ class DeLaN:
         var = np.var(Y[tr], axis=0)
         w = (1.0 / n) / np.where(var > 0, var, 1.0) if self.loss_weighting == "std" else np.ones(n)
         arch = net.Arch(n, self.hidden, self.activation, self.diagonal_shift, self.friction_term != "none")
-        params = net.init_params(arch, self.seed, qd_std=np.std(a["qd"][tr], axis=0))
+        params = jax.tree_util.tree_map(jnp.asarray, net.init_params(arch, self.seed, qd_std=np.std(a["qd"][tr], axis=0)))
         init, epoch = net.epoch_program(arch, self.learning_rate, self.weight_decay)
         state = init(params)
         B = min(self.batch_size, tr.size)

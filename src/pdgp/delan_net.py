@@ -76,33 +76,33 @@ INIT_BIAS = 1e-4
 INIT_BIAS_DIAGONAL = 1e-3
 
 
-def _init_mlp(key, sizes, diag_outputs: int = 0):
+def _init_mlp(rng, sizes, diag_outputs: int = 0):
     layers = []
-    keys = jax.random.split(key, len(sizes) - 1)
-    for i, (k, a, b) in enumerate(zip(keys, sizes[:-1], sizes[1:])):
+    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
         gain = INIT_GAIN_OUTPUT if i == len(sizes) - 2 else INIT_GAIN_HIDDEN
-        W = gain * np.sqrt(2.0 / (a + b)) * jax.random.normal(k, (a, b), dtype=jnp.float64)
-        bias = jnp.full((b,), INIT_BIAS, dtype=jnp.float64)
+        W = gain * np.sqrt(2.0 / (a + b)) * rng.standard_normal((a, b))
+        bias = np.full(b, INIT_BIAS)
         if i == len(sizes) - 2 and diag_outputs:
-            bias = bias.at[:diag_outputs].set(INIT_BIAS_DIAGONAL)
+            bias[:diag_outputs] = INIT_BIAS_DIAGONAL
         layers.append({"W": W, "b": bias})
     return layers
 
 
 def init_params(arch: Arch, seed: int, qd_std=None) -> dict:
-    """A parameter pytree {"L": [{W, b}, …], "V": [...], ("friction": {...})} drawn from ``seed``.
+    """A parameter pytree {"L": [{W, b}, …], "V": [...], ("friction": {...})} of numpy float64
+    arrays drawn from ``seed`` (numpy's default generator; the L network first, then V).
     ``qd_std`` (n,): the training std of q̇ per joint, for the friction term's initial v_s."""
     from pdgp.kernels.friction import VS_INIT_FRACTION
 
     n = arch.n_joints
-    kL, kV = jax.random.split(jax.random.PRNGKey(int(seed)))
-    params = {"L": _init_mlp(kL, (n, *arch.hidden, n_cholesky(n)), diag_outputs=n),
-              "V": _init_mlp(kV, (n, *arch.hidden, 1))}
+    rng = np.random.default_rng(int(seed))
+    params = {"L": _init_mlp(rng, (n, *arch.hidden, n_cholesky(n)), diag_outputs=n),
+              "V": _init_mlp(rng, (n, *arch.hidden, 1))}
     if arch.friction:
         s = np.ones(n) if qd_std is None else np.asarray(qd_std, dtype=np.float64)
         vs = np.maximum(VS_INIT_FRACTION * s, 2.0 * VS_FLOOR)
-        params["friction"] = {"beta_v": jnp.zeros(n), "beta_c": jnp.zeros(n),
-                              "rho": jnp.asarray(0.5 * np.log(vs**2 - VS_FLOOR**2)), "u0": jnp.zeros(n)}
+        params["friction"] = {"beta_v": np.zeros(n), "beta_c": np.zeros(n),
+                              "rho": 0.5 * np.log(vs**2 - VS_FLOOR**2), "u0": np.zeros(n)}
     return params
 
 

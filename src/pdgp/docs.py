@@ -118,6 +118,26 @@ RESULTS_NOTES = {
     "greybox.fit.solver_status": "Clarabel's status of the physically consistent estimate",
     "greybox.fit.prior_width": "the relative prior width w of the inertial parameters",
     "greybox.fit.log_evidence": "the log marginal likelihood of the parametric part",
+    "delan": "present only with `delan` (the default; `pdgp.delan.DeLaN`, trained on every training sample, the "
+             "LIP models' friction term): its evaluation is `models.delan`, its tracking `control.delan` and its "
+             "training time `timings.fit_delan`",
+    "delan.fit": "the model's `fit_info_` without its timings; also `batch_size`, `batches_per_epoch`, "
+                 "`stopped_early`, `train_loss_final`, `model`",
+    "delan.fit.n_dataset": "training samples",
+    "delan.fit.n_train": "samples the network was trained on (all but the held-out share)",
+    "delan.fit.n_validation": "held-out samples for early stopping",
+    "delan.fit.epochs": "epochs run (at most `delan_epochs`, or the estimator's default)",
+    "delan.fit.best_epoch": "the epoch whose parameters were kept (lowest validation loss)",
+    "delan.fit.val_loss_best": "the lowest validation loss: with the default weighting the mean over joints of "
+                               "the squared error over the torque variance (a fraction, 0.01 = 1 % nMSE)",
+    "delan.fit.n_parameters": "the networks' (and friction term's) parameters",
+    "delan.settings": "the estimator's settings (`DeLaN.get_params()` but `progress`)",
+    "delan.verify": "the model's `verify()` on `adaptive_probe` configurations in the constraint box; also "
+                    "`inertia_pd_guarantee`, `diagonal_shift`, `probe_seed`, `probe_below_shift`",
+    "delan.verify.inertia_pd_by_construction": "always true: M̂ = D L Lᵀ D + εI ⪰ εI at every q",
+    "delan.verify.probe_size": "configurations probed",
+    "delan.verify.probe_min_eig": "the smallest λ_min(M̂) on the probe [kg·m²] (at least `diagonal_shift`)",
+    "delan.verify.probe_nonpositive": "probed configurations where M̂ is not positive definite (0)",
 }
 
 _TYPE_NAMES = {dict: "object", list: "list", float: "number", int: "integer", str: "string", bool: "boolean"}
