@@ -70,3 +70,9 @@ def test_gp_goals_compare_each_value_with_its_target():
         "gram_5x_published": False, "nll_grad_5x_published": True,
         "latency_one_state_us": True, "peak_memory_mb": False}
     assert out["peak_memory_mb"]["target"] == "< 1024"
+
+
+def test_delan_time_to_target_is_the_first_epoch_at_or_below_it():
+    delan = _load("delan")
+    assert delan.time_to_target([1.0, 2.0, 3.0, 4.0], [0.5, 0.2, 0.05, 0.01], 0.05) == (3.0, 3)
+    assert delan.time_to_target([1.0, 2.0], [0.5, 0.2], 0.05) == (None, None)

@@ -125,7 +125,9 @@ class DeLaN:
     seed : every random draw; progress : print a line every 50 epochs
 
     Fitted attributes: ``params_`` (the parameter pytree, numpy arrays), ``scales_``, ``q_lower_``,
-    ``q_upper_``, ``train_loss_``, ``val_loss_`` (per epoch), ``fit_info_``; ``constraints_`` is {}
+    ``q_upper_``, ``train_loss_``, ``val_loss_`` (per epoch), ``validation_index_`` (the held-out
+    samples), ``loss_weights_`` (w_j of the loss), ``fit_info_`` (``epoch_seconds``: the training
+    wall clock at the end of each epoch, compilation in the first); ``constraints_`` is {}
     (a DeLaN has no constraint points: its M̂ is positive definite by construction).
     """
 
@@ -254,7 +256,7 @@ class DeLaN:
         js = {k: jnp.asarray(v) for k, v in scales.items()}
         Xt, Yt, Xv, Yv, wj = (jnp.asarray(v) for v in (X[tr], Y[tr], X[val], Y[val], w))
         best, best_loss, best_epoch = params, np.inf, 0
-        train_loss, val_loss = [], []
+        train_loss, val_loss, stamps = [], [], []
         t_train = time.perf_counter()
         for e in range(self.max_epochs):
             perm = rng.permutation(tr.size)
@@ -263,6 +265,7 @@ class DeLaN:
             lt, lv = float(lt), float(lv)
             train_loss.append(lt)
             val_loss.append(lv)
+            stamps.append(time.perf_counter() - t_train)
             if lv < best_loss:
                 best, best_loss, best_epoch = params, lv, e + 1
             if self.progress and (e == 0 or (e + 1) % 50 == 0):
@@ -278,15 +281,24 @@ class DeLaN:
         self.q_lower_, self.q_upper_ = a["q"].min(axis=0), a["q"].max(axis=0)
         self.train_loss_ = np.asarray(train_loss, dtype=np.float64)
         self.val_loss_ = np.asarray(val_loss, dtype=np.float64)
+        self.validation_index_ = np.sort(val).astype(np.int64)
         self.constraints_ = {}
         self.fit_info_ = {"model": names.DELAN_MODEL, "n_dataset": int(N), "n_train": int(tr.size),
                           "n_validation": int(n_val), "batch_size": int(B), "batches_per_epoch": int(K),
                           "epochs": len(val_loss), "best_epoch": int(best_epoch),
                           "stopped_early": len(val_loss) < self.max_epochs, "val_loss_best": float(best_loss),
                           "train_loss_final": train_loss[-1], "n_parameters": self.n_parameters,
-                          "train_seconds": seconds, "total_seconds": time.perf_counter() - t0}
+                          "train_seconds": seconds, "epoch_seconds": stamps,
+                          "total_seconds": time.perf_counter() - t0}
         self._build()
         return self
+
+    def loss(self, dataset) -> float:
+        """The training loss on ``dataset``: mean over its samples of Σ_j w_j (τ̂_j − τ_j)² with this
+        fit's weights (``loss_weights_``), so comparable with ``val_loss_``."""
+        a = _check_dataset(dataset)
+        tau = self.predict(a["q"], a["qd"], a["qdd"])
+        return float(np.mean(np.sum(self.loss_weights_ * (tau - a["tau"]) ** 2, axis=1)))
 
     def _build(self):
         self._jparams = jax.tree_util.tree_map(jnp.asarray, self.params_)
@@ -413,7 +425,7 @@ def save_delan(model: DeLaN, path) -> None:
     """One NPZ, no pickle: float64 arrays ``param_000`` … (the parameter pytree's leaves in
     jax.tree_util order: L network's layers {W, b}, V network's, friction {beta_c, beta_v, rho, u0}),
     ``inertia_scale`` (n,), ``potential_scale`` (1,), ``loss_weights`` (n,), ``q_lower``, ``q_upper``,
-    ``train_loss``, ``val_loss``; and ``header`` (uint8 UTF-8 JSON: format, format_version, kind,
+    ``train_loss``, ``val_loss``; int64 ``validation_index`` (the held-out samples); and ``header`` (uint8 UTF-8 JSON: format, format_version, kind,
     n_joints, settings, fit, package_version, data_sha256 over the float arrays)."""
     model._require_fit()
     from pdgp import __version__
@@ -425,6 +437,7 @@ def save_delan(model: DeLaN, path) -> None:
               "n_joints": model.n_joints, "n_param_arrays": len(_leaves(model.params_)), "settings": settings,
               "fit": model.fit_info_, "package_version": __version__, "data_sha256": _checksum(arrays)}
     arrays["header"] = np.frombuffer(json.dumps(header).encode("utf-8"), dtype=np.uint8)
+    arrays["validation_index"] = np.asarray(model.validation_index_, dtype=np.int64)
     write_atomically(Path(path), lambda fh: np.savez(fh, **arrays))
 
 
@@ -469,6 +482,10 @@ def load_delan(path) -> DeLaN:
     model.loss_weights_ = arrays["loss_weights"]
     model.q_lower_, model.q_upper_ = arrays["q_lower"], arrays["q_upper"]
     model.train_loss_, model.val_loss_ = arrays["train_loss"], arrays["val_loss"]
+    vi = raw.get("validation_index")
+    if vi is None or vi.dtype != np.int64 or vi.ndim != 1:
+        raise PdgpError(f"{path}: DeLaN model file lacks an int64 validation_index")
+    model.validation_index_ = vi
     model.fit_info_ = header.get("fit") or {}
     model.constraints_ = {}
     if model.q_lower_.shape != (n,) or model.scales_["inertia"].shape != (n,):
