@@ -5,6 +5,7 @@ arithmetic, is most of the cost (every fit has N_DATA samples, every read-out N_
 the compiled programs are shared)."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -18,9 +19,11 @@ from pdgp.evaluation import energy_balance, nmse_percent
 
 from twolink import TwoLinkArm, make_dataset, sample_states
 
-#: the fixture's settings: a small network, a learning rate above the paper's (the arm's 400
-#: samples make an epoch 4 steps), 150 epochs: about 4 s of training on a 2-core CPU
-SMALL = dict(hidden=(32, 32), batch_size=128, learning_rate=3e-3, max_epochs=150, patience=150)
+#: the fixture's settings: DeLaN's network and batch size (so `pdgp fit --model delan` on the
+#: same data runs the same compiled epoch), a learning rate above the paper's (the arm's 360
+#: training samples are one mini-batch: an epoch is one Adam step), 300 epochs: ~7 s of compilation
+#: and ~5 s of training on a loaded 2-core CPU
+SMALL = dict(learning_rate=3e-3, max_epochs=300, patience=300)
 N_DATA = 400
 N_STATES = 300
 
@@ -55,17 +58,17 @@ def test_inertia_is_positive_definite_at_every_sampled_state(fitted):
 def test_torque_error_on_unseen_states_is_small(fitted, arm, states):
     q, qd, qdd = states
     nmse = nmse_percent(arm.inverse_dynamics(q, qd, qdd), fitted.predict(q, qd, qdd))
-    # measured: 0.37 % and 1.2 % (joints 1, 2; seed 0, 150 epochs). The bound, 10 %, leaves a
-    # factor ~8: a machine whose BLAS rounds differently takes another path through 600 Adam steps,
-    # and a broken torque (a sign, a missing term) gives ~100 %
+    # measured: 0.90 % and 0.94 % (joints 1, 2; seed 0, 300 epochs; 0.12 % and 0.17 % after 600).
+    # The bound, 10 %, leaves a factor ~10: a machine whose BLAS rounds differently takes another
+    # path through 300 Adam steps, and a broken torque (a sign, a missing term) gives ~100 %
     assert np.all(nmse < 10.0), nmse
 
 
 def test_coriolis_conserves_the_models_kinetic_energy(fitted, states):
     q, qd, _ = states
     # pdgp.evaluation.energy_balance: |q̇ᵀĉ − ½ q̇ᵀṀq̇| relative, Ṁ by a central difference of
-    # step 1e-5 (error ~1e-10 relative); measured max 8e-10. An ĉ without the −½∂(q̇ᵀHq̇)/∂q
-    # term gives ~1
+    # step 1e-5 (error ~1e-9 relative); measured max 7e-10 (2e-9 after 600 epochs). An ĉ without
+    # the −½∂(q̇ᵀHq̇)/∂q term gives ~1
     assert energy_balance(fitted, q, qd)["max"] < 1e-7
 
 
@@ -109,6 +112,8 @@ def test_a_modified_file_is_refused(fitted, tmp_path):
 def test_same_seed_same_numbers_other_seed_other_numbers():
     data = make_dataset(N_DATA, seed=1)
     opts = dict(SMALL, max_epochs=3)
+    assert DeLaN(seed=5, **dict(opts, learning_rate=1e-3)).fit(data).val_loss_[-1] != \
+        DeLaN(seed=5, **opts).fit(data).val_loss_[-1]  # the rate reaches the compiled epoch (in its state)
     a, b = DeLaN(seed=5, **opts).fit(data), DeLaN(seed=5, **opts).fit(data)
     q, qd, qdd = sample_states(N_STATES, seed=2)
     assert np.array_equal(a.predict(q, qd, qdd), b.predict(q, qd, qdd))
@@ -126,6 +131,37 @@ def test_same_seed_same_numbers_other_seed_other_numbers():
 def test_bad_settings_raise_a_clear_error(settings, match):
     with pytest.raises(ValueError, match=match):  # PdgpError is a ValueError
         DeLaN(**settings)
+
+
+def test_friction_term_adds_to_the_torque_only(fitted, states, tmp_path):
+    """The friction term beside trained networks (the fixture's, friction coefficients set by hand:
+    no second training, whose compilation would double this file's cost)."""
+    from pdgp.control import model_friction
+    from pdgp.delan_net import init_params
+
+    model = DeLaN(friction="viscous-coulomb", **SMALL)
+    for name in ("scales_", "loss_weights_", "q_lower_", "q_upper_", "train_loss_", "val_loss_", "validation_index_",
+                 "fit_info_"):
+        setattr(model, name, getattr(fitted, name))
+    friction = init_params(replace(fitted.arch, friction=True), 0, qd_std=np.ones(2))["friction"]
+    model.params_ = {**fitted.params_, "friction": {**friction, "beta_v": np.array([0.3, 0.1]),
+                                                     "beta_c": np.array([0.5, 0.2]), "u0": np.array([0.1, -0.2])}}
+    model._build()
+    q, qd, qdd = states
+    assert model.has_friction and model_friction(model) == model.friction
+    M, c, g = model.dynamics(q, qd)
+    f = model.friction(qd)
+    tau = model.predict(q, qd, qdd)
+    assert np.abs(tau - (np.einsum("rij,rj->ri", M, qdd) + c + g + f)).max() <= 1e-12 * max(1.0, np.abs(tau).max())
+    for a, b in zip((M, c, g), fitted.dynamics(q, qd)):  # M̂, ĉ, ĝ are the networks' alone
+        assert np.array_equal(a, b)
+    coeffs = model.friction_coefficients()  # the GP term's weight-space form: f̂ = β_v v + β_c φ_c(v)
+    from pdgp.kernels.friction import friction_torque
+
+    assert np.allclose(np.asarray(friction_torque(coeffs, qd)), f, rtol=0, atol=1e-14)
+    assert np.all(coeffs.v_s > 0) and np.all(np.abs(coeffs.v_0) < coeffs.v_s)
+    model.save(tmp_path / "f.npz")
+    assert np.array_equal(pdgp.load_model(tmp_path / "f.npz").friction(qd), f)
 
 
 def test_no_friction_term_no_friction_read_out(fitted, states):
@@ -156,48 +192,33 @@ def test_bad_data_and_states_raise_a_clear_error(fitted):
 
 # -- the command line: fit, evaluate, verify, control take the model; misuse is exit 2, one line --
 
-def _panda_like(n=40, seed=0):
-    rng = np.random.default_rng(seed)
-    q, qd, qdd = (rng.uniform(-0.5, 0.5, (n, 7)) for _ in range(3))
-    q[:, 3] -= 1.5  # inside the Panda's joint-4 range [-3.07, -0.07]
-    q[:, 5] += 1.5  # and joint 6's [-0.02, 3.75]
-    tau = rng.standard_normal((n, 7))
-    return Dataset(q=q, qd=qd, qdd=qdd, tau=tau, tau_true=tau.copy(), t=np.arange(n) / 100.0,
-                   traj=np.zeros(n, dtype=np.int64))
-
-
 @pytest.fixture(scope="module")
-def cli_files(tmp_path_factory):
+def cli_files(tmp_path_factory, arm, states):
     d = tmp_path_factory.mktemp("delan_cli")
-    save_dataset(d / "data.npz", _panda_like())
+    save_dataset(d / "data.npz", make_dataset(N_DATA, seed=0))  # the fixture's data: its compiled epoch
+    q, qd, qdd = states
+    tau = arm.inverse_dynamics(q, qd, qdd)
+    save_dataset(d / "test.npz", Dataset(q=q, qd=qd, qdd=qdd, tau=tau, tau_true=tau, t=np.arange(N_STATES) * 0.01,
+                                         traj=np.repeat(np.arange(3), N_STATES // 3)))
     return d
 
 
-def test_cli_fit_evaluate_verify_take_the_model(cli_files, capsys):
-    """One 7-joint DeLaN with the friction term (one more compiled network only) through every command."""
-    from pdgp.control import model_friction
-
+def test_cli_fit_evaluate_verify_take_the_model(cli_files, fitted, capsys):
+    """`pdgp fit --model delan`, then `evaluate` and `verify` on the file (`pdgp control` flies a
+    DeLaN in tests/test_reproduce.py: the protocol's control table)."""
     d = cli_files
-    assert main(["fit", "--data", str(d / "data.npz"), "--model", "delan", "--friction", "--steps", "2",
-                 "--out", str(d / "m.npz")]) == 0
-    assert "positive definite by construction" in capsys.readouterr().out
+    assert main(["fit", "--data", str(d / "data.npz"), "--model", "delan", "--steps", "2", "--out", str(d / "m.npz")]) == 0
+    out = capsys.readouterr().out
+    assert "2 epochs" in out and "positive definite by construction" in out
     model = pdgp.load_model(d / "m.npz")
-    data = _panda_like()
-    assert model.has_friction and model_friction(model) == model.friction
-    M, c, g = model.dynamics(data.q, data.qd)
-    f = model.friction(data.qd)  # the friction term adds to τ̂ only, not to M̂, ĉ, ĝ
-    tau = model.predict(data.q, data.qd, data.qdd)
-    assert np.abs(tau - (np.einsum("rij,rj->ri", M, data.qdd) + c + g + f)).max() <= 1e-12 * max(1.0, np.abs(tau).max())
-    coeffs = model.friction_coefficients()
-    assert all(np.shape(x) == (7,) for x in coeffs) and np.all(coeffs.v_s > 0)
-    assert main(["evaluate", "--model", str(d / "m.npz"), "--data", str(d / "data.npz"), "--json", str(d / "e.json")]) == 0
+    assert model.fit_info_["n_dataset"] == N_DATA and model.get_params()["max_epochs"] == 2
+    assert main(["evaluate", "--model", str(d / "m.npz"), "--data", str(d / "test.npz"), "--json", str(d / "e.json")]) == 0
     result = json.loads((d / "e.json").read_text())
-    assert result["min_eig"]["fraction_nonpositive"] == 0.0 and result["energy_balance"]["max"] < 1e-6
+    assert result["min_eig"]["fraction_nonpositive"] == 0.0 and result["energy_balance"]["max"] < 1e-7
     capsys.readouterr()
-    assert main(["verify", "--model", str(d / "m.npz"), "--probe", "40", "--json"]) == 0  # evaluate's shape
+    assert main(["verify", "--model", str(d / "m.npz"), "--probe", str(N_STATES), "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["inertia_pd_by_construction"] is True and report["probe_nonpositive"] == 0
-    # `pdgp control` flies a DeLaN in tests/test_reproduce.py (the protocol's control table)
 
 
 @pytest.mark.parametrize("extra", [["--subset", "20"], ["--constraints", "train"], ["--sparse"],

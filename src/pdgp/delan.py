@@ -249,8 +249,8 @@ class DeLaN:
         w = (1.0 / n) / np.where(var > 0, var, 1.0) if self.loss_weighting == "std" else np.ones(n)
         arch = net.Arch(n, self.hidden, self.activation, self.diagonal_shift, self.friction_term != "none")
         params = jax.tree_util.tree_map(jnp.asarray, net.init_params(arch, self.seed, qd_std=np.std(a["qd"][tr], axis=0)))
-        init, epoch = net.epoch_program(arch, self.learning_rate, self.weight_decay)
-        state = init(params)
+        epoch = net.epoch_program(arch)
+        state = net.optimizer(self.learning_rate, self.weight_decay).init(params)
         B = min(self.batch_size, tr.size)
         K = -(-tr.size // B)  # batches per epoch: every training sample once, the last batch topped up
         js = {k: jnp.asarray(v) for k, v in scales.items()}

@@ -199,15 +199,18 @@ def loss(arch: Arch, params, scales, X, Y, weights):
 
 def optimizer(learning_rate: float, weight_decay: float):
     """The reference implementation's optimiser: Adam (AMSGrad variant) with L2 weight decay added
-    to the gradient (torch.optim.Adam(weight_decay=…, amsgrad=True))."""
-    return optax.chain(optax.add_decayed_weights(weight_decay), optax.amsgrad(learning_rate))
+    to the gradient (torch.optim.Adam(weight_decay=…, amsgrad=True)). Both rates live in the
+    optimiser's state (optax.inject_hyperparams), so one compiled epoch serves every value."""
+    return optax.chain(optax.inject_hyperparams(optax.add_decayed_weights)(weight_decay=weight_decay),
+                       optax.inject_hyperparams(optax.amsgrad)(learning_rate=learning_rate))
 
 
 @functools.lru_cache(maxsize=16)
-def epoch_program(arch: Arch, learning_rate: float, weight_decay: float):
-    """(init(params) → optimiser state, epoch(params, state, scales, X, Y, w, batches (K, B), X_val,
-    Y_val) → (params, state, mean training loss, validation loss)), compiled once per setting."""
-    opt = optimizer(learning_rate, weight_decay)
+def epoch_program(arch: Arch):
+    """epoch(params, opt state, scales, X, Y, w, batches (K, B), X_val, Y_val) → (params, state, mean
+    training loss, validation loss), compiled once per architecture and shapes; the optimiser's
+    state comes from ``optimizer(lr, wd).init(params)`` (the rates are in it)."""
+    opt = optimizer(1.0, 0.0)  # its update reads the rates from the state
     value_and_grad = jax.value_and_grad(lambda p, s, X, Y, w: loss(arch, p, s, X, Y, w))
 
     @jax.jit
@@ -221,7 +224,7 @@ def epoch_program(arch: Arch, learning_rate: float, weight_decay: float):
         (params, state), values = jax.lax.scan(step, (params, state), batches)
         return params, state, jnp.mean(values), loss(arch, params, scales, X_val, Y_val, w)
 
-    return opt.init, epoch
+    return epoch
 
 
 __all__ = [
