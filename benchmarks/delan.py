@@ -1,19 +1,19 @@
 """DeLaN beside LIP in the same run: training time to a stated validation loss, one-state M̂ + ĉ + ĝ time.
 
-    python benchmarks/delan.py [--data DIR] [--json OUT] [--repeats 3] [--epochs E] [--target 0.05]
+    python benchmarks/delan.py [--data DIR] [--json OUT] [--repeats 3] [--epochs E] [--targets 0.5 0.1 0.05]
 
 On the default Panda data (``--data``, simulated if missing: 5 000 training samples, one
 trajectory). Validation loss (both models, the same samples, the same unit): DeLaN's held-out
 share of the training set (pdgp.delan.DeLaN.validation_index_), the loss mean_samples Σ_j w_j
 (τ̂_j − τ_j)² with DeLaN's weights w_j = 1 / (n var τ_j), i.e. the mean over joints of the nMSE as
 a fraction (0.05 = 5 %). DeLaN (pdgp.delan defaults, ``--epochs`` its budget) trains on the rest;
-its time to the target is the wall clock at the end of the first epoch whose validation loss is ≤
-``--target`` (compilation included, in the first epoch). LIP (pdgp.model.GPInverseDynamics
+its time to a target is the wall clock at the end of the first epoch whose validation loss is ≤
+it (compilation included, in the first epoch), for each of ``--targets``. LIP (pdgp.model.GPInverseDynamics
 defaults: the 250 most informative of the same rest, ``--lip-steps`` L-BFGS iterations, by default
 the protocol's 100) reaches
-the target in its whole fit time if its validation loss is ≤ the target, else not. Each training is
-repeated ``--repeats`` times (same seed: the same numbers, only the clock varies) and the times are
-medians. One state: ``dynamics(q, q̇)`` of each model, median of 100 calls per round, rounds
+a target in its whole fit time if its validation loss is ≤ the target, else not. Each training is
+repeated ``--repeats`` times (LIP: ``--lip-repeats``; same seed: the same numbers, only the clock
+varies) and the times are medians; LIP's time includes choosing its subset. One state: ``dynamics(q, q̇)`` of each model, median of 100 calls per round, rounds
 alternating. Also each model's test-set nMSE (median over the test trajectories, per joint).
 The run exits 1 when a DeLaN check fails (M̂ not positive definite at a test state, or the
 Euler–Lagrange torque unequal to M̂q̈ + ĉ + ĝ beyond 1e-10 relative).
@@ -63,13 +63,15 @@ def main(argv=None) -> int:
     ap.add_argument("--data", default="benchmarks/results/data")
     ap.add_argument("--json", default=None)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--lip-repeats", type=int, default=None, help="LIP fits to time (default: --repeats)")
     ap.add_argument("--epochs", type=int, default=DELAN_MAX_EPOCHS, help="DeLaN's epoch budget")
     ap.add_argument("--lip-steps", type=int, default=ReproduceConfig().train_steps,
                     help="LIP's L-BFGS iterations (default: the protocol's, pdgp reproduce)")
-    ap.add_argument("--target", type=float, default=0.05, help="validation loss to reach (mean nMSE over joints, fraction)")
+    ap.add_argument("--targets", type=float, nargs="+", default=[0.5, 0.1, 0.05],
+                    help="validation losses to reach (mean nMSE over joints, fraction)")
     args = ap.parse_args(argv)
-    if args.repeats < 1 or args.epochs < 1 or not args.target > 0:
-        ap.error("--repeats and --epochs must be positive, --target > 0")
+    if args.repeats < 1 or args.epochs < 1 or not all(t > 0 for t in args.targets):
+        ap.error("--repeats and --epochs must be positive, every target > 0")
 
     import jax
 
@@ -80,8 +82,8 @@ def main(argv=None) -> int:
 
     train, test = _load_train(Path(args.data))
     res = {"device": str(jax.devices()[0]), "affinity": len(os.sched_getaffinity(0)), "n_dataset": len(train),
-           "target_val_loss": args.target, "epochs_budget": args.epochs, "lip_steps": args.lip_steps,
-           "repeats": args.repeats}
+           "targets_val_loss": args.targets, "epochs_budget": args.epochs, "lip_steps": args.lip_steps,
+           "repeats": args.repeats, "lip_repeats": args.repeats if args.lip_repeats is None else args.lip_repeats}
 
     delan_runs = []
     for _ in range(args.repeats):
@@ -89,16 +91,18 @@ def main(argv=None) -> int:
         delan = pdgp.DeLaN(max_epochs=args.epochs, seed=0).fit(train)
         wall = time.perf_counter() - t
         info = delan.fit_info_
-        reach, epoch = time_to_target(info["epoch_seconds"], delan.val_loss_, args.target)
-        delan_runs.append({"fit_s": wall, "train_s": info["train_seconds"], "first_epoch_s": info["epoch_seconds"][0],
-                           "to_target_s": reach, "to_target_epoch": epoch, "epochs": info["epochs"],
-                           "val_loss_best": info["val_loss_best"]})
+        run = {"fit_s": wall, "train_s": info["train_seconds"], "first_epoch_s": info["epoch_seconds"][0],
+               "epochs": info["epochs"], "val_loss_best": info["val_loss_best"]}
+        for target in args.targets:
+            run[f"to_{target:g}_s"], run[f"to_{target:g}_epoch"] = time_to_target(info["epoch_seconds"],
+                                                                                  delan.val_loss_, target)
+        delan_runs.append(run)
     val = delan.validation_index_
     rest = np.setdiff1d(np.arange(len(train)), val)
     val_set = train.subset(val)
 
     lip_runs = []
-    for _ in range(args.repeats):
+    for _ in range(args.repeats if args.lip_repeats is None else max(1, args.lip_repeats)):
         t = time.perf_counter()
         lip = pdgp.GPInverseDynamics("lip", n_steps=args.lip_steps, progress=False).fit(train.subset(rest),
                                                                                         subset=DEFAULT_SUBSET)
@@ -107,17 +111,23 @@ def main(argv=None) -> int:
     lip_val = float(np.mean(np.sum(delan.loss_weights_ * (tau_lip - val_set.tau) ** 2, axis=1)))
     for r in lip_runs:
         r["val_loss"] = lip_val
-        r["to_target_s"] = r["fit_s"] if lip_val <= args.target else None
+        for target in args.targets:
+            r[f"to_{target:g}_s"] = r["fit_s"] if lip_val <= target else None
 
     def med(runs, key):
         vals = [r[key] for r in runs if r[key] is not None]
         return float(np.median(vals)) if len(vals) == len(runs) else None
 
-    res["delan"] = {"runs": delan_runs, "fit_s": med(delan_runs, "fit_s"), "to_target_s": med(delan_runs, "to_target_s"),
-                    "to_target_epoch": delan_runs[-1]["to_target_epoch"], "epochs": delan_runs[-1]["epochs"],
+    res["delan"] = {"runs": delan_runs, "fit_s": med(delan_runs, "fit_s"), "epochs": delan_runs[-1]["epochs"],
                     "val_loss_best": delan_runs[-1]["val_loss_best"], "n_train": int(delan.fit_info_["n_train"])}
-    res["lip"] = {"runs": lip_runs, "fit_s": med(lip_runs, "fit_s"), "to_target_s": med(lip_runs, "to_target_s"),
-                  "val_loss": lip_val, "n_subset": int(lip.X_train_.shape[0])}
+    res["lip"] = {"runs": lip_runs, "fit_s": med(lip_runs, "fit_s"), "val_loss": lip_val,
+                  "n_subset": int(lip.X_train_.shape[0])}
+    for target in args.targets:
+        key = f"to_{target:g}_s"
+        res["delan"][key], res["lip"][key] = med(delan_runs, key), med(lip_runs, key)
+        res["delan"][f"to_{target:g}_epoch"] = delan_runs[-1][f"to_{target:g}_epoch"]
+        d_s, l_s = res["delan"][key], res["lip"][key]
+        res[f"ratio_to_{target:g}_delan_over_lip"] = d_s / l_s if d_s and l_s else None
 
     src = test if test is not None else val_set
     q, qd, qdd = (np.asarray(a[:1000]) for a in (src.q, src.qd, src.qdd))
@@ -135,8 +145,6 @@ def main(argv=None) -> int:
             tau = np.asarray(m.predict(test.q, test.qd, test.qdd))
             per = [nmse_percent(test.tau_true[test.traj == t], tau[test.traj == t]) for t in np.unique(test.traj)]
             res[k]["test_nmse_percent"] = np.nanmedian(per, axis=0).tolist()
-    res["ratio_to_target_delan_over_lip"] = (res["delan"]["to_target_s"] / res["lip"]["to_target_s"]
-                                             if res["delan"]["to_target_s"] and res["lip"]["to_target_s"] else None)
     res["ratio_fit_delan_over_lip"] = res["delan"]["fit_s"] / res["lip"]["fit_s"]
     res["ratio_one_state_delan_over_lip"] = res["delan"]["one_state_us"] / res["lip"]["one_state_us"]
 
@@ -149,15 +157,18 @@ def main(argv=None) -> int:
 
     d, lp = res["delan"], res["lip"]
     print(f"device: {res['device']}, {res['affinity']} usable CPU cores; {res['n_dataset']} training samples; "
-          f"target validation loss {args.target:g} (mean nMSE over joints, fraction); medians of {args.repeats} runs")
-    print(f"{'model':<8} {'samples':>8} {'fit':>9} {'to target':>12} {'val loss':>9} {'one state M̂ĉĝ':>15}")
-    print(f"{'delan':<8} {d['n_train']:>8} {d['fit_s']:>7.1f} s {_fmt_s(d['to_target_s']):>12} {d['val_loss_best']:>9.4g} "
-          f"{d['one_state_us']:>12.0f} µs   ({d['epochs']} epochs, target at epoch {d['to_target_epoch']})")
-    print(f"{'lip':<8} {lp['n_subset']:>8} {lp['fit_s']:>7.1f} s {_fmt_s(lp['to_target_s']):>12} {lp['val_loss']:>9.4g} "
-          f"{lp['one_state_us']:>12.0f} µs")
-    r = res["ratio_to_target_delan_over_lip"]
-    print(f"delan / lip: fit {res['ratio_fit_delan_over_lip']:.2f}×, to target "
-          f"{'—' if r is None else f'{r:.2f}×'}, one state {res['ratio_one_state_delan_over_lip']:.2f}× (same run)")
+          f"validation loss = mean nMSE over joints (fraction); medians of {args.repeats} runs")
+    heads = " ".join(f"{'to ' + format(t, 'g'):>12}" for t in args.targets)
+    print(f"{'model':<6} {'samples':>7} {'fit':>9} {heads} {'val loss':>9} {'one state M̂ĉĝ':>15}")
+    for k, m, size, loss in (("delan", d, d["n_train"], d["val_loss_best"]), ("lip", lp, lp["n_subset"], lp["val_loss"])):
+        cells = " ".join(f"{_fmt_s(m[f'to_{t:g}_s']):>12}" for t in args.targets)
+        print(f"{k:<6} {size:>7} {m['fit_s']:>7.1f} s {cells} {loss:>9.4g} {m['one_state_us']:>12.0f} µs")
+    print(f"delan: {d['epochs']} epochs; targets reached at epochs "
+          + ", ".join(f"{t:g}: {d[f'to_{t:g}_epoch']}" for t in args.targets))
+    ratios = ", ".join(f"to {t:g} " + ("—" if res[f"ratio_to_{t:g}_delan_over_lip"] is None
+                                       else f"{res[f'ratio_to_{t:g}_delan_over_lip']:.2f}×") for t in args.targets)
+    print(f"delan / lip (same run): fit {res['ratio_fit_delan_over_lip']:.2f}×, {ratios}, one state "
+          f"{res['ratio_one_state_delan_over_lip']:.2f}×")
     if test is not None:
         for k in ("delan", "lip"):
             print(f"test nMSE % {k:<6}" + " ".join(f"{v:8.3g}" for v in res[k]["test_nmse_percent"]))
