@@ -180,6 +180,11 @@ def test_cli_passes_robot_and_margin_to_the_protocol(captured_protocol, monkeypa
     assert seen["config"].subset == 500 and seen["config"].control_omega == 5.0
     assert main(["reproduce", "--quick", "--out", str(tmp_path)]) == 0
     assert seen["config"].subset == 80  # quick mode's own size unless --subset says otherwise
+    assert seen["config"].delan and seen["config"].delan_epochs == 10
+    assert main(["reproduce", "--quick", "--out", str(tmp_path), "--delan-epochs", "3"]) == 0
+    assert seen["config"].delan_epochs == 3
+    assert main(["reproduce", "--out", str(tmp_path), "--no-delan"]) == 0
+    assert not seen["config"].delan and seen["config"].delan_epochs is None
     assert seen["config"].kernel == "lip"
     assert main(["reproduce", "--quick", "--out", str(tmp_path), "--kernel", "lip-chain"]) == 0
     assert seen["config"].kernel == "lip-chain"

@@ -455,7 +455,10 @@ def cmd_reproduce(args) -> int:
 
     make = ReproduceConfig.quick_mode if args.quick else ReproduceConfig.full
     # unset options keep ReproduceConfig's (or quick mode's) values
-    overrides = {k: v for k, v in (("subset", args.subset), ("control_omega", args.omega)) if v is not None}
+    overrides = {k: v for k, v in (("subset", args.subset), ("control_omega", args.omega),
+                                   ("delan_epochs", args.delan_epochs)) if v is not None}
+    if args.no_delan:
+        overrides["delan"] = False
     config = make(seed=args.seed, jobs=args.jobs, robot=args.robot, margin=args.margin, n_train=args.n_train,
                   kernel=args.kernel, known_noise=args.known_noise, constraint_box=args.constraint_box,
                   holdout_noise=args.holdout_noise, robot_friction=args.friction, friction_term=args.friction_term,
@@ -690,6 +693,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sparse-steps", type=_nonnegative_int, default=None,
                    help="with --sparse: L-BFGS steps on the variational bound after the exact fit on the inducing "
                         "set (default: the estimator's)")
+    from pdgp.experiments import QUICK_DELAN_EPOCHS
+
+    p.add_argument("--delan-epochs", type=_positive_int, default=None,
+                   help=f"epoch budget of the {names.DELAN_MODEL} row (Deep Lagrangian Networks on every training "
+                        f"sample; default {names.DELAN_MAX_EPOCHS}, {QUICK_DELAN_EPOCHS} with --quick)")
+    p.add_argument("--no-delan", action="store_true", help=f"leave the {names.DELAN_MODEL} row out")
     p.set_defaults(func=cmd_reproduce)
 
     return parser

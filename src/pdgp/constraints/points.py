@@ -384,7 +384,8 @@ def verify_model(model, probe: int = 100_000, seed: int = 0, chunk: int = 4096, 
 
     The box is ``box`` (lower, upper) when given, else the one the model's constraints were
     placed in (``constraints_["box"]``), else its training range. Uses ``model.inertia(q)``
-    (Q, n, n). Returns a JSON-serialisable dict.
+    (Q, n, n). Returns a JSON-serialisable dict; a model whose class declares
+    ``inertia_pd_by_construction = True`` (pdgp.delan.DeLaN) gets that key in it too.
     """
     if not isinstance(probe, (int, np.integer)) or probe <= 0:
         raise PdgpError(f"probe: expected a positive integer, got {probe!r}")
