@@ -412,7 +412,8 @@ def verify_model(model, probe: int = 100_000, seed: int = 0, chunk: int = 4096, 
 
     The box is ``box`` (lower, upper) when given, else the one the model's constraints were
     placed in (``constraints_["box"]``), else its training range. Uses ``model.inertia(q)``
-    (Q, n, n). Returns a JSON-serialisable dict.
+    (Q, n, n). Returns a JSON-serialisable dict; a model whose class declares
+    ``inertia_pd_by_construction = True`` (pdgp.delan.DeLaN) gets that key in it too.
     """
     if not isinstance(probe, (int, np.integer)) or probe <= 0:
         raise PdgpError(f"probe: expected a positive integer, got {probe!r}")
@@ -436,6 +437,8 @@ def verify_model(model, probe: int = 100_000, seed: int = 0, chunk: int = 4096, 
         "margin": margin,
         "constrained": bool(info),
     }
+    if getattr(model, "inertia_pd_by_construction", None) is True:  # e.g. pdgp.delan.DeLaN: M̂ ⪰ εI at every q
+        report["inertia_pd_by_construction"] = True
     q_points = info.get("q_points")
     if q_points:
         cvals = probe_min_eigs(None, None, np.asarray(q_points, dtype=float), chunk, inertia=model.inertia)
