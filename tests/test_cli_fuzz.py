@@ -277,7 +277,7 @@ def test_fit_adaptive_reports_its_probe(files, tmp_path, capsys):
     assert main(args) == 0
     report = load_model(out).constraints_["adaptive"]
     assert report["rounds"] <= 2 and report["probe_size"] <= 500
-    verdict = "passed" if report["passed"] else "did NOT pass"
+    verdict = "passed" if report["passed"] else f"did NOT pass (stopped: {report['stop_reason']})"
     assert f"adaptive placement {verdict} its probe: {report['rounds']} rounds" in capsys.readouterr().out
 
 

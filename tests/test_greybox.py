@@ -65,9 +65,10 @@ def test_true_prior_with_a_tight_width_reproduces_the_simulator(robot):
     assert _rel(c, robot.coriolis(test.q, test.qd)) < 2e-3
     assert _rel(g, robot.gravity(test.q)) < 1e-3
     assert _rel(gb.predict(test.q, test.qd, test.qdd), test.tau_true) < 1e-3
-    # predict is exactly M̂ q̈ + ĉ + ĝ + f̂ (the controller's torque)
+    # predict is exactly M̂ q̈ + ĉ + ĝ + f̂ + r̂_v (the controller's torque, residual fed forward)
     np.testing.assert_allclose(gb.predict(test.q, test.qd, test.qdd),
-                               np.einsum("qij,qj->qi", M, test.qdd) + c + g + gb.friction(test.qd), atol=1e-9)
+                               np.einsum("qij,qj->qi", M, test.qdd) + c + g + gb.friction(test.qd)
+                               + gb.residual_torque(test.q, test.qd), atol=1e-9)
     # a consistent prior and data that agree: the LMIs are inactive, constrained = unconstrained
     np.testing.assert_allclose(gb.pi_, gb.pi_unconstrained_, rtol=1e-5, atol=1e-7)
 

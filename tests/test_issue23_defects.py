@@ -84,4 +84,4 @@ def test_defect4_every_name_has_one_source():
     parser = cli.build_parser()
     fit = parser._subparsers._group_actions[0].choices["fit"]
     choices = {a.dest: a.choices for a in fit._actions if a.choices}
-    assert tuple(choices["model"]) == registry.KERNELS and tuple(choices["solver"]) == names.SOLVERS
+    assert tuple(choices["model"]) == (*registry.KERNELS, names.DELAN_MODEL) and tuple(choices["solver"]) == names.SOLVERS

@@ -257,12 +257,23 @@ def test_energy_balance_is_sound_at_rest(pipeline):
         coriolis = staticmethod(robot.coriolis)
 
     data = pdgp.load_dataset(d / "data" / "train.npz")
-    greybox = GreyBoxInverseDynamics(robot_arg, residual="none").fit(data, subset=20)
-    for model in (Arm, greybox):
+    greyboxes = [GreyBoxInverseDynamics(robot_arg, residual=r, friction_features=f, residual_steps=10,
+                                        progress=False).fit(data, subset=20)
+                 for r, f in (("none", False), ("rbf", False), ("rbf", True))]
+    for model in [Arm] + greyboxes:
         balance = energy_balance(model, q, qd)
         assert balance["n_at_rest"] == resting
         # central difference of M̂ (relative error ~1e-9) and float64 round-off: far below 1e-6
         assert balance["max"] <= 1e-6, (model, balance)
+    # the RBF residual's velocity part is its own term, not in ĉ: τ̂ = M̂q̈ + ĉ + ĝ + f̂ + r̂_v
+    qdd = np.gradient(qd, 0.01, axis=0)
+    for gb in greyboxes:
+        M, c, g = gb.dynamics(q, qd)
+        parts = np.einsum("bij,bj->bi", M, qdd) + c + g + gb.friction(qd) + gb.residual_torque(q, qd)
+        tau = gb.predict(q, qd, qdd)
+        np.testing.assert_allclose(parts, tau, rtol=0, atol=1e-9 * np.abs(tau).max())
+        assert gb.has_residual == (gb.residual_Z_.shape[0] > 0)
+    assert np.abs(greyboxes[1].residual_torque(q, qd)).max() > 0 and not np.any(greyboxes[0].residual_torque(q, qd))
 
 
 def test_every_robot_option_takes_a_urdf_path():

@@ -474,6 +474,7 @@ def cmd_control(args) -> int:
     from pdgp.control import (
         ControlConfig,
         model_friction,
+        model_residual,
         run_feedback_linearisation,
         summarise,
         true_dynamics,
@@ -486,18 +487,18 @@ def cmd_control(args) -> int:
     robot = load_robot(args.robot, friction=args.friction)
     data = load_dataset(args.data, n_joints=robot.n_joints)
     if args.model == "true":
-        dynamics, friction = true_dynamics(robot), true_friction(robot)
+        dynamics, friction, residual = true_dynamics(robot), true_friction(robot), None
     else:
         from pdgp.model import load_model
 
         model = load_model(args.model)
-        dynamics, friction = model.dynamics, model_friction(model)
+        dynamics, friction, residual = model.dynamics, model_friction(model), model_residual(model)
     refs = [d for _, d in data.trajectories()]
     if args.seconds is not None:
         refs = [d.subset(d.t - d.t[0] < args.seconds - 1e-9) for d in refs]
     omega = {} if args.omega is None else {"omega": args.omega}
     config = ControlConfig.from_bandwidth(n_joints=robot.n_joints, **omega)
-    summary = summarise(run_feedback_linearisation(dynamics, robot, refs, config, friction=friction))
+    summary = summarise(run_feedback_linearisation(dynamics, robot, refs, config, friction=friction, residual=residual))
     if args.json:
         _write_json_atomic(args.json, summary)
     print(f"{args.model}: tracked {summary['succeeded']}/{summary['total']} references; median |e| "

@@ -111,6 +111,14 @@ def model_friction(model):
     return getattr(model, "friction", None)
 
 
+def model_residual(model):
+    """A model's velocity-dependent residual feed-forward r̂(q, q̇) (the grey box's `residual_torque`),
+    or None when it has none."""
+    if not getattr(model, "has_residual", False):
+        return None
+    return getattr(model, "residual_torque", None)
+
+
 def _reference_arrays(references):
     """references: an iterable of Dataset-like objects with t, q, qd, qdd of equal length."""
     refs = list(references)
@@ -135,13 +143,16 @@ def run_feedback_linearisation(
     progress: bool = True,
     label: str = "control",
     friction=None,
+    residual=None,
 ) -> list[ControlRun]:
     """Track every reference with τ = M̂ a + ĉ + ĝ; one ControlRun per reference, failures included.
 
     `dynamics(q (B, n), qd (B, n)) -> (M (B, n, n), c (B, n), g (B, n))`, e.g. a fitted model's
     `dynamics` or `true_dynamics(robot)`. The references' sampling must match `control_rate`.
     `friction(qd (B, n)) -> f̂ (B, n)`, when given, is added to τ as feed-forward (e.g.
-    `model_friction(model)` or `true_friction(robot)`); None adds nothing.
+    `model_friction(model)` or `true_friction(robot)`); None adds nothing. `residual(q (B, n),
+    qd (B, n)) -> r̂ (B, n)`, when given, is added likewise (`model_residual(model)`: a grey box's
+    velocity-dependent residual, which its ĉ leaves out).
     """
     t, q_ref, qd_ref, qdd_ref = _reference_arrays(references)
     n_traj, n_ticks, n = q_ref.shape
@@ -205,6 +216,8 @@ def run_feedback_linearisation(
                 tau = np.einsum("bij,bj->bi", m, a) + c + g
                 if friction is not None:
                     tau = tau + np.asarray(friction(qd_all), dtype=float)[active]
+                if residual is not None:
+                    tau = tau + np.asarray(residual(q_all, qd_all), dtype=float)[active]
                 if np.all(np.isfinite(m)):
                     min_eig[active, tick] = np.linalg.eigvalsh(0.5 * (m + np.swapaxes(m, 1, 2)))[:, 0]
             except (FloatingPointError, np.linalg.LinAlgError):

@@ -835,15 +835,31 @@ class GreyBoxInverseDynamics:
         return self._out(out, single)
 
     def coriolis(self, q, qd) -> np.ndarray:
-        """ĉ(q, q̇) = c(q, q̇; π̂) + r̂(q, q̇) − r̂(q, 0)."""
+        """ĉ(q, q̇) = c(q, q̇; π̂) (+ ĉ_LIP with residual "lip"): the conservative Coriolis and
+        centrifugal term, q̇ᵀ(dM̂/dt − 2Ĉ)q̇ = 0. The residual's velocity part is `residual_torque`."""
         return self.dynamics(q, qd)[1]
 
+    def residual_torque(self, q, qd) -> np.ndarray:
+        """r̂(q, q̇) − r̂(q, 0): the RBF residual's velocity-dependent part, no Coriolis force (on a
+        log without friction features it absorbs joint friction). τ̂ = M̂q̈ + ĉ + ĝ + f̂ + this; the
+        controller feeds it forward as it does `friction` (`pdgp.control.model_residual`). Zeros
+        for residual "none" and "lip"."""
+        (q, qd), single = self._states(q=q, qd=qd)
+        return self._out(self._residual(q, qd) - self._residual(q, np.zeros_like(q)), single)
+
+    @property
+    def has_residual(self) -> bool:
+        """Whether `residual_torque` can be non-zero (a fitted RBF residual)."""
+        return self.residual_Z_.shape[0] > 0
+
     def dynamics(self, q, qd):
-        """(M̂, ĉ, ĝ); a single state (n,) gives unbatched shapes."""
+        """(M̂, ĉ, ĝ) with ĉ conservative (see `coriolis`; the residual's velocity part is
+        `residual_torque`); a single state (n,) gives unbatched shapes."""
         (q, qd), single = self._states(q=q, qd=qd)
         z = np.zeros_like(q)
-        g = self._rnea(q, z, z) + self._residual(q, z)
-        c = self._rnea(q, qd, z) + self._residual(q, qd) - g
+        g0 = self._rnea(q, z, z)
+        g = g0 + self._residual(q, z)
+        c = self._rnea(q, qd, z) - g0
         if self._lip is not None:
             _, c_l, g_l = self._lip.dynamics(q, qd)
             g, c = g + np.asarray(g_l), c + np.asarray(c_l)
