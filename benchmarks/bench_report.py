@@ -1,7 +1,19 @@
 """The closing lines every benchmark shares: report failed correctness checks, write the JSON."""
 
 import json
+import statistics
+import time
 from pathlib import Path
+
+
+def median_time(fn, reps: int) -> float:
+    """Median wall-clock seconds of ``reps`` calls of ``fn()``."""
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return float(statistics.median(ts))
 
 
 def finish(res: dict, checks: dict, json_path) -> int:

@@ -31,7 +31,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_report import finish  # noqa: E402
+from bench_report import finish, median_time as _median  # noqa: E402
 
 
 def time_to_target(seconds, losses, target):
@@ -40,15 +40,6 @@ def time_to_target(seconds, losses, target):
         if v <= target:
             return float(t), k + 1
     return None, None
-
-
-def _median(fn, reps):
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts))
 
 
 def _fmt_s(x):

@@ -22,16 +22,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_report import finish  # noqa: E402
-
-
-def _median(fn, reps):
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts))
+from bench_report import finish, median_time as _median  # noqa: E402
 
 
 def main(argv=None) -> int:

@@ -471,15 +471,7 @@ def cmd_verify(args) -> int:
 
 
 def cmd_control(args) -> int:
-    from pdgp.control import (
-        ControlConfig,
-        model_friction,
-        model_residual,
-        run_feedback_linearisation,
-        summarise,
-        true_dynamics,
-        true_friction,
-    )
+    from pdgp.control import ControlConfig, controller_terms, run_feedback_linearisation, summarise
     from pdgp.data import load_dataset
     from pdgp.robot import load_robot
 
@@ -487,12 +479,12 @@ def cmd_control(args) -> int:
     robot = load_robot(args.robot, friction=args.friction)
     data = load_dataset(args.data, n_joints=robot.n_joints)
     if args.model == "true":
-        dynamics, friction, residual = true_dynamics(robot), true_friction(robot), None
+        model = None
     else:
         from pdgp.model import load_model
 
         model = load_model(args.model)
-        dynamics, friction, residual = model.dynamics, model_friction(model), model_residual(model)
+    dynamics, friction, residual = controller_terms(model, robot)
     refs = [d for _, d in data.trajectories()]
     if args.seconds is not None:
         refs = [d.subset(d.t - d.t[0] < args.seconds - 1e-9) for d in refs]

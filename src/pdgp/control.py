@@ -119,6 +119,14 @@ def model_residual(model):
     return getattr(model, "residual_torque", None)
 
 
+def controller_terms(model, robot):
+    """(dynamics, friction, residual): the hooks `run_feedback_linearisation` takes for a fitted
+    model, or for the robot's own dynamics and friction when ``model`` is None."""
+    if model is None:
+        return true_dynamics(robot), true_friction(robot), None
+    return model.dynamics, model_friction(model), model_residual(model)
+
+
 def _reference_arrays(references):
     """references: an iterable of Dataset-like objects with t, q, qd, qdd of equal length."""
     refs = list(references)

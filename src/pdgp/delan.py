@@ -45,7 +45,6 @@ import hashlib
 import inspect
 import json
 import time
-import zipfile
 from pathlib import Path
 
 import jax
@@ -54,7 +53,7 @@ import numpy as np
 
 from pdgp import delan_net as net, names
 from pdgp.errors import PdgpError
-from pdgp.model_io import DELAN_FORMAT_NAME
+from pdgp.model_io import DELAN_FORMAT_NAME, read_archive
 from pdgp.posterior import as_states, same_rows
 
 FORMAT_NAME = DELAN_FORMAT_NAME
@@ -444,15 +443,8 @@ def save_delan(model: DeLaN, path) -> None:
 def load_delan(path) -> DeLaN:
     """Read a file written by :func:`save_delan`; predictions are bit-identical."""
     path = Path(path)
-    if not path.is_file():
-        raise PdgpError(f"model file {path} does not exist")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            raw = {k: np.array(z[k]) for k in z.files}
-        header = json.loads(raw["header"].astype(np.uint8).tobytes().decode("utf-8"))
-    except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError, UnicodeDecodeError) as exc:
-        raise PdgpError(f"{path} is not a readable pdgp DeLaN model file: {exc}") from None
-    if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
+    header, raw = read_archive(path)
+    if header.get("format") != FORMAT_NAME:
         raise PdgpError(f"{path} is not a pdgp DeLaN model file")
     if header.get("format_version") != FORMAT_VERSION:
         raise PdgpError(f"{path}: DeLaN format version {header.get('format_version')!r}; this pdgp reads {FORMAT_VERSION}")

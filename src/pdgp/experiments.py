@@ -558,25 +558,15 @@ def _fit_delan(config: ReproduceConfig, train, box, log):
 
 def _control_job(job, progress: bool = False):
     """One model's control experiment; a module-level function so a spawned worker can run it."""
-    from pdgp.control import (
-        model_friction,
-        model_residual,
-        run_feedback_linearisation,
-        summarise,
-        true_dynamics,
-        true_friction,
-    )
+    from pdgp.control import controller_terms, run_feedback_linearisation, summarise
     from pdgp.data import load_dataset
     from pdgp.model import load_model
     from pdgp.robot import load_robot
 
     name, model_path, data_path, seconds, ccfg, robot_name, robot_friction = job
     robot = load_robot(robot_name, friction=robot_friction)
-    if model_path is None:
-        dynamics, friction, residual = true_dynamics(robot), true_friction(robot), None
-    else:
-        model = load_model(model_path)
-        dynamics, friction, residual = model.dynamics, model_friction(model), model_residual(model)
+    model = None if model_path is None else load_model(model_path)
+    dynamics, friction, residual = controller_terms(model, robot)
     refs = [d for _, d in _trim_control(load_dataset(data_path), seconds).trajectories()]
     runs = run_feedback_linearisation(dynamics, robot, refs, ccfg, progress=progress, label=f"control {name}",
                                       friction=friction, residual=residual)

@@ -119,7 +119,8 @@ def save_model(model, path) -> None:
     write_atomically(Path(path), lambda fh: np.savez(fh, **arrays))
 
 
-def _read(path: Path):
+def read_archive(path: Path):
+    """(header, arrays) of a pdgp model NPZ (any of its formats), or one PdgpError saying why not."""
     if not path.is_file():
         raise PdgpError(f"model file {path} does not exist")
     try:
@@ -163,7 +164,7 @@ def load_model(path):
     from pdgp.model import GPInverseDynamics
 
     path = Path(path)
-    header, raw = _read(path)
+    header, raw = read_archive(path)
     if header.get("format") == GREYBOX_FORMAT_NAME:  # a grey-box model (pdgp.greybox) reads itself
         from pdgp.greybox import load_greybox
 
