@@ -510,7 +510,7 @@ def cmd_reproduce(args) -> int:
     config = make(seed=args.seed, jobs=args.jobs, robot=args.robot, margin=args.margin, n_train=args.n_train,
                   kernel=args.kernel, known_noise=args.known_noise, constraint_box=args.constraint_box,
                   holdout_noise=args.holdout_noise, robot_friction=args.friction, friction_term=args.friction_term,
-                  prior_urdf=args.prior_urdf, sparse=args.sparse,
+                  prior_urdf=args.prior_urdf, greybox_residual=args.residual, sparse=args.sparse,
                   sparse_steps=args.sparse_steps, **overrides).with_optimizer(args.optimizer, args.steps)
     results = reproduce(config, args.out)
     print(f"wrote {Path(args.out) / 'results.json'}, report.md, nmse.png, min_eig.png, tracking.png "
@@ -759,6 +759,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --physics rigid-body: the grey-box prior's URDF (default: the robot's URDF perturbed "
                         "with the run's seed: masses × U[0.7, 1.3], centres of mass moved, hand removed, written to "
                         "OUT/prior.urdf)")
+    from pdgp.experiments import GREYBOX_CONSTRAINED_NAME
+
+    p.add_argument("--residual", choices=list(names.GREYBOX_RESIDUALS), default=names.DEFAULT_GREYBOX_RESIDUAL,
+                   help=f"with --physics rigid-body: the grey box's residual GP (default "
+                        f"{names.DEFAULT_GREYBOX_RESIDUAL}, no kinetic part); lip: an LIP residual, whose M̂ has a "
+                        f"kinetic part, plus its joint constrained solve at adaptive points, row "
+                        f"{GREYBOX_CONSTRAINED_NAME}; none: the rigid body (and friction) alone")
     p.add_argument("--sparse", action="store_true",
                    help="fit the LIP-family models as sparse inducing-point models: the informative subset is the "
                         "inducing set, every training sample is in the likelihood")

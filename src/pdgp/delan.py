@@ -95,6 +95,39 @@ def _check_dataset(dataset):
     return out
 
 
+def _trajectory_ids(dataset, N: int) -> np.ndarray:
+    """Each sample's trajectory (dataset.traj), or one trajectory when the dataset has none."""
+    traj = getattr(dataset, "traj", None)
+    traj = np.zeros(N, dtype=np.int64) if traj is None else np.asarray(traj).reshape(-1)
+    if traj.shape != (N,):
+        raise PdgpError(f"dataset.traj must have {N} entries, got {traj.shape}")
+    return traj
+
+
+def validation_split(split: str, share: float, traj, rng) -> tuple:
+    """(validation index, training index) over the N = len(traj) samples.
+
+    "block": the last ⌈share·N_k⌉ samples of each trajectory k (samples kept in time order), so
+    the validation loss measures the network away from the samples it was fitted on — with one
+    training trajectory sampled at 1 kHz, a random share consists of neighbours of training
+    samples and keeps falling while the error on new states rises. "random": round(share·N)
+    samples drawn with ``rng`` (the reference implementation's split)."""
+    N = traj.size
+    if split == "random":
+        order = rng.permutation(N)
+        n_val = max(1, int(round(share * N)))
+        return order[:n_val], order[n_val:]
+    is_val = np.zeros(N, dtype=bool)
+    for k in np.unique(traj):
+        idx = np.flatnonzero(traj == k)
+        m = min(idx.size - 1, int(np.ceil(share * idx.size)))
+        if m > 0:
+            is_val[idx[-m:]] = True
+    if not is_val.any() or is_val.all():
+        raise PdgpError(f"validation_split 'block' needs trajectories of at least 2 samples (share {share})")
+    return np.flatnonzero(is_val), np.flatnonzero(~is_val)
+
+
 def data_scales(qdd, tau) -> dict:
     """{"inertia": s_H (n,), "potential": s_V} from training accelerations and torques (see module docstring)."""
     qdd, tau = np.asarray(qdd, dtype=np.float64), np.asarray(tau, dtype=np.float64)
@@ -119,7 +152,9 @@ class DeLaN:
         per-joint friction f̂(q̇) added to τ̂, learned jointly; ``friction(qd)`` reads it back
     learning_rate, weight_decay, batch_size : Adam (AMSGrad) settings (5e-4, 1e-5, 512)
     max_epochs : epoch budget (300); patience : epochs without a better validation loss before
-        stopping (50); validation_share : held-out fraction of the training samples (0.1)
+        stopping (50); validation_share : held-out fraction of the training samples (0.1);
+    validation_split : "block" (default: the last share of each trajectory in time) or "random"
+        (drawn anywhere, the reference implementation's), see :func:`validation_split`
     loss_weighting : "std" (each joint's error over its torque std) or "none" (the paper's)
     seed : every random draw; progress : print a line every 50 epochs
 
@@ -135,7 +170,7 @@ class DeLaN:
                  learning_rate: float = names.DELAN_LEARNING_RATE, weight_decay: float = names.DELAN_WEIGHT_DECAY,
                  batch_size: int = names.DELAN_BATCH_SIZE, max_epochs: int = names.DELAN_MAX_EPOCHS,
                  patience: int = names.DELAN_PATIENCE, validation_share: float = names.DELAN_VALIDATION_SHARE,
-                 loss_weighting: str = names.DELAN_LOSS_WEIGHTING, seed: int = 0, progress: bool = False):
+                 validation_split: str = names.DELAN_VALIDATION_SPLIT, loss_weighting: str = names.DELAN_LOSS_WEIGHTING, seed: int = 0, progress: bool = False):
         self.hidden = hidden
         self.activation = activation
         self.diagonal_shift = diagonal_shift
@@ -146,6 +181,7 @@ class DeLaN:
         self.max_epochs = max_epochs
         self.patience = patience
         self.validation_share = validation_share
+        self.validation_split = validation_split
         self.loss_weighting = loss_weighting
         self.seed = seed
         self.progress = progress
@@ -172,6 +208,9 @@ class DeLaN:
         self.max_epochs = _int("max_epochs", self.max_epochs, 1)
         self.patience = _int("patience", self.patience, 1)
         self.validation_share = _number("validation_share", self.validation_share, 0.0, 0.5, low_open=True)
+        if self.validation_split not in names.DELAN_VALIDATION_SPLITS:
+            raise PdgpError(f"validation_split must be one of {names.DELAN_VALIDATION_SPLITS}, got "
+                            f"{self.validation_split!r}")
         if self.loss_weighting not in names.DELAN_LOSS_WEIGHTINGS:
             raise PdgpError(f"loss_weighting must be one of {names.DELAN_LOSS_WEIGHTINGS}, got {self.loss_weighting!r}")
         self.seed = _int("seed", self.seed, 0)
@@ -238,9 +277,8 @@ class DeLaN:
         N, n = a["q"].shape
         t0 = time.perf_counter()
         rng = np.random.default_rng(self.seed)
-        order = rng.permutation(N)
-        n_val = max(1, int(round(self.validation_share * N)))
-        val, tr = order[:n_val], order[n_val:]
+        val, tr = validation_split(self.validation_split, self.validation_share, _trajectory_ids(dataset, N), rng)
+        n_val = val.size
         X = np.concatenate([a["q"], a["qd"], a["qdd"]], axis=1)
         Y = a["tau"]
         scales = data_scales(a["qdd"][tr], Y[tr])
@@ -460,7 +498,9 @@ def load_delan(path) -> DeLaN:
     if _checksum(arrays) != header.get("data_sha256"):
         raise PdgpError(f"{path}: data checksum mismatch — the file is corrupt or was modified")
     try:
-        model = DeLaN(**{k: v for k, v in (header.get("settings") or {}).items() if k in DeLaN._param_names()})
+        # files written before validation_split existed were split at random
+        settings = {"validation_split": "random", **(header.get("settings") or {})}
+        model = DeLaN(**{k: v for k, v in settings.items() if k in DeLaN._param_names()})
     except TypeError as exc:
         raise PdgpError(f"{path}: bad DeLaN settings: {exc}") from None
     arch = net.Arch(n, model.hidden, model.activation, model.diagonal_shift, model.friction_term != "none")

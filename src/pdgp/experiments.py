@@ -18,7 +18,9 @@ import numpy as np
 
 from pdgp.errors import PdgpError
 from pdgp.names import (
+    DEFAULT_GREYBOX_RESIDUAL,
     ENERGY_KERNELS as LIP_FAMILY_KERNELS,  # the LIP family's energy kernels
+    GREYBOX_RESIDUALS,
     OPTIMIZERS,  # hyper-parameter optimisers
 )
 
@@ -30,6 +32,9 @@ CONSTRAINT_BOXES = tuple(CONSTRAINT_BOX_REGIONS)
 #: the grey-box model, pdgp.greybox.GreyBoxInverseDynamics, named GREYBOX_NAME)
 PHYSICS = ("none", "rigid-body")
 GREYBOX_NAME = "greybox"
+#: with greybox_residual "lip": the grey box jointly constrained at adaptive points
+#: (pdgp.greybox_lip.constrain_greybox), the row beside the unconstrained GREYBOX_NAME
+GREYBOX_CONSTRAINED_NAME = "greybox-c-adaptive"
 #: the Deep Lagrangian Network's row (pdgp.delan.DeLaN; ReproduceConfig.delan)
 DELAN_NAME = "delan"
 #: DeLaN's epoch budget in quick mode: a smoke run of the row (seconds), not a trained network
@@ -106,6 +111,11 @@ class ReproduceConfig:
     # pdgp.rigid_body.perturb_urdf(seed=seed) (masses ±30 %, centres of mass moved, hand removed),
     # written to <out>/prior.urdf
     prior_urdf: str | None = None
+    # the grey box's residual GP (pdgp.names.GREYBOX_RESIDUALS): "rbf" (the default, no kinetic
+    # part, M̂ ≻ 0 by construction), "lip" (a Lagrangian residual whose M̂ has a kinetic part: the
+    # protocol then also solves the joint constrained problem at adaptive points, row
+    # GREYBOX_CONSTRAINED_NAME) or "none"
+    greybox_residual: str = DEFAULT_GREYBOX_RESIDUAL
     # fit the LIP-family models as sparse inducing-point models (GPInverseDynamics(sparse=True)):
     # inducing set = the informative subset, every training sample in the likelihood, the exact
     # fit's hyper-parameters continued on the variational bound for sparse_steps L-BFGS steps
@@ -266,7 +276,14 @@ def control_model_names(config: ReproduceConfig) -> tuple:
     if config.control_models is not None:
         return tuple(config.control_models)
     return (("true", config.kernel) + tuple(constrained_name(p, config.kernel) for p in config.constraint_sets)
-            + ((GREYBOX_NAME,) if config.physics == "rigid-body" else ()) + ((DELAN_NAME,) if config.delan else ()))
+            + (greybox_model_names(config) if config.physics == "rigid-body" else ())
+            + ((DELAN_NAME,) if config.delan else ()))
+
+
+def greybox_model_names(config: ReproduceConfig) -> tuple:
+    """The grey-box rows of a rigid-body run: GREYBOX_NAME, and with a LIP residual also its joint
+    constrained model GREYBOX_CONSTRAINED_NAME."""
+    return (GREYBOX_NAME,) + ((GREYBOX_CONSTRAINED_NAME,) if config.greybox_residual == "lip" else ())
 
 
 def _versions() -> dict:
@@ -421,6 +438,12 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
     if config.physics == "rigid-body":
         with clock.stage(f"fit_{GREYBOX_NAME}"):
             models[GREYBOX_NAME], greybox = _fit_greybox(config, robot, prior_rb, train, subset_index, out, box, log)
+        if config.greybox_residual == "lip":
+            with clock.stage(f"constrain_{GREYBOX_CONSTRAINED_NAME}"):
+                name = GREYBOX_CONSTRAINED_NAME
+                model_c, constraint_results[name] = _constrain_greybox(config, models[GREYBOX_NAME], box, log)
+                if model_c is not None:
+                    models[name] = model_c
 
     delan = None
     if config.delan:
@@ -491,6 +514,10 @@ def _check_physics(config: ReproduceConfig, robot):
     (pdgp.rigid_body.RigidBodyModel on the robot's joints), or None."""
     if config.physics not in PHYSICS:
         raise PdgpError(f"physics must be one of {PHYSICS}, got {config.physics!r}")
+    if config.greybox_residual not in GREYBOX_RESIDUALS:
+        raise PdgpError(f"greybox_residual must be one of {GREYBOX_RESIDUALS}, got {config.greybox_residual!r}")
+    if config.greybox_residual != DEFAULT_GREYBOX_RESIDUAL and config.physics != "rigid-body":
+        raise PdgpError("greybox_residual is the grey-box model's residual: it needs physics 'rigid-body'")
     if config.prior_urdf is None:
         return None
     if config.physics != "rigid-body":
@@ -522,18 +549,51 @@ def _fit_greybox(config: ReproduceConfig, robot, prior_rb, train, subset_index, 
         recorded = PRIOR_URDF_NAME  # relative to the output folder: runs in two folders record the same
     else:
         prior, recorded = {"source": "given"}, str(config.prior_urdf)
+    residual = {"rbf": "a residual GP without kinetic part", "lip": "an LIP residual GP (its M̂ has a kinetic part)",
+                "none": "no residual"}[config.greybox_residual]
     log(f"fitting {GREYBOX_NAME}: rigid body from {recorded}" + (" + joint friction" if config.robot_friction else "")
-        + " (physically consistent parameters) + a residual GP without kinetic part")
+        + f" (physically consistent parameters) + {residual}")
     opts = {"noise_std": config.noise} if config.known_noise else {}
+    if config.train_steps is not None:
+        opts["residual_steps"] = config.train_steps
     model = GreyBoxInverseDynamics(prior_rb, friction_features=config.robot_friction, seed=config.seed,
-                                   **opts).fit(train, subset=subset_index)
+                                   residual=config.greybox_residual, **opts).fit(train, subset=subset_index)
     check = model.verify(probe=config.adaptive_probe, box=box)
     fit = {k: v for k, v in model.fit_info_.items() if k not in ("seconds", "solver_time_s")}  # timings aside
     if not check["inertia_pd_by_construction"]:
         log(f"  {GREYBOX_NAME}: a pseudo-inertia is not positive definite (min eigenvalue "
             f"{check['min_pseudo_inertia_eig']:.3g})")
     return model, {"prior_urdf": recorded, "prior": prior, "friction_features": bool(config.robot_friction),
+                   "residual": config.greybox_residual,
                    "verify": check, "fit": fit}
+
+
+def _constrain_greybox(config: ReproduceConfig, model, box, log):
+    """The joint constrained solve of the LIP-residual grey box at adaptive points in `box`
+    (pdgp.greybox_lip.constrain_greybox, margin config.margin, the run's probe and rounds, its
+    placement bounded by config.solver_time_limit when set): (the model, or None when the solve
+    did not succeed, and its results.json constraints entry)."""
+    from pdgp.greybox_lip import constrain_greybox
+
+    adaptive = {"max_rounds": config.adaptive_rounds, "probe": config.adaptive_probe}
+    if config.solver_time_limit is not None:
+        adaptive["time_limit"] = config.solver_time_limit
+    margin = {} if config.margin is None else {"margin": config.margin}
+    log(f"joint constrained solve {GREYBOX_CONSTRAINED_NAME} (θ, α; clarabel) at adaptive points")
+    try:
+        model_c, result = constrain_greybox(model, points="adaptive", seed=config.seed, box=box, adaptive=adaptive,
+                                            **margin)
+    except PdgpError as exc:
+        log(f"  {GREYBOX_CONSTRAINED_NAME}: failed ({exc})")
+        return None, {"status": "failed", "succeeded": False, "solver": "clarabel", "message": str(exc)}
+    entry = result.to_dict()
+    report = model_c.constraints_.get("adaptive")
+    if report is not None:
+        entry["adaptive"] = {k: v for k, v in report.items() if k != "history"}
+    if not result.succeeded:
+        log(f"  {GREYBOX_CONSTRAINED_NAME}: status {result.status} — not evaluated ({result.message[:160]})")
+        return None, entry
+    return model_c, entry
 
 
 def _fit_delan(config: ReproduceConfig, train, box, log):

@@ -65,6 +65,11 @@ DELAN_DIAGONAL_SHIFT = 1e-4
 DELAN_MAX_EPOCHS = 300
 DELAN_PATIENCE = 50
 DELAN_VALIDATION_SHARE = 0.1
+#: how the validation share is held out: "block" (the last share of each training trajectory in
+#: time: early stopping sees states the network has not been fitted next to) or "random" (samples
+#: drawn anywhere, the reference implementation's: neighbours of training samples at 1 kHz)
+DELAN_VALIDATION_SPLITS = ("block", "random")
+DELAN_VALIDATION_SPLIT = "block"
 #: "std": each joint's squared error divided by its training torque variance; "none": the paper's plain sum
 DELAN_LOSS_WEIGHTINGS = ("std", "none")
 DELAN_LOSS_WEIGHTING = "std"

@@ -94,6 +94,15 @@ def _fmt(x, digits=3) -> str:
     return f"{x:.{digits}g}" if isinstance(x, float) else str(x)
 
 
+#: the grey box's residual (results.json's greybox.residual) in the report's words
+_RESIDUAL_WORDS = {
+    "rbf": "a residual GP on (q, q̇) without kinetic part.",
+    "lip": "an LIP residual GP, whose M̂ has a kinetic part (`greybox-c-adaptive`: θ and α re-estimated jointly "
+           "with M̂ ⪰ εI at adaptive points, pdgp.greybox_lip.constrain_greybox).",
+    "none": "no residual GP.",
+}
+
+
 def _greybox_paragraph(gb: dict) -> str:
     """What the grey-box row is: its prior, its fit and its verified physical consistency."""
     prior = gb["prior"]
@@ -105,12 +114,14 @@ def _greybox_paragraph(gb: dict) -> str:
     else:
         what = f"the given URDF `{gb['prior_urdf']}`"
     v, f = gb["verify"], gb["fit"]
+    residual = gb.get("residual", "rbf")  # results.json files written before the option: rbf
     return (f"**Grey box** (`greybox`): rigid-body prior from {what}"
             + (", with viscous + Coulomb joint friction features" if gb.get("friction_features") else "")
             + f"; inertial parameters estimated under the pseudo-inertia LMIs (clarabel {f.get('solver_status')}, "
-            f"prior width {_fmt(f.get('prior_width'))}, {f.get('n_samples')} samples), a residual GP on (q, q̇) without "
-            f"kinetic part. M̂ = M(q; π̂) positive definite by construction: "
-            f"{'yes' if v['inertia_pd_by_construction'] else 'NO'} (min λ(J_i) = {_fmt(v['min_pseudo_inertia_eig'])}; "
+            f"prior width {_fmt(f.get('prior_width'))}, {f.get('n_samples')} samples), " + _RESIDUAL_WORDS[residual]
+            + (f" M̂ = M(q; π̂) positive definite by construction: {'yes' if v['inertia_pd_by_construction'] else 'NO'} "
+               if residual != "lip" else " M̂ positive definite by construction: no (its LIP part); ")
+            + f"(min λ(J_i) = {_fmt(v['min_pseudo_inertia_eig'])}; "
             f"probe of {v['probe_size']} configurations: min λ_min(M̂) = {_fmt(v['probe_min_eig'])}, "
             f"{v['probe_nonpositive']} not positive definite).")
 
