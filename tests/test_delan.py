@@ -122,11 +122,36 @@ def test_same_seed_same_numbers_other_seed_other_numbers():
     assert not np.array_equal(a.predict(q, qd, qdd), c.predict(q, qd, qdd))
 
 
+def test_validation_split_block_holds_out_the_end_of_each_trajectory_random_anywhere():
+    from pdgp.delan import validation_split
+
+    traj = np.repeat([0, 1, 2], [10, 20, 5])
+    val, tr = validation_split("block", 0.1, traj, np.random.default_rng(0))
+    assert sorted(np.concatenate([val, tr]).tolist()) == list(range(35))  # a partition of the samples
+    np.testing.assert_array_equal(val, [9, 28, 29, 34])  # ⌈0.1·10⌉, ⌈0.1·20⌉, ⌈0.1·5⌉ last samples
+    val_r, tr_r = validation_split("random", 0.1, traj, np.random.default_rng(0))
+    order = np.random.default_rng(0).permutation(35)  # the reference split: round(0.1·35) = 4 drawn samples
+    np.testing.assert_array_equal(val_r, order[:4])
+    np.testing.assert_array_equal(tr_r, order[4:])
+    with pytest.raises(PdgpError, match="at least 2 samples"):
+        validation_split("block", 0.1, np.array([0, 1, 2]), np.random.default_rng(0))
+
+
+def test_a_block_validation_fit_records_its_held_out_samples_and_round_trips(tmp_path):
+    data = make_dataset(N_DATA, seed=1)
+    model = DeLaN(seed=5, **dict(SMALL, max_epochs=2), validation_split="block").fit(data)
+    n_val = model.fit_info_["n_validation"]
+    np.testing.assert_array_equal(model.validation_index_, np.arange(N_DATA - n_val, N_DATA))
+    model.save(tmp_path / "b.npz")
+    assert pdgp.load_model(tmp_path / "b.npz").validation_split == "block"
+
+
 @pytest.mark.parametrize("settings, match", [
     ({"hidden": ()}, "hidden"), ({"hidden": (8, 0)}, "hidden"), ({"activation": "sigmoid"}, "activation"),
     ({"diagonal_shift": 0.0}, "diagonal_shift"), ({"learning_rate": -1.0}, "learning_rate"),
     ({"max_epochs": 0}, "max_epochs"), ({"validation_share": 0.9}, "validation_share"),
     ({"friction": "coulomb"}, "friction"), ({"loss_weighting": "l1"}, "loss_weighting"), ({"seed": -1}, "seed"),
+    ({"validation_split": "kfold"}, "validation_split"),
 ])
 def test_bad_settings_raise_a_clear_error(settings, match):
     with pytest.raises(ValueError, match=match):  # PdgpError is a ValueError

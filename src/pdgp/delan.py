@@ -107,11 +107,11 @@ def _trajectory_ids(dataset, N: int) -> np.ndarray:
 def validation_split(split: str, share: float, traj, rng) -> tuple:
     """(validation index, training index) over the N = len(traj) samples.
 
-    "block": the last ⌈share·N_k⌉ samples of each trajectory k (samples kept in time order), so
-    the validation loss measures the network away from the samples it was fitted on — with one
-    training trajectory sampled at 1 kHz, a random share consists of neighbours of training
-    samples and keeps falling while the error on new states rises. "random": round(share·N)
-    samples drawn with ``rng`` (the reference implementation's split)."""
+    "random": round(share·N) samples drawn with ``rng``; with one densely sampled training
+    trajectory these are neighbours of training samples, so the validation loss measures the fit.
+    "block": the last ⌈share·N_k⌉ samples of each trajectory k, so the validation loss measures
+    the network on states it was not fitted next to (on the default Panda data it is lowest at
+    epoch 2 and rises from there, docs/delan.md)."""
     N = traj.size
     if split == "random":
         order = rng.permutation(N)
@@ -153,8 +153,8 @@ class DeLaN:
     learning_rate, weight_decay, batch_size : Adam (AMSGrad) settings (5e-4, 1e-5, 512)
     max_epochs : epoch budget (300); patience : epochs without a better validation loss before
         stopping (50); validation_share : held-out fraction of the training samples (0.1);
-    validation_split : "block" (default: the last share of each trajectory in time) or "random"
-        (drawn anywhere, the reference implementation's), see :func:`validation_split`
+    validation_split : "random" (default: drawn anywhere) or "block" (the last share of each
+        trajectory in time), see :func:`validation_split`
     loss_weighting : "std" (each joint's error over its torque std) or "none" (the paper's)
     seed : every random draw; progress : print a line every 50 epochs
 

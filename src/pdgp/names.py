@@ -65,11 +65,12 @@ DELAN_DIAGONAL_SHIFT = 1e-4
 DELAN_MAX_EPOCHS = 300
 DELAN_PATIENCE = 50
 DELAN_VALIDATION_SHARE = 0.1
-#: how the validation share is held out: "block" (the last share of each training trajectory in
-#: time: early stopping sees states the network has not been fitted next to) or "random" (samples
-#: drawn anywhere, the reference implementation's: neighbours of training samples at 1 kHz)
-DELAN_VALIDATION_SPLITS = ("block", "random")
-DELAN_VALIDATION_SPLIT = "block"
+#: how the validation share is held out: "random" (samples drawn anywhere: neighbours of training
+#: samples, so the loss measures the fit) or "block" (the last share of each training trajectory
+#: in time: states the network was not fitted next to). On the default Panda data early stopping
+#: on a block stops at epoch 2 (docs/delan.md): the default trains the budget and reports the fit
+DELAN_VALIDATION_SPLITS = ("random", "block")
+DELAN_VALIDATION_SPLIT = "random"
 #: "std": each joint's squared error divided by its training torque variance; "none": the paper's plain sum
 DELAN_LOSS_WEIGHTINGS = ("std", "none")
 DELAN_LOSS_WEIGHTING = "std"
