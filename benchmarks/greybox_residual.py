@@ -2,7 +2,7 @@
 constrained at adaptive points) on the same data and prior, in one run.
 
     python benchmarks/greybox_residual.py --data DIR [--friction-features] [--kinematic-error M]
-        [--steps 100] [--subset 250] [--no-constrain] [--json out.json]
+        [--steps 100] [--subset 250] [--no-constrain] [--time-limit S] [--json out.json]
 
 DIR: a `pdgp simulate` folder (train.npz, test.npz) of a shipped robot (its URDF is the truth the
 prior is made from). The prior: the robot's URDF perturbed by pdgp.rigid_body.perturb_urdf (seed 0:
@@ -77,6 +77,8 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=100, help="residual GP L-BFGS steps (the default fit's)")
     ap.add_argument("--subset", type=int, default=250)
     ap.add_argument("--no-constrain", action="store_true", help="leave out the joint constrained solve")
+    ap.add_argument("--time-limit", type=float, default=None,
+                    help="seconds after which adaptive placement starts no new round (default: the library's)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -112,7 +114,8 @@ def main(argv=None) -> int:
                 checks[f"{residual}: M̂ positive definite on every test sample"] = row["fraction_nonpositive"] == 0.0
         if not args.no_constrain:
             t = time.perf_counter()
-            model_c, result = constrain_greybox(fitted["lip"], points="adaptive", seed=args.seed)
+            adaptive = None if args.time_limit is None else {"time_limit": args.time_limit}
+            model_c, result = constrain_greybox(fitted["lip"], points="adaptive", seed=args.seed, adaptive=adaptive)
             seconds = time.perf_counter() - t
             row = {"solve_s": seconds, "status": result.status, "succeeded": bool(result.succeeded),
                    "n_points": int(model_c.constraints_["n_points"]), "n_active": int(result.n_active),
