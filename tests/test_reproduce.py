@@ -1,5 +1,7 @@
 """`pdgp reproduce` end to end on a further-reduced protocol: files, schema, determinism."""
 
+import contextlib
+import hashlib
 import json
 
 import numpy as np
@@ -33,13 +35,55 @@ def _numbers(results):
     return r
 
 
+# The informative subset of the protocol's training set (5000 samples) is the costliest step of a
+# TINY run after compilation. It is a deterministic function of the data and m: the `runs`
+# fixture computes it in each of its two runs (their determinism is a test) and records it here;
+# the other runs of this module (the same simulated data) are given the recorded result.
+_SUBSETS = {}
+
+
+def _subset_key(dataset, m):
+    h = hashlib.sha256(np.ascontiguousarray(dataset.inputs()).tobytes())
+    h.update(np.ascontiguousarray(dataset.tau).tobytes())
+    return h.hexdigest(), int(m)
+
+
+@contextlib.contextmanager
+def _subsets(record_only: bool):
+    """`pdgp.subset.select_informative(dataset, m)` that records its results in _SUBSETS and,
+    unless ``record_only``, returns a recorded one (a copy) instead of recomputing it."""
+    import pdgp.subset as subset
+
+    real = subset.select_informative
+
+    def select(dataset, m=250, **kwargs):
+        if kwargs or not hasattr(dataset, "tau"):
+            return real(dataset, m, **kwargs)
+        key = _subset_key(dataset, m)
+        if record_only or key not in _SUBSETS:
+            _SUBSETS[key] = np.array(real(dataset, m))
+        return _SUBSETS[key].copy()
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(subset, "select_informative", select)
+        yield
+
+
+@pytest.fixture
+def known_subsets():
+    """(first in a test's arguments: set up before, and undone after, the test's own monkeypatch)"""
+    with _subsets(record_only=False):
+        yield
+
+
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     cfg = ReproduceConfig.quick_mode(**TINY)
     a = tmp_path_factory.mktemp("rep_a")
     b = tmp_path_factory.mktemp("rep_b")
-    ra = reproduce(cfg, a, progress=False, log=lambda *_: None)
-    rb = reproduce(cfg, b, progress=False, log=lambda *_: None)
+    with _subsets(record_only=True):
+        ra = reproduce(cfg, a, progress=False, log=lambda *_: None)
+        rb = reproduce(cfg, b, progress=False, log=lambda *_: None)
     return a, ra, b, rb
 
 
@@ -251,7 +295,7 @@ def test_cli_passes_the_optimizer_and_its_steps_to_the_protocol(captured_protoco
 
 
 
-def test_known_noise_and_optimizer_reach_the_fits(captured_protocol, monkeypatch, tmp_path):
+def test_known_noise_and_optimizer_reach_the_fits(known_subsets, captured_protocol, monkeypatch, tmp_path):
     import pdgp.model as model
 
     seen = captured_protocol
@@ -285,7 +329,7 @@ def test_known_noise_and_optimizer_reach_the_fits(captured_protocol, monkeypatch
     assert not out.exists()
 
 
-def test_holdout_noise_refits_the_lip_model_with_the_data_s_noise(captured_protocol, monkeypatch, tmp_path):
+def test_holdout_noise_refits_the_lip_model_with_the_data_s_noise(known_subsets, captured_protocol, monkeypatch, tmp_path):
     seen = captured_protocol
     assert main(["reproduce", "--quick", "--out", str(tmp_path), "--holdout-noise"]) == 0
     assert seen["config"].holdout_noise and not seen["config"].known_noise
@@ -311,7 +355,7 @@ def test_holdout_noise_refits_the_lip_model_with_the_data_s_noise(captured_proto
     assert "refit_lip" in results["timings"]
 
 
-def test_constraint_box_limits_places_the_points_within_the_joint_limits(captured_protocol, monkeypatch, tmp_path):
+def test_constraint_box_limits_places_the_points_within_the_joint_limits(known_subsets, captured_protocol, monkeypatch, tmp_path):
     import pdgp.constraints as constraints
     from pdgp.robot import load_robot
 
@@ -347,15 +391,17 @@ def test_constraint_box_limits_places_the_points_within_the_joint_limits(capture
 
 # -- --physics rigid-body: the grey-box model beside the LIP models -----------------------------------
 
-GREYBOX_TINY = {**{k: v for k, v in TINY.items() if k != "physics"}, "n_test": 2, "n_control": 1, "constraint_sets": ("train",),
-                "control_models": ("true", "lip", "lip-c-train", "greybox"), "adaptive_probe": 500}
+# (TINY's test set and probe: the evaluation's compiled programs, one per shape, are the `runs` fixture's)
+GREYBOX_TINY = {**{k: v for k, v in TINY.items() if k != "physics"}, "n_control": 1, "constraint_sets": ("train",),
+                "control_models": ("true", "lip", "lip-c-train", "greybox")}
 
 
 @pytest.fixture(scope="module")
 def greybox_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("rep_gb")
     cfg = ReproduceConfig.quick_mode(**GREYBOX_TINY, physics="rigid-body")
-    return out, reproduce(cfg, out, progress=False, log=lambda *_: None)
+    with _subsets(record_only=False):
+        return out, reproduce(cfg, out, progress=False, log=lambda *_: None)
 
 
 def test_rigid_body_run_evaluates_and_flies_the_greybox_model(greybox_run):
@@ -375,7 +421,7 @@ def test_rigid_body_run_evaluates_and_flies_the_greybox_model(greybox_run):
     assert row["n_samples"] == on_disk["models"]["lip"]["n_samples"]
     gb = on_disk["greybox"]
     assert gb["verify"]["inertia_pd_by_construction"] is True and gb["verify"]["probe_nonpositive"] == 0
-    assert gb["verify"]["probe_size"] == 500 and gb["friction_features"] is False
+    assert gb["verify"]["probe_size"] == GREYBOX_TINY["adaptive_probe"] and gb["friction_features"] is False
     assert gb["fit"]["n_samples"] == on_disk["data"]["subset"] == 30
     # the prior: the robot's URDF perturbed with the run's seed, written into the run's folder
     assert gb["prior_urdf"] == "prior.urdf" and gb["prior"]["source"] == "perturbed"
@@ -406,7 +452,7 @@ def test_without_physics_the_run_has_no_greybox(runs):
     assert "fit_greybox" not in results["timings"]
 
 
-def test_greybox_fit_gets_the_subset_the_friction_and_a_given_prior(monkeypatch, tmp_path):
+def test_greybox_fit_gets_the_subset_the_friction_and_a_given_prior(known_subsets, monkeypatch, tmp_path):
     import pdgp.greybox as greybox
     import pdgp.model as model
     import pdgp.subset as subset
