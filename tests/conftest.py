@@ -71,3 +71,22 @@ def roundoff(request):
     else:
         with threadpool_limits(limits=threads, user_api="blas"):
             yield variant
+
+
+# --- scheduling (pytest-xdist, `--dist loadfile`) ----------------------------------------------
+# A worker takes the next file in collection order when it runs out of work, so the suite's wall
+# time is at least the start of its last file plus that file's time. xdist's default order (most
+# tests first) put the slowest files -- one or three long tests each -- at the very end. Here the
+# files measured slowest come first, longest first (longest-processing-time scheduling), and the
+# rest follow in their usual order; pyproject's addopts turns xdist's own reordering off. The list
+# is a schedule only: a file missing from it still runs, only later.
+SLOWEST_FILES = (
+    "test_reproduce.py", "test_cli_fuzz.py", "test_examples.py", "test_sdp_certified.py",
+    "test_lip_chain_padded.py", "test_sparse.py", "test_lip_chain.py", "test_model.py",
+    "test_sparse_model.py", "test_kernel_conformance.py", "test_delan.py", "test_greybox_lip.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: k for k, name in enumerate(SLOWEST_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: a file's own order kept
