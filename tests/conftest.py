@@ -77,7 +77,7 @@ def roundoff(request):
 # A worker takes the next file in collection order when it runs out of work, so the suite's wall
 # time is at least the start of its last file plus that file's time. xdist's default order (most
 # tests first) put the slowest files -- one or three long tests each -- at the very end. Here the
-# files measured slowest come first, longest first (longest-processing-time scheduling), and the
+# files with the longest tests of a 2-worker run come first, longest first (longest-processing-time scheduling), and the
 # rest follow in their usual order; pyproject's addopts turns xdist's own reordering off. The list
 # is a schedule only: a file missing from it still runs, only later.
 SLOWEST_FILES = (
