@@ -81,7 +81,7 @@ def roundoff(request):
 # rest follow in their usual order; pyproject's addopts turns xdist's own reordering off. The list
 # is a schedule only: a file missing from it still runs, only later.
 SLOWEST_FILES = (
-    "test_reproduce.py", "test_cli_fuzz.py", "test_examples.py", "test_sdp_certified.py",
+    "test_reproduce.py", "test_cli_fuzz.py", "test_examples.py", "test_reproduce_greybox_lip.py", "test_sdp_certified.py",
     "test_lip_chain_padded.py", "test_sparse.py", "test_lip_chain.py", "test_model.py",
     "test_sparse_model.py", "test_kernel_conformance.py", "test_delan.py", "test_greybox_lip.py",
 )

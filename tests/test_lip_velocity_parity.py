@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from pdgp import GPInverseDynamics
+
 from twolink import make_dataset, sample_states
 
 
