@@ -65,7 +65,7 @@ def main(argv=None) -> int:
     import pdgp
     from pdgp import _xla, gp, operators
     from pdgp.evaluation import evaluate
-    from pdgp.kernels.registry import make_kernel
+    from pdgp.kernels.base import make_kernel
 
     from gp import _load_train, _nll_inputs
 

@@ -49,8 +49,9 @@ def main(argv=None) -> int:
 
     from pdgp import sparse
     from pdgp.data import load_dataset
-    from pdgp.kernels.lip import features
-    from pdgp.model import GPInverseDynamics, load_model
+    from pdgp.kernels.features import features
+    from pdgp.loader import load_model
+    from pdgp.model import GPInverseDynamics
     from pdgp.robot import load_robot
 
     data = Path(args.data)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from pdgp import jax_cache, objective
-from pdgp.kernels import registry
+from pdgp.kernels.base import make_kernel
 
 N_JOINTS = 2
 M = 6
@@ -36,7 +36,7 @@ def _dense_nll(kern, full, X, Y):
 @pytest.mark.parametrize("kind, has_floor, n_free", [("learned", True, N_JOINTS), ("learned", False, N_JOINTS),
                                                      ("shared", True, 1), ("fixed", False, 0)])
 def test_value_and_grad_match_the_textbook_nll_and_its_autodiff(kind, has_floor, n_free):
-    kern = registry.make_kernel("lip", N_JOINTS)
+    kern = make_kernel("lip", N_JOINTS)
     X, Y = _data(0)
     rng = np.random.default_rng(1)
     p = jnp.asarray(np.concatenate([rng.normal(size=kern.n_theta) * 0.3 - 1.0, np.full(n_free, -1.0)]))
@@ -71,7 +71,7 @@ def test_a_gram_that_does_not_factor_gives_nan():
 
 
 def test_one_compiled_program_serves_new_data_of_the_same_shape():
-    kern = registry.make_kernel("lip", N_JOINTS)
+    kern = make_kernel("lip", N_JOINTS)
     p = jnp.zeros(kern.n_theta + N_JOINTS)
     args = (jnp.asarray(0.0), jnp.zeros(N_JOINTS))
     before = objective._gram._top._cache_size()

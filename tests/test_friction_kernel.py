@@ -1,5 +1,6 @@
-"""The per-joint friction GP term and LIP + friction trained jointly (pdgp.kernels.friction,
-pdgp.friction_fit), on the analytic two-link arm with known viscous + Coulomb friction."""
+"""The per-joint friction GP term and LIP + friction trained jointly (pdgp.kernels.friction and
+the estimator, GPInverseDynamics(LIPKernel + FrictionKernel)), on the analytic two-link arm with
+known viscous + Coulomb friction."""
 
 import jax.numpy as jnp
 import numpy as np
@@ -8,7 +9,6 @@ import pytest
 from pdgp import GPInverseDynamics, operators
 from pdgp.data import Dataset
 from pdgp.errors import PdgpError
-from pdgp.friction_fit import fit_lip_friction
 from pdgp.kernels import LIPKernel
 from pdgp.kernels.friction import (
     VS_FLOOR,
@@ -122,48 +122,71 @@ def test_readouts_agree_maps_predict_and_weight_space():
     np.testing.assert_allclose(friction_torque(coeffs, Xs[:, n:2 * n]), f, rtol=1e-11, atol=1e-14)
 
 
+def fit_arm(X, tau, kernel, tau_true=None):
+    """The estimator on every sample of (X, tau), STEPS L-BFGS steps, no revival."""
+    n, m = 2, X.shape[0]
+    ds = Dataset(q=X[:, :n], qd=X[:, n:2 * n], qdd=X[:, 2 * n:], tau=tau, tau_true=tau if tau_true is None else tau_true,
+                 t=np.arange(m) * 0.01, traj=np.zeros(m, dtype=np.int64))
+    return GPInverseDynamics(kernel, n_steps=STEPS, progress=False).fit(ds, subset="all", revive=False)
+
+
+def split_theta(model):
+    """(θ_LIP, θ_friction, log σ) of a fitted LIP + friction estimator."""
+    n = model.n_joints
+    theta_l, (theta_f,) = model.kernel_.split(np.asarray(model.params_[:-n]))
+    return np.asarray(theta_l), np.asarray(theta_f), np.asarray(model.params_[-n:])
+
+
+def states(X):
+    return X[:, :2], X[:, 2:4], X[:, 4:]
+
+
 @pytest.fixture(scope="module")
 def frictional_fit():
     X, _, _, tau = arm_data(M_TRAIN, seed=0)
-    return fit_lip_friction(LIPKernel(2), FrictionKernel(2), X, tau, n_steps=STEPS, revive=False)
+    return fit_arm(X, tau, LIPKernel(2) + FrictionKernel(2))
 
 
 @pytest.fixture(scope="module")
 def frictionless_fits():
     X, rb, _, tau = arm_data(M_TRAIN, seed=0, friction=False)
-    joint = fit_lip_friction(LIPKernel(2), FrictionKernel(2), X, tau, n_steps=STEPS, revive=False)
-    n = 2
-    ds = Dataset(q=X[:, :n], qd=X[:, n:2 * n], qdd=X[:, 2 * n:], tau=tau, tau_true=rb, t=np.arange(M_TRAIN) * 0.01,
-                 traj=np.zeros(M_TRAIN, dtype=np.int64))
-    lip = GPInverseDynamics("lip", n_steps=STEPS, progress=False).fit(ds, subset="all")
+    joint = fit_arm(X, tau, LIPKernel(2) + FrictionKernel(2))
+    lip = fit_arm(X, tau, "lip", tau_true=rb)
     return joint, lip
 
 
 def test_lip_plus_friction_recovers_rigid_body_and_friction_separately(frictional_fit):
+    model = frictional_fit
     Xt, rb, f, _ = arm_data(200, seed=1)
-    tau, tau_l, tau_f = frictional_fit.predict_parts(Xt)
-    np.testing.assert_allclose(tau, tau_l + tau_f, rtol=1e-12, atol=1e-12)
+    tau, tau_f = model.predict(*states(Xt)), model.friction(Xt[:, 2:4])
+    theta_l, _, _ = split_theta(model)
+    # the Lagrangian part K_LIP(Xt, X) α, from the base kernel alone: τ̂ = τ̂_L + f̂
+    tau_l = (np.asarray(operators.torque_gram(model.kernel_.base, jnp.asarray(theta_l), jnp.asarray(Xt),
+                                              jnp.asarray(model.X_train_))) @ model.alpha_).reshape(2, -1).T
+    np.testing.assert_allclose(tau, tau_l + tau_f, rtol=1e-9, atol=1e-10)
     # held-out states: each part to 0.01 % nMSE and 2 % of its own largest value
     assert np.all(nmse(tau_l, rb) < 1e-2), nmse(tau_l, rb)
     assert np.all(nmse(tau_f, f) < 1e-2), nmse(tau_f, f)
     assert np.all(np.abs(tau_l - rb).max(axis=0) < 0.02 * np.abs(rb).max(axis=0))
     assert np.all(np.abs(tau_f - f).max(axis=0) < 0.02 * np.abs(f).max(axis=0))
     # the weight-space read-out is the same function, and the coefficients are the arm's
-    np.testing.assert_allclose(frictional_fit.friction_torque(Xt[:, 2:4]), tau_f, rtol=1e-9, atol=1e-12)
-    c = frictional_fit.coefficients()
+    c = model.friction_coefficients()
+    np.testing.assert_allclose(friction_torque(c, Xt[:, 2:4]), tau_f, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(c.beta_v, BV, rtol=0.05)
     np.testing.assert_allclose(c.beta_c, BC, rtol=0.05)
     np.testing.assert_allclose(c.v_s, VS, rtol=0.1)
-    assert frictional_fit.trace[-1] < frictional_fit.trace[0]
+    assert model.nll_trace_[-1] < model.nll_trace_[0]
 
 
 def test_friction_adds_nothing_to_inertia(frictional_fit):
-    fit = frictional_fit
-    n, P = 2, fit.alpha.size
+    model = frictional_fit
+    n, P = 2, model.alpha_.size
+    theta_l, _, _ = split_theta(model)
     q = sample_states(6, seed=5)[0]
-    A = fit.inertia_maps(q)  # (Q, n, n, P): the LIP part's maps
-    np.testing.assert_array_equal(A, np.asarray(operators.inertia_maps(fit.lip, jnp.asarray(fit.theta_lip), jnp.asarray(q),
-                                                                       jnp.asarray(fit.X))))
+    A = model.inertia_maps(q)  # (Q, n, n, P): the LIP part's maps
+    A_lip = np.asarray(operators.inertia_maps(model.kernel_.base, jnp.asarray(theta_l), jnp.asarray(q),
+                                              jnp.asarray(model.X_train_)))
+    np.testing.assert_allclose(A, A_lip, rtol=1e-12, atol=1e-14 * np.abs(A_lip).max())  # compiled vs not: round-off
     np.testing.assert_array_equal(A, np.swapaxes(A, 1, 2))
     rng = np.random.default_rng(6)
     a1, a2 = rng.normal(size=P), rng.normal(size=P)
@@ -171,9 +194,9 @@ def test_friction_adds_nothing_to_inertia(frictional_fit):
     # M̂ by inspection of the FULL model's torque (friction included) equals the maps' M̂:
     # τ̂(q, 0, e_j) − τ̂(q, 0, 0) — friction depends on q̇ alone and cancels
     Xi = np.asarray(operators.inspection_inputs(jnp.asarray(q)))
-    tau = fit.predict(Xi).reshape(6, n + 1, n)
+    tau = model.predict(*states(Xi)).reshape(6, n + 1, n)
     M_inspect = np.swapaxes(tau[:, :n] - tau[:, n:], 1, 2)
-    M_maps = A @ fit.alpha
+    M_maps = A @ model.alpha_
     np.testing.assert_allclose(M_inspect, M_maps, atol=1e-9 * np.abs(M_maps).max())
     np.testing.assert_allclose(M_maps, TwoLinkArm().inertia(q), atol=1e-2 * np.abs(TwoLinkArm().inertia(q)).max())
 
@@ -181,14 +204,16 @@ def test_friction_adds_nothing_to_inertia(frictional_fit):
 def test_on_frictionless_data_the_likelihood_switches_friction_off(frictionless_fits):
     joint, lip = frictionless_fits
     Xt, rb, _, _ = arm_data(200, seed=1, friction=False)
-    tau, _, tau_f = joint.predict_parts(Xt)
+    tau, tau_f = joint.predict(*states(Xt)), joint.friction(Xt[:, 2:4])
     # the friction prior carries under 1 % of the noise variance and its read-out is tiny
-    ratio = joint.friction_variance_ratio()
+    _, theta_f, log_noise = split_theta(joint)
+    prior = np.asarray(joint.kernel_.terms[0].prior_diag(theta_f, joint.X_train_))
+    ratio = prior.mean(axis=0) / np.exp(2.0 * log_noise)
     assert np.all(ratio < 1e-2), ratio
     assert np.all(np.abs(tau_f).max(axis=0) < 0.01 * np.abs(rb).max(axis=0))
     # at no cost in accuracy against LIP alone (same data, same steps)
     err_joint = nmse(tau, rb)
-    err_lip = nmse(lip.predict(Xt[:, :2], Xt[:, 2:4], Xt[:, 4:]), rb)
+    err_lip = nmse(lip.predict(*states(Xt)), rb)
     assert np.all(err_joint < 1e-2) and np.all(err_lip < 1e-2), (err_joint, err_lip)
     assert np.all(err_joint < 1.5 * err_lip + 1e-4), (err_joint, err_lip)
 
@@ -196,8 +221,6 @@ def test_on_frictionless_data_the_likelihood_switches_friction_off(frictionless_
 def test_bad_input_raises():
     X, _, _, tau = arm_data(5, seed=0)
     with pytest.raises(PdgpError):
-        fit_lip_friction(LIPKernel(2), FrictionKernel(3), X, tau, n_steps=0)
-    with pytest.raises(PdgpError):
-        fit_lip_friction(LIPKernel(2), FrictionKernel(2), X[:, :5], tau, n_steps=0)
+        LIPKernel(2) + FrictionKernel(3)
     with pytest.raises(PdgpError):
         FrictionKernel(2).gram(np.zeros(8), X[:, :5])

@@ -16,6 +16,7 @@ from pdgp import GPInverseDynamics, load_model, operators as ops
 from pdgp.constraints import constrain
 from pdgp.errors import PdgpError
 from pdgp.kernels import EnergyKernel, LIPKernel, RBFEnergyKernel, SumKernel, TorqueTerm, registry
+from pdgp.kernels.base import make_kernel
 from pdgp.posterior import Posterior
 
 from twolink import TwoLinkArm, make_dataset, sample_states
@@ -74,7 +75,7 @@ class Viscous(TorqueTerm):
 
 def all_kernels():
     """Every registered kernel, plus RBFEnergyKernel (Lagrangian only) and the user's kernel."""
-    out = [pytest.param(registry.make_kernel(name, N), id=name) for name in registry.KERNELS]
+    out = [pytest.param(make_kernel(name, N), id=name) for name in registry.KERNELS]
     out.append(pytest.param(RBFEnergyKernel(N), id="rbf-energy"))
     out.append(pytest.param(QuadraticSE(N), id="user-quadratic-se"))
     return out
@@ -153,7 +154,7 @@ def test_energy_kernel_closed_forms_match_autodiff(kernel):
 
 
 def test_rbf_read_outs_are_inspection_of_the_prediction():
-    kernel = registry.make_kernel("rbf", N)
+    kernel = make_kernel("rbf", N)
     theta, X, alpha = _setup(kernel)
     post = Posterior(kernel, theta, X, alpha, np.zeros(N))
     q, qd, _ = sample_states(3, 5)

@@ -3,15 +3,16 @@ inertia accuracy of `evaluate` (issue 25, items 4 and 5), on the analytic two-li
 
 import json
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from pdgp import GPInverseDynamics, load_model
+from pdgp import GPInverseDynamics, load_model, model_io
 from pdgp.cli import main
 from pdgp.data import save_dataset
 from pdgp.errors import PdgpError
 from pdgp.evaluation import evaluate, inertia_accuracy
-from pdgp.model import SPARSE_STEPS
+from pdgp.names import DEFAULT_SPARSE_STEPS as SPARSE_STEPS
 
 from twolink import TwoLinkArm, make_dataset
 
@@ -37,7 +38,7 @@ def _dense_w(model, data):
     theta = model.params_[:-n]
     X = np.concatenate([data.q, data.qd, data.qdd], axis=1)
     Z = model.X_train_
-    Kxz = np.asarray(sp.cross_gram(model.kernel_, theta, X, Z))
+    Kxz = np.asarray(model.kernel_.cross_gram(theta, jnp.asarray(X), jnp.asarray(Z)))
     Kzz = np.asarray(sp.inducing_gram(model.kernel_, theta, Z))
     Kzz = Kzz + sp.SPARSE_JITTER * np.diag(np.diag(Kzz))
     s_inv = np.repeat(np.exp(-2.0 * model.params_[-n:]), X.shape[0])
@@ -124,7 +125,7 @@ def test_sparse_model_file_round_trip(sparse, data, tmp_path):
     np.testing.assert_allclose(back.gram(), sparse.gram(), rtol=1e-10, atol=1e-12 * np.abs(sparse.gram()).max())
     with np.load(path) as z:
         header = json.loads(z["header"].tobytes().decode())
-        assert header["format_version"] == 3 and header["sparse"] == {"n_likelihood": 30, "n_inducing": 12}
+        assert header["format_version"] == model_io.FORMAT_VERSION and header["sparse"] == {"n_likelihood": 30, "n_inducing": 12}
         arrays = {k: z[k] for k in z.files}
     # a sparse file without its likelihood arrays is refused
     del arrays["Y_likelihood"]

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 import pdgp  # noqa: F401
-from pdgp import operators as ops, subset as subset_module
+from pdgp import operators as ops
 from pdgp.errors import PdgpError
-from pdgp.kernels import LIPKernel, RBFKernel
+from pdgp.kernels import LIPKernel, RBFKernel, lip as lip_module
 from pdgp.subset import informative_subset, select_informative
 
 from twolink import make_dataset
@@ -35,7 +35,7 @@ def brute_force_greedy(K, n, m, noise):
 def test_matches_brute_force_greedy_lip(chunk, monkeypatch):
     """Also with the candidate columns in chunks of 7 samples (25 = 3·7 + 4: a padded tail chunk)."""
     if chunk is not None:
-        monkeypatch.setattr(subset_module, "CROSS_CHUNK", chunk)
+        monkeypatch.setattr(lip_module, "SUBSET_CROSS_CHUNK", chunk)
     n, N, m = 2, 25, 6
     data = make_dataset(N, seed=4)
     X = data.inputs()

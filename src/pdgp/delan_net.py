@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from pdgp.kernels.friction import VS_FLOOR, FrictionCoefficients, coulomb_feature
+from pdgp.kernels.friction import VS_FLOOR, VS_INIT_FRACTION, FrictionCoefficients, coulomb_feature
 
 #: hidden activations of the networks (the paper's experiments: softplus and ReLU)
 ACTIVATIONS = ("softplus", "relu", "tanh")
@@ -92,8 +92,6 @@ def init_params(arch: Arch, seed: int, qd_std=None) -> dict:
     """A parameter pytree {"L": [{W, b}, …], "V": [...], ("friction": {...})} of numpy float64
     arrays drawn from ``seed`` (numpy's default generator; the L network first, then V).
     ``qd_std`` (n,): the training std of q̇ per joint, for the friction term's initial v_s."""
-    from pdgp.kernels.friction import VS_INIT_FRACTION
-
     n = arch.n_joints
     rng = np.random.default_rng(int(seed))
     params = {"L": _init_mlp(rng, (n, *arch.hidden, n_cholesky(n)), diag_outputs=n),

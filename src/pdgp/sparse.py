@@ -45,10 +45,9 @@ custom VJP (``_whitened_bwd``) that recomputes each chunk's K_cZ inside a backwa
 per chunk is stored) and works in whitened units throughout; the P×P algebra after it (L, L_B,
 e) is differentiated by JAX.
 
-Kernels: any kernel :mod:`pdgp.operators` knows (LIP, lip-chain, energy kernels through
-autodiff) and :class:`~pdgp.kernels.RBFKernel` (independent GPs per joint: a block-diagonal
-joint-major K, as ``pdgp.model._rbf_maps``). Parameter vectors follow :mod:`pdgp.model`: the last
-n entries are log σ_j (LIP: [θ, log σ]; RBF: its own flat vector, whose tail is log σ).
+Kernels: any :class:`pdgp.kernels.Kernel`, through its protocol alone (``cross_gram``,
+``prior_diag``: closed forms for LIP, block-diagonal for RBF, the energy's autodiff or single-point
+Grams otherwise). Parameter vectors follow :mod:`pdgp.model`: [θ, log σ_1..σ_n].
 """
 
 from __future__ import annotations
@@ -60,10 +59,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pdgp import gp, operators
+from pdgp import gp
 from pdgp.errors import PdgpError
-from pdgp.kernels.lip import features, pair_features
-from pdgp.kernels.rbf import RBFKernel
 
 #: relative jitter on every diagonal entry of K_ZZ (K_ZZ + jitter·diag K_ZZ) before its Cholesky
 #: factorisation: the one jitter of every sparse bound, posterior and model
@@ -73,57 +70,19 @@ SPARSE_JITTER = 1e-8
 SPARSE_CHUNK_PAIRS = 8192
 
 
-# --------------------------------------------------------------------------- kernel dispatch
+# --------------------------------------------------------------------------- kernel protocol
 def split_params(kernel, params):
-    """(θ, σ² (n,)) from a model parameter vector whose last n entries are log σ_j.
-
-    For :class:`RBFKernel`, θ is the whole vector (the kernel reads its own layout); otherwise
-    θ = params[:-n] (the LIP layout [θ, log σ])."""
+    """(θ, σ² (n,)) from a model parameter vector [θ, log σ_1..σ_n] (every kernel's layout)."""
     n = kernel.n_joints
     p = jnp.asarray(params)
-    theta = p if isinstance(kernel, RBFKernel) else p[:-n]
-    return theta, jnp.exp(2.0 * p[-n:])
-
-
-def cross_gram(kernel, theta, X1, X2):
-    """Torque covariance K(X1, X2) (n·N1, n·N2), joint-major, without noise, in one piece (the
-    caller chunks). RBF: block diagonal over joints (joint j's block is its own Gram)."""
-    X1, X2 = jnp.asarray(X1), jnp.asarray(X2)
-    n = kernel.n_joints
-    N1, N2 = X1.shape[0], X2.shape[0]
-    if isinstance(kernel, RBFKernel):
-        Ks = jax.vmap(lambda j: kernel.gram_joint(theta, j, X1, X2))(jnp.arange(n))  # (n, N1, N2)
-        G = jnp.eye(n)[:, None, :, None] * Ks[:, :, None, :]  # (j, a, l, b)
-        return G.reshape(n * N1, n * N2)
-    if hasattr(kernel, "torque_block"):
-        f1, f2 = pair_features(X1, X2)
-        B = kernel.torque_block(theta, f1, f2)  # (n, n, N1, N2)
-        return jnp.transpose(B, (0, 2, 1, 3)).reshape(n * N1, n * N2)
-    return operators.torque_gram(kernel, theta, X1, X2)
+    return p[:-n], jnp.exp(2.0 * p[-n:])
 
 
 def inducing_gram(kernel, theta, Z):
-    """K_ZZ (P, P), exactly symmetric (the training Gram of :func:`pdgp.operators.torque_gram`
-    for operator kernels, the block-diagonal per-joint Gram for RBF)."""
-    Z = jnp.asarray(Z)
-    if isinstance(kernel, RBFKernel):
-        K = cross_gram(kernel, theta, Z, Z)
-        return 0.5 * (K + K.T)
-    return operators.torque_gram(kernel, theta, Z)
-
-
-def prior_diag(kernel, theta, X):
-    """Prior variance of every torque, k_jj(x_a, x_a), as (N, n) (the diagonal of K_XX)."""
-    X = jnp.asarray(X)
-    n = kernel.n_joints
-    if isinstance(kernel, RBFKernel):
-        log_var = kernel.unpack(theta)[1]
-        return jnp.broadcast_to(jnp.exp(log_var), (X.shape[0], n))
-    if hasattr(kernel, "torque_block"):
-        f = features(X)
-        return jnp.diagonal(kernel.torque_block(theta, f, f), axis1=0, axis2=1)  # (N, n)
-    block = operators.pair_block_fn(kernel, theta)
-    return jax.vmap(lambda x: jnp.diagonal(block(x, x)))(X)
+    """K_ZZ (P, P), the kernel's training Gram made exactly symmetric (a no-op where it already is,
+    as :func:`pdgp.operators.torque_gram`'s)."""
+    K = kernel.gram(theta, jnp.asarray(Z))
+    return 0.5 * (K + K.T)
 
 
 def default_chunk(n_inducing: int) -> int:
@@ -147,7 +106,7 @@ def _chunked_data(X, Y, chunk: int):
 
 def _chunk_pieces(kernel, theta, xc, Z):
     """K_cZ (n·c, P) and the prior diagonal (c, n) of one chunk."""
-    return cross_gram(kernel, theta, xc, Z), prior_diag(kernel, theta, xc)
+    return kernel.cross_gram(theta, xc, Z), kernel.prior_diag(theta, xc)
 
 
 def _weights(inv_noise, mc):
@@ -321,7 +280,7 @@ def train_vfe(kernel, params0, X, Y, Z, *, max_steps: int = 100, noise_floor: fl
               tol: float = 1e-7) -> gp.TrainResult:
     """Hyper-parameters by minimising :func:`vfe_loss` with full-batch L-BFGS (:func:`pdgp.gp.train`,
     its stopping rules and NaN handling). ``params0``: the starting model parameter vector (last n
-    entries log σ_j; e.g. ``pdgp.model.lip_init_params`` on the inducing samples, or an exact
+    entries log σ_j; e.g. ``pdgp.kernels.lip_init.lip_init_params`` on the inducing samples, or an exact
     fit's ``params_``). Returns the :class:`~pdgp.gp.TrainResult`; its ``params`` hold the free
     log σ (apply the floor as :func:`vfe_loss` does: ``noise_variances(kernel, params, noise_floor)``).
     With ``noise_floor`` > 0 the free log σ entries start at :func:`noise_start` (lifted off the
@@ -391,7 +350,7 @@ def sparse_posterior(kernel, theta, noise_var, X, Y, Z, *, chunk: int | None = N
 def _predict(kernel, theta, Z, w, Xs, chunk):
     n = kernel.n_joints
     Xc, _, _ = _chunked_data(Xs, jnp.zeros((Xs.shape[0], n)), chunk)
-    out = jax.lax.map(lambda xc: (cross_gram(kernel, theta, xc, Z) @ w).reshape(n, -1).T, Xc)  # (C, c, n)
+    out = jax.lax.map(lambda xc: (kernel.cross_gram(theta, xc, Z) @ w).reshape(n, -1).T, Xc)  # (C, c, n)
     return out.reshape(-1, n)[: Xs.shape[0]]
 
 
@@ -408,10 +367,10 @@ def sparse_variance(kernel, theta, post: SparsePosterior, Z, Xs):
     k(x, x) − k_xZ K_ZZ⁻¹ k_Zx + k_xZ H⁻¹ k_Zx = k(x, x) − ‖v‖² + ‖L_B⁻¹v‖², v = L⁻¹k_Zx (no noise)."""
     Xs = jnp.asarray(Xs)
     n = kernel.n_joints
-    Kxz = cross_gram(kernel, theta, Xs, Z)  # (n·Q, P)
+    Kxz = kernel.cross_gram(theta, jnp.asarray(Xs), Z)  # (n·Q, P)
     V = jax.scipy.linalg.solve_triangular(post.stats.L, Kxz.T, lower=True)
     U = jax.scipy.linalg.solve_triangular(post.stats.LB, V, lower=True)
-    var = prior_diag(kernel, theta, Xs).T.reshape(-1) - jnp.sum(V * V, axis=0) + jnp.sum(U * U, axis=0)
+    var = kernel.prior_diag(theta, jnp.asarray(Xs)).T.reshape(-1) - jnp.sum(V * V, axis=0) + jnp.sum(U * U, axis=0)
     return jnp.maximum(var, 0.0).reshape(n, -1).T
 
 

@@ -15,62 +15,17 @@ result is deterministic; chosen samples have their gain set to −∞, so none r
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pdgp import _xla
+from pdgp import _xla, names
 from pdgp.errors import PdgpError
-
-#: samples per chunk of a candidate column K(X, x_a) through a kernel's closed-form torque block
-CROSS_CHUNK = 128
 
 
 def _block_fns(kernel, theta):
-    """(diag(X) -> (N, n, n), cross(X, x) -> (N, n, n)) torque-covariance blocks for a kernel."""
-    from pdgp.kernels import RBFKernel
-    from pdgp.kernels.lip import Features, features
-    from pdgp.operators import pair_block_fn
-
-    n = kernel.n_joints
-    if isinstance(kernel, RBFKernel):
-
-        def cross(X, x):
-            k = jax.vmap(lambda j: jax.vmap(lambda xa: kernel.scalar(theta, j, xa, x))(X))(jnp.arange(n))
-            return jax.vmap(jnp.diag)(k.T)
-
-        def diag(X):
-            k = jnp.exp(kernel.unpack(theta)[1])
-            return jnp.broadcast_to(jnp.diag(k), (X.shape[0], n, n))
-
-    elif hasattr(kernel, "torque_block"):
-
-        def cross(X, x):
-            # chunks of CROSS_CHUNK samples keep the closed form's intermediates in cache (one
-            # pass over all N ran 2× slower); the tail chunk is padded with copies of X[0]
-            N = X.shape[0]
-            fx = Features(*(v[:, None] for v in features(x)))
-            if N <= CROSS_CHUNK:
-                return jnp.moveaxis(kernel.torque_block(theta, features(X), fx), -1, 0)
-            nb = -(-N // CROSS_CHUNK)
-            Xp = jnp.concatenate([X, jnp.broadcast_to(X[:1], (nb * CROSS_CHUNK - N, X.shape[1]))])
-            blocks = jax.lax.map(lambda Xc: jnp.moveaxis(kernel.torque_block(theta, features(Xc), fx), -1, 0),
-                                 Xp.reshape(nb, CROSS_CHUNK, -1))
-            return blocks.reshape(nb * CROSS_CHUNK, n, n)[:N]
-
-        def diag(X):
-            f = features(X)
-            return jnp.moveaxis(kernel.torque_block(theta, f, f), -1, 0)
-
-    else:
-        block = pair_block_fn(kernel, theta)
-
-        def cross(X, x):
-            return jax.vmap(lambda xa: block(xa, x))(X)
-
-        def diag(X):
-            return jax.vmap(lambda xa: block(xa, xa))(X)
-
+    """(diag(X) -> (N, n, n), cross(X, x) -> (N, n, n)) torque-covariance blocks, compiled: the
+    kernel's own :meth:`~pdgp.kernels.base.Kernel.torque_blocks`."""
+    diag, cross = kernel.torque_blocks(theta)
     return _xla.jit(diag), _xla.jit(cross)
 
 
@@ -123,7 +78,7 @@ def informative_subset(X, m: int, kernel, theta, *, noise_var: float | None = No
     return order
 
 
-def select_informative(dataset, m: int = 250, *, kernel: str | object = "lip", theta=None, noise_var=None, tau=None):
+def select_informative(dataset, m: int = names.DEFAULT_SUBSET, *, kernel: str | object = "lip", theta=None, noise_var=None, tau=None):
     """Informative subset of a :class:`~pdgp.data.Dataset` (or an (N, 3n) input array).
 
     ``kernel`` is a registered kernel name (:mod:`pdgp.kernels.registry`) — "lip" (default: the
@@ -133,7 +88,7 @@ def select_informative(dataset, m: int = 250, *, kernel: str | object = "lip", t
     ``subset_theta(X, τ)`` unless ``theta`` is given, or a kernel object with ``theta``.
     ``tau`` (N, n): the torques, when ``dataset`` is an input array (else ``dataset.tau``).
     Returns int64 indices in selection order; if m ≥ N, all indices 0..N−1."""
-    from pdgp.kernels import registry
+    from pdgp.kernels.base import make_kernel
 
     X = dataset.inputs() if hasattr(dataset, "inputs") else np.asarray(dataset, dtype=float)
     if X.ndim != 2 or X.shape[1] % 3:
@@ -146,7 +101,7 @@ def select_informative(dataset, m: int = 250, *, kernel: str | object = "lip", t
     if m >= N:
         return np.arange(N, dtype=np.int64)
     if isinstance(kernel, str):
-        k = registry.make_kernel(kernel, n)  # PdgpError naming the registered kernels
+        k = make_kernel(kernel, n)  # PdgpError naming the registered kernels
         if theta is None:
             Y = dataset.tau if hasattr(dataset, "tau") else (np.zeros((N, n)) if tau is None else tau)
             theta = k.subset_theta(X, np.asarray(Y, dtype=float))

@@ -38,6 +38,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pdgp import _xla, gp, operators
+from pdgp.errors import PdgpError
+from pdgp.kernels import registry
+from pdgp.kernels.features import features
+
 #: initial noise variance of joint j as a fraction of the training torque variance var(τ_j)
 NOISE_INIT_FRACTION = 1e-2
 
@@ -46,12 +51,6 @@ def default_log_noise(Y) -> np.ndarray:
     """Initial log noise std per joint: σ_j² = :data:`NOISE_INIT_FRACTION` · var(τ_j), floored at 1e-8."""
     d = np.maximum(np.asarray(Y, dtype=np.float64).var(axis=0), 1e-12)
     return np.log(np.maximum(NOISE_INIT_FRACTION * d, 1e-8)) / 2.0
-
-
-def _operators():
-    from pdgp import operators  # operators imports the LIP kernel module, which imports this one
-
-    return operators
 
 
 class Kernel:
@@ -100,19 +99,35 @@ class Kernel:
 
     def training_gram(self, theta, X):
         """K(X, X) evaluated once after the fit (compiled)."""
-        from pdgp import _xla
-
         return _xla.jit(lambda th, X: self.gram(th, X), lean=_lean_flag(self))(theta, X)
 
     def prior_diag(self, theta, Xs):
         """Prior variance of each torque, (Q, n)."""
         raise NotImplementedError
 
+    def cross_gram(self, theta, X1, X2):
+        """K(X1, X2) (n·N1, n·N2), joint-major, no noise, in one piece: the training × inducing
+        blocks of the sparse model (:mod:`pdgp.sparse`, which chunks X1). Default :meth:`gram`."""
+        return self.gram(theta, X1, X2)
+
+    def torque_blocks(self, theta):
+        """(diag, cross) for the informative-subset selection (:mod:`pdgp.subset`): diag(X) the
+        prior blocks K(x_a, x_a) (N, n, n), cross(X, x) the blocks K(x_b, x) (N, n, n). Default:
+        single-point Grams of :meth:`gram`."""
+        n = self.n_joints
+
+        def cross(X, x):
+            K = self.gram(theta, X, x[None])  # (n·N, n): rows (j, b), columns l
+            return jnp.moveaxis(K.reshape(n, X.shape[0], n), 1, 0)
+
+        def diag(X):
+            return jax.vmap(lambda xa: self.gram(theta, xa[None], xa[None]))(X)
+
+        return diag, cross
+
     def nll(self, theta, log_noise, X, Y):
         """Negative log marginal likelihood of torques Y (m, n) at X (m, 3n) with noise std
         exp(log_noise) (n,) per joint."""
-        from pdgp import gp
-
         K = self.gram(theta, X)
         noise = jnp.repeat(jnp.exp(2.0 * log_noise), X.shape[0])  # joint-major σ_j² blocks
         return gp.nll(K, Y.T.reshape(-1), noise)
@@ -144,24 +159,22 @@ class Kernel:
     def inertia(self, theta, pre, q):
         """M̂ (Q, n, n) at configurations q (Q, n); default: by inspection."""
         torque = self._torque_fn(theta, pre)
-        return jax.vmap(lambda x: _operators().inertia_by_inspection(torque, x))(q)
+        return jax.vmap(lambda x: operators.inertia_by_inspection(torque, x))(q)
 
     def dynamics(self, theta, pre, q, qd):
         """(M̂ (Q, n, n), ĉ (Q, n), ĝ (Q, n)); default: by inspection."""
-        ops = _operators()
         torque = self._torque_fn(theta, pre)
 
         def one(x, xd):
-            return (ops.inertia_by_inspection(torque, x), ops.coriolis_by_inspection(torque, x, xd),
-                    ops.gravity_by_inspection(torque, x))
+            return (operators.inertia_by_inspection(torque, x), operators.coriolis_by_inspection(torque, x, xd),
+                    operators.gravity_by_inspection(torque, x))
 
         return jax.vmap(one)(q, qd)
 
     def inertia_maps(self, theta, q, X):
         """A (Q, n, n, P) with M̂(q_r)[i, j] = A[r, i, j] @ α; default: by inspection."""
-        ops = _operators()
-        A = self.torque_maps(theta, ops.inspection_inputs(q), X)
-        return ops.inertia_maps_from_torque_maps(A, self.n_joints)
+        A = self.torque_maps(theta, operators.inspection_inputs(q), X)
+        return operators.inertia_maps_from_torque_maps(A, self.n_joints)
 
     @property
     def has_energies(self) -> bool:
@@ -214,24 +227,29 @@ class EnergyKernel(Kernel):
         return hasattr(self, "kinetic") and hasattr(self, "potential")
 
     def gram(self, theta, X1, X2=None):
-        return _operators().torque_gram(self, theta, X1, X2)
+        return operators.torque_gram(self, theta, X1, X2)
 
     def torque_maps(self, theta, Xs, X):
-        return _operators().torque_maps(self, theta, Xs, X)
+        return operators.torque_maps(self, theta, Xs, X)
 
     def prior_diag(self, theta, Xs):
-        if hasattr(self, "torque_block"):
-            from pdgp.kernels.lip import features
-
-            f = features(Xs)
-            return jnp.diagonal(self.torque_block(theta, f, f), axis1=0, axis2=1)  # (Q, n)
-        block = _operators().pair_block_fn(self, theta)
+        block = operators.pair_block_fn(self, theta)
         return jax.vmap(lambda x: jnp.diagonal(block(x, x)))(Xs)
+
+    def torque_blocks(self, theta):
+        """One pair at a time through :func:`pdgp.operators.pair_block_fn` (autodiff of the energy)."""
+        block = operators.pair_block_fn(self, theta)
+
+        def cross(X, x):
+            return jax.vmap(lambda xa: block(xa, x))(X)
+
+        def diag(X):
+            return jax.vmap(lambda xa: block(xa, xa))(X)
+
+        return diag, cross
 
     def readout_constants(self, theta, X, alpha):
         if hasattr(self, "dynamics_constants"):
-            from pdgp.kernels.lip import features
-
             return self.dynamics_constants(theta, features(X), alpha.reshape(self.n_joints, -1))
         return (X, alpha)
 
@@ -242,26 +260,25 @@ class EnergyKernel(Kernel):
             return jax.lax.map(lambda x: self.posterior_dynamics(theta, x, jnp.zeros_like(x), pre)[0], q,
                                batch_size=8)
         X, alpha = pre
-        return jax.vmap(_operators().posterior_inertia(self, theta, X, alpha))(q)
+        return jax.vmap(operators.posterior_inertia(self, theta, X, alpha))(q)
 
     def dynamics(self, theta, pre, q, qd):
         if hasattr(self, "posterior_dynamics"):
             return jax.lax.map(lambda x: self.posterior_dynamics(theta, x[0], x[1], pre), (q, qd), batch_size=8)
-        ops = _operators()
         X, alpha = pre
         if self.has_energies:
-            return jax.vmap(ops.posterior_dynamics(self, theta, X, alpha))(q, qd)
-        return jax.vmap(ops.lagrangian_dynamics(self, theta, X, alpha))(q, qd)
+            return jax.vmap(operators.posterior_dynamics(self, theta, X, alpha))(q, qd)
+        return jax.vmap(operators.lagrangian_dynamics(self, theta, X, alpha))(q, qd)
 
     def inertia_maps(self, theta, q, X):
-        return _operators().inertia_maps(self, theta, q, X)
+        return operators.inertia_maps(self, theta, q, X)
 
     def kinetic_energy(self, theta, X, alpha, q, qd):
-        T_hat, _ = _operators().posterior_energies(self, theta, X, alpha)
+        T_hat, _ = operators.posterior_energies(self, theta, X, alpha)
         return jax.vmap(T_hat)(q, qd)
 
     def potential_energy(self, theta, X, alpha, q):
-        _, V_hat = _operators().posterior_energies(self, theta, X, alpha)
+        _, V_hat = operators.posterior_energies(self, theta, X, alpha)
         return jax.vmap(V_hat)(q)
 
 
@@ -320,8 +337,6 @@ class SumKernel(Kernel):
     terms: tuple
 
     def __init__(self, base, *terms):
-        from pdgp.errors import PdgpError
-
         if not isinstance(base, Kernel) or isinstance(base, SumKernel):
             raise PdgpError("SumKernel: the base must be a kernel object (not a SumKernel)")
         for t in terms:
@@ -456,3 +471,15 @@ class SumKernel(Kernel):
 
     def potential_energy(self, theta, X, alpha, q):
         return self.base.potential_energy(self.split(theta)[0], X, alpha, q)
+
+
+def make_kernel(kernel, n_joints: int):
+    """A kernel object for ``n_joints`` joints from a registry name, or ``kernel`` itself when it
+    already is a kernel object (its ``n_joints`` must match)."""
+    if isinstance(kernel, str):
+        return registry.kernel_class(kernel)(int(n_joints))
+    if not isinstance(kernel, Kernel):
+        registry.entry(kernel)  # raises with the list of names
+    if int(kernel.n_joints) != int(n_joints):
+        raise PdgpError(f"the kernel object is for {kernel.n_joints} joints, the data have {n_joints}")
+    return kernel

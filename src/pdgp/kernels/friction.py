@@ -50,8 +50,10 @@ from typing import ClassVar, NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from pdgp import _xla, gp
 from pdgp.errors import PdgpError
 from pdgp.kernels.base import TorqueTerm
+from pdgp.kernels.lip_init import LIP_INIT_SAMPLES
 
 #: soft floor on the Coulomb transition velocity v_s, rad/s (see the module docstring)
 VS_FLOOR = 0.01
@@ -59,6 +61,14 @@ VS_FLOOR = 0.01
 VS_INIT_FRACTION = 0.1
 #: initial prior variance of each friction feature as a fraction of var(τ_j)
 FRICTION_INIT_FRACTION = 0.1
+
+
+#: shift of a joint's log σ_v and log σ_c tried at initialisation. It has no "off" value on
+#: purpose: every NLL derivative in a term's weights is proportional to its variance, so a term
+#: started at ~0 never comes back (as a dead LIP kinetic term); the training switches it off instead.
+FRICTION_SCALE_GRID = np.arange(-4.0, 4.1, 2.0)
+#: common factor on every initial v_s tried at initialisation
+VS_FACTOR_GRID = 2.0 ** np.arange(-2.0, 3.1, 1.0)
 
 
 class FrictionWeights(NamedTuple):
@@ -148,10 +158,8 @@ class FrictionKernel(TorqueTerm):
         return self.init_params(X, Y)
 
     def initial_theta_given(self, base, theta_base, log_noise, X, Y) -> np.ndarray:
-        """:func:`pdgp.friction_fit.friction_init_params`: :meth:`init_params` rescaled per joint
-        by the marginal likelihood of base + friction, base at ``theta_base``, noise at ``log_noise``."""
-        from pdgp.friction_fit import friction_init_params
-
+        """:func:`friction_init_params`: :meth:`init_params` rescaled per joint by the marginal
+        likelihood of base + friction, base at ``theta_base``, noise at ``log_noise``."""
         return friction_init_params(base, self, theta_base, log_noise, np.asarray(X, dtype=np.float64),
                                     np.asarray(Y, dtype=np.float64))
 
@@ -261,3 +269,44 @@ class FrictionKernel(TorqueTerm):
         A = jnp.asarray(alpha).reshape(self.n_joints, -1)
         return FrictionCoefficients(w.sigma_v**2 * jnp.sum(V * A, axis=1), w.sigma_c**2 * jnp.sum(C * A, axis=1),
                                     w.v_s, w.v_0)
+
+
+def friction_init_params(lip, friction, theta_lip, log_noise, X, Y) -> np.ndarray:
+    """Initial θ_f (``lip``: any kernel object, e.g. LIPKernel, the friction term is added to):
+    :meth:`FrictionKernel.init_params`, then per joint (joint 1 first, the others
+    at their current values) a shift of log σ_v and log σ_c from :data:`FRICTION_SCALE_GRID` and
+    then a factor on v_s from :data:`VS_FACTOR_GRID`, each chosen by the NLL of the joint model
+    with the LIP part at ``theta_lip`` and the noise at ``log_noise`` (n·(5 + 6) evaluations)."""
+    n = lip.n_joints
+    if X.shape[0] > LIP_INIT_SAMPLES:
+        keep = np.unique(np.linspace(0, X.shape[0] - 1, LIP_INIT_SAMPLES).round().astype(int))
+        X, Y = X[keep], Y[keep]
+    base = friction.init_params(X, Y)
+    m = X.shape[0]
+    Xj = jnp.asarray(X)
+    y = jnp.asarray(Y.T.reshape(-1))
+    noise = jnp.repeat(jnp.exp(2.0 * jnp.asarray(log_noise)), m)
+    K_l = _xla.jit(lambda th: lip.gram(th, Xj))(jnp.asarray(theta_lip))
+    f = _xla.jit(lambda th: gp.nll(K_l + friction.gram(th, Xj), y, noise))
+    w0 = friction.unpack(base)
+    scale = np.zeros(n)
+    factor = np.ones(n)
+
+    def theta(scale, factor):
+        vs = np.maximum(np.asarray(w0.v_s) * factor, 1.001 * VS_FLOOR)
+        return friction.pack(np.asarray(w0.sigma_v) * np.exp(scale), np.asarray(w0.sigma_c) * np.exp(scale), vs,
+                             np.zeros(n) if friction.offset else None)
+
+    def value(scale, factor):
+        v = float(f(jnp.asarray(theta(scale, factor))))
+        return v if np.isfinite(v) else np.inf
+
+    for j in range(n):
+        def with_j(a, b, j=j):
+            sc, fa = scale.copy(), factor.copy()
+            sc[j], fa[j] = a, b
+            return value(sc, fa)
+
+        scale[j] = min((with_j(s, factor[j]), s) for s in FRICTION_SCALE_GRID)[1]
+        factor[j] = min((with_j(scale[j], c), c) for c in VS_FACTOR_GRID)[1]
+    return theta(scale, factor)

@@ -38,7 +38,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pdgp import operators
+from pdgp.errors import PdgpError
 from pdgp.kernels.base import EnergyKernel
+from pdgp.kernels.features import Features, features, pair_features
+from pdgp.kernels.lip_init import lip_init_params, lip_revive_dead_terms
 
 
 class LIPWeights(NamedTuple):
@@ -49,35 +53,6 @@ class LIPWeights(NamedTuple):
     a: jnp.ndarray
     b: jnp.ndarray
     p: jnp.ndarray
-
-
-class Features(NamedTuple):
-    """Per-point features the fast LIP formulas consume: sin q, cos q, q̇, q̈.
-
-    Joint axis FIRST, batch axes after: each array is (n, *batch). Putting the (small) joint axis
-    in front and the point axes last lets XLA vectorise over points; for a Gram matrix use
-    batch shapes (N1, 1) and (1, N2) so the pair axes broadcast (see :func:`pair_features`)."""
-
-    s: jnp.ndarray
-    c: jnp.ndarray
-    qd: jnp.ndarray
-    qdd: jnp.ndarray
-
-
-def features(X) -> Features:
-    """Features of inputs X (*batch, 3n) = [q, q̇, q̈] → arrays (n, *batch)."""
-    X = jnp.asarray(X)
-    n = X.shape[-1] // 3
-    Xt = jnp.moveaxis(X, -1, 0)
-    q = Xt[:n]
-    return Features(jnp.sin(q), jnp.cos(q), Xt[n : 2 * n], Xt[2 * n : 3 * n])
-
-
-def pair_features(X1, X2) -> tuple[Features, Features]:
-    """Features of X1 (N1, 3n) and X2 (N2, 3n) shaped (n, N1, 1) and (n, 1, N2) for broadcasting."""
-    f1 = features(X1)
-    f2 = features(X2)
-    return Features(*(v[:, :, None] for v in f1)), Features(*(v[:, None, :] for v in f2))
 
 
 def _exclusive_prod(v):
@@ -115,6 +90,8 @@ def _mixed_hessian_of_product(g, g_q, g_p, g_qp):
 
 
 _TINY = 1e-100
+#: samples per chunk of an informative-subset candidate column K(X, x_a) (:meth:`LIPKernel.torque_blocks`)
+SUBSET_CROSS_CHUNK = 128
 
 
 def _floor(f):
@@ -154,8 +131,6 @@ class LIPKernel(EnergyKernel):
 
     def __post_init__(self):
         if int(self.n_joints) < 1:
-            from pdgp.errors import PdgpError
-
             raise PdgpError(f"n_joints must be >= 1, got {self.n_joints}")
 
     # ------------------------------------------------------------------ parameters
@@ -190,10 +165,42 @@ class LIPKernel(EnergyKernel):
         W = self.weights(theta)
         return {"a": np.asarray(W.a), "b": np.asarray(W.b), "p": np.asarray(W.p)}
 
+    # ------------------------------------------------------------------ covariance, closed form
+    def prior_diag(self, theta, Xs):
+        f = features(Xs)
+        return jnp.diagonal(self.torque_block(theta, f, f), axis1=0, axis2=1)  # (Q, n)
+
+    def cross_gram(self, theta, X1, X2):
+        f1, f2 = pair_features(jnp.asarray(X1), jnp.asarray(X2))
+        n, N1, N2 = self.n_joints, X1.shape[0], X2.shape[0]
+        B = self.torque_block(theta, f1, f2)  # (n, n, N1, N2)
+        return jnp.transpose(B, (0, 2, 1, 3)).reshape(n * N1, n * N2)
+
+    def torque_blocks(self, theta):
+        """The closed form :meth:`torque_block`; a candidate column in chunks of
+        :data:`SUBSET_CROSS_CHUNK` samples (their intermediates stay in cache: one pass over all N
+        ran 2× slower), the tail chunk padded with copies of X[0]."""
+        n = self.n_joints
+
+        def cross(X, x):
+            N, chunk = X.shape[0], SUBSET_CROSS_CHUNK
+            fx = Features(*(v[:, None] for v in features(x)))
+            if N <= chunk:
+                return jnp.moveaxis(self.torque_block(theta, features(X), fx), -1, 0)
+            nb = -(-N // chunk)
+            Xp = jnp.concatenate([X, jnp.broadcast_to(X[:1], (nb * chunk - N, X.shape[1]))])
+            blocks = jax.lax.map(lambda Xc: jnp.moveaxis(self.torque_block(theta, features(Xc), fx), -1, 0),
+                                 Xp.reshape(nb, chunk, -1))
+            return blocks.reshape(nb * chunk, n, n)[:N]
+
+        def diag(X):
+            f = features(X)
+            return jnp.moveaxis(self.torque_block(theta, f, f), -1, 0)
+
+        return diag, cross
+
     def initial_params(self, X, Y, log_noise=None):
         """Data-driven (θ₀, log σ₀): :func:`pdgp.kernels.lip_init.lip_init_params`."""
-        from pdgp.kernels.lip_init import lip_init_params
-
         p = lip_init_params(self, X, Y, log_noise=log_noise)
         return p[: self.n_params], p[self.n_params :]
 
@@ -206,8 +213,6 @@ class LIPKernel(EnergyKernel):
 
     def revive(self, theta, X, noise_var, nll_of_theta, current_nll=None):
         """:func:`pdgp.kernels.lip_init.lip_revive_dead_terms`."""
-        from pdgp.kernels.lip_init import lip_revive_dead_terms
-
         return lip_revive_dead_terms(self, theta, X, noise_var, nll_of_theta, current_nll=current_nll)
 
     def weights(self, theta) -> LIPWeights:
@@ -726,8 +731,6 @@ class ChainLIPKernel(LIPKernel):
         T̂ = Σ Cov(T, τ_b) α_b and V̂ likewise, taken from the closed forms :meth:`kinetic_cov` and
         :meth:`potential_cov`: one reverse and one forward pass over O(n² m) arrays, where a
         torque block against the training set would be O(n³ m)."""
-        from pdgp import operators
-
         f2, A = pre["f2"], pre["alpha"]
         M = self.posterior_inertia(theta, q, f2, A)
         T_hat = lambda q_, qd_: jnp.sum(self.kinetic_cov(theta, q_, qd_, f2) * A)  # noqa: E731

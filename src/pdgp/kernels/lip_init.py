@@ -13,7 +13,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from pdgp import _xla, gp, operators
-from pdgp.kernels.lip import LIPKernel
 
 #: initial noise variance of joint j as a fraction of the training torque variance var(τ_j)
 LIP_NOISE_INIT_FRACTION = 1e-2
@@ -21,7 +20,7 @@ LIP_NOISE_INIT_FRACTION = 1e-2
 LIP_INIT_SAMPLES = 100
 
 
-def lip_init_params(kern: LIPKernel, X, Y, log_noise=None) -> np.ndarray:
+def lip_init_params(kern, X, Y, log_noise=None) -> np.ndarray:
     """Data-driven initial LIP hyper-parameters [θ₀ (kern.n_params), log σ_j (n)].
 
     Noise: σ_j² = :data:`LIP_NOISE_INIT_FRACTION` · var(τ_j) (floored at 1e-8), one per joint,
@@ -70,7 +69,7 @@ def lip_init_params(kern: LIPKernel, X, Y, log_noise=None) -> np.ndarray:
     return np.concatenate([np.asarray(theta(best[1], best[2])), log_noise])
 
 
-def _scaled_theta(kern: LIPKernel, s_t, s_v, xp=jnp):
+def _scaled_theta(kern, s_t, s_v, xp=jnp):
     """θ₀ = 0 shifted by the log kinetic scale s_T (log a += s_T/2) and potential scale s_V (log p += s_V/n)."""
     n, T = kern.n_joints, kern.n_tri
     mask_a = np.zeros(kern.n_params)
@@ -98,7 +97,7 @@ def _kinetic_term_of_a(n: int) -> np.ndarray:
     return np.repeat(np.arange(n), np.arange(1, n + 1))
 
 
-def lip_term_variances(kern: LIPKernel, theta, X, noise_var) -> np.ndarray:
+def lip_term_variances(kern, theta, X, noise_var) -> np.ndarray:
     """(n, n) ratio [term i, joint j] = mean over X of the prior variance that kinetic term i alone
     puts on τ_j, divided by the noise variance σ_j². Term i is isolated by giving every other
     a weight and every p weight the value exp(−800) = 0 exactly."""
@@ -113,7 +112,7 @@ def lip_term_variances(kern: LIPKernel, theta, X, noise_var) -> np.ndarray:
     return prior.mean(axis=1) / np.asarray(noise_var)[None, :]
 
 
-def lip_revive_dead_terms(kern: LIPKernel, theta, X, noise_var, nll_of_theta, current_nll=None):
+def lip_revive_dead_terms(kern, theta, X, noise_var, nll_of_theta, current_nll=None):
     """Restart kinetic terms the marginal-likelihood optimisation switched off.
 
     A term whose prior variance fell below :data:`LIP_DEAD_TERM_RATIO` σ_j² on every joint has a

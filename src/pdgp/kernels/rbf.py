@@ -109,6 +109,27 @@ class RBFKernel(Kernel):
         log_var = self.unpack(theta)[1]
         return jnp.broadcast_to(jnp.exp(log_var), (Xs.shape[0], self.n_joints))
 
+    def cross_gram(self, theta, X1, X2):
+        """Block diagonal over joints (joint j's block is its own Gram), built by a mask."""
+        X1, X2 = jnp.asarray(X1), jnp.asarray(X2)
+        n, N1, N2 = self.n_joints, X1.shape[0], X2.shape[0]
+        Ks = jax.vmap(lambda j: self.gram_joint(theta, j, X1, X2))(jnp.arange(n))  # (n, N1, N2)
+        G = jnp.eye(n)[:, None, :, None] * Ks[:, :, None, :]  # (j, a, l, b)
+        return G.reshape(n * N1, n * N2)
+
+    def torque_blocks(self, theta):
+        n = self.n_joints
+
+        def cross(X, x):
+            k = jax.vmap(lambda j: jax.vmap(lambda xa: self.scalar(theta, j, xa, x))(X))(jnp.arange(n))
+            return jax.vmap(jnp.diag)(k.T)
+
+        def diag(X):
+            k = jnp.exp(self.unpack(theta)[1])
+            return jnp.broadcast_to(jnp.diag(k), (X.shape[0], n, n))
+
+        return diag, cross
+
     def nll(self, theta, log_noise, X, Y):
         """Σ_j of each joint's own GP marginal likelihood (independent GPs)."""
         from pdgp import gp

@@ -70,22 +70,6 @@ def register_term(name: str, module: str, cls: str) -> None:
     _TERMS[name] = (module, cls)
 
 
-def make_kernel(kernel, n_joints: int):
-    """A kernel object for ``n_joints`` joints from a registry name, or ``kernel`` itself when it
-    already is a kernel object (its ``n_joints`` must match)."""
-    from pdgp.errors import PdgpError
-
-    if isinstance(kernel, str):
-        return kernel_class(kernel)(int(n_joints))
-    from pdgp.kernels.base import Kernel
-
-    if not isinstance(kernel, Kernel):
-        entry(kernel)  # raises with the list of names
-    if int(kernel.n_joints) != int(n_joints):
-        raise PdgpError(f"the kernel object is for {kernel.n_joints} joints, the data have {n_joints}")
-    return kernel
-
-
 def name_of(kernel) -> str | None:
     """The registry name of a kernel object whose class is registered, else None."""
     if isinstance(kernel, str):
