@@ -54,7 +54,7 @@ SOLVER_ORDER = ("sdp", "ipopt-minors", "ipopt-eig")
 
 
 def _real_model(path):
-    from pdgp.model import load_model
+    from pdgp.loader import load_model
 
     model = load_model(path)
     n = model.n_joints
@@ -72,7 +72,7 @@ def _synthetic():
     return sm.maps_at, base, q_train, sm.lower, sm.upper, "synthetic Panda-shaped (P=1750, n=7)"
 
 
-def run(args, on_rows=None) -> list[dict]:
+def run(args, on_rows=None) -> list[dict]:  # noqa: C901  (issue 38: split pending)
     maps_at, base, q_train, lower, upper, source = _real_model(args.model) if args.model else _synthetic()
     rows = []
     for spec in CONSTRAINT_SETS:

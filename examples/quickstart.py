@@ -60,8 +60,8 @@ def run(out: Path, subset: int, steps: int, probe: int, rounds: int) -> None:
 
     # 4. Positive definite inertia: re-solve α with M̂(q_r) ⪰ εI at adaptively placed points (the
     #    exact convex route; the result carries its certificate and never claims an unconverged solve).
-    constrained, result = constrain(model, points="adaptive", margin=robot.inertia_margin, adaptive_rounds=rounds,
-                                    probe=probe)
+    constrained, result = constrain(model, points="adaptive", margin=robot.inertia_margin,
+                                    adaptive={"max_rounds": rounds, "probe": probe})
     if not result.succeeded:
         raise SystemExit(f"constrained fit did not converge: {result.status}: {result.message}")
     print(f"constrained fit: {result.status}, objective {result.objective_before:.4g} → "

@@ -18,8 +18,8 @@ from pdgp.greybox import (
     load_greybox,
     log_evidence,
     parameter_scales,
-    scaled_pseudo_inertia,
 )
+from pdgp.greybox_cones import scaled_pseudo_inertia
 from pdgp.rigid_body import perturb_urdf, pseudo_inertia
 from pdgp.robot import robot_urdf_path
 

@@ -12,7 +12,8 @@ import pytest
 
 from pdgp import greybox_lip
 from pdgp.errors import PdgpError
-from pdgp.greybox import GreyBoxInverseDynamics, link_scales, load_greybox, scaled_pseudo_inertia
+from pdgp.greybox import GreyBoxInverseDynamics, load_greybox
+from pdgp.greybox_cones import link_scales, scaled_pseudo_inertia
 from pdgp.greybox_lip import constrain_greybox, inertia_basis
 from pdgp.rigid_body import pseudo_inertia
 
@@ -190,7 +191,7 @@ def test_save_load_round_trip_and_version_1_files(model, urdf, data, tmp_path):
 def test_bad_settings_raise(urdf, data, model):
     with pytest.raises(PdgpError, match="residual='lip'"):
         GreyBoxInverseDynamics(urdf, residual="rbf", constraints="train").fit(data, subset="all")
-    with pytest.raises(PdgpError, match="constraints must be"):
+    with pytest.raises(PdgpError, match="constraints: expected"):
         GreyBoxInverseDynamics(urdf, residual="lip", constraints="everywhere").fit(data, subset="all")
     with pytest.raises(PdgpError, match="residual must be"):
         GreyBoxInverseDynamics(urdf, residual="lipp").fit(data, subset="all")

@@ -78,9 +78,10 @@ def test_defect4_every_name_has_one_source():
     from pdgp.kernels import registry
 
     assert cli.ROBOT_NAMES is names.ROBOTS is robot.ROBOTS
-    assert experiments.OPTIMIZERS is names.OPTIMIZERS is model.OPTIMIZERS
-    assert experiments.LIP_FAMILY_KERNELS is registry.ENERGY_KERNELS is model.LIP_KERNELS
-    assert model.KERNELS is registry.KERNELS and constraints.SOLVERS is names.SOLVERS
+    assert experiments.OPTIMIZERS is names.OPTIMIZERS and experiments.ENERGY_KERNELS is registry.ENERGY_KERNELS
+    assert constraints.SOLVERS is names.SOLVERS
+    # the estimator's module keeps no second copy of the registry's names (issue 38 retired them)
+    assert not {"KERNELS", "LIP_KERNELS", "OPTIMIZERS"} & set(vars(model))
     parser = cli.build_parser()
     fit = parser._subparsers._group_actions[0].choices["fit"]
     choices = {a.dest: a.choices for a in fit._actions if a.choices}

@@ -135,7 +135,7 @@ def test_with_alpha_and_save_load_round_trip(lip, rbf, data, tmp_path):
         np.testing.assert_array_equal(back.inertia(q), model.inertia(q))
         with np.load(path, allow_pickle=False) as z:
             header = json.loads(z["header"].tobytes().decode())
-        assert header["format_version"] == pdgp.model.FORMAT_VERSION and header["kernel"] == model.kernel
+        assert header["format_version"] == pdgp.model_io.FORMAT_VERSION and header["kernel"] == model.kernel
         assert header["package_version"] == pdgp.__version__ and len(header["data_sha256"]) == 64
 
 
@@ -309,7 +309,7 @@ def test_dead_kinetic_term_is_detected_and_revived(lip):
 
     from pdgp import gp, operators
     from pdgp.kernels import LIPKernel
-    from pdgp.model import lip_revive_dead_terms, lip_term_variances
+    from pdgp.kernels.lip_init import lip_revive_dead_terms, lip_term_variances
 
     kern = LIPKernel(2)
     theta, X = lip.params_[:-2].copy(), lip.X_train_
@@ -366,3 +366,38 @@ def test_refit_keeps_the_settings_and_the_subset(data):
     assert (held.n_steps, held.seed, held.optimizer) == (3, 2, "lbfgs")
     with pytest.raises(PdgpError, match="fit"):
         GPInverseDynamics("lip").refit(data[0])
+
+
+def test_fit_record_arrays_live_in_the_npz_and_a_version_3_file_still_loads(lip, data, tmp_path):
+    """Format 4 (issue 38): the header keeps each fit phase's totals; the per-evaluation seconds and
+    the constraint points are NPZ arrays. A version-3 file (them inline in the header) loads alike."""
+    from pdgp.constraints import constrain
+    from pdgp.model_io import EVAL_SECONDS_ARRAY, Q_POINTS_ARRAY
+
+    model, _ = constrain(lip, points="random:6", seed=0)
+    phases = model.fit_info_["phases"]
+    assert len(phases["optimise"]["eval_seconds"]) == phases["optimise"]["n_evals"] > 0
+    new = tmp_path / "v4.npz"
+    model.save(new)
+    with np.load(new, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    header = json.loads(arrays["header"].tobytes().decode())
+    assert header["format_version"] == 4
+    for name, phase in header["fit"]["phases"].items():  # the totals stay, the per-evaluation list goes
+        assert "eval_seconds" not in phase and {"seconds", "n_evals"} <= set(phase), (name, phase)
+        np.testing.assert_array_equal(arrays[EVAL_SECONDS_ARRAY.format(name)], phases[name]["eval_seconds"])
+    assert "q_points" not in header["constraints"]
+    np.testing.assert_array_equal(arrays[Q_POINTS_ARRAY], model.constraints_["q_points"])
+    # the old layout, written here: the lists back in the header, no record arrays, version 3
+    old_header = dict(header, format_version=3, fit=model.fit_info_, constraints=model.constraints_)
+    old_arrays = {k: v for k, v in arrays.items() if k != Q_POINTS_ARRAY and not k.startswith("fit_eval_seconds__")}
+    old_arrays["header"] = np.frombuffer(json.dumps(old_header).encode(), dtype=np.uint8)
+    old = tmp_path / "v3.npz"
+    np.savez(old, **old_arrays)
+    q, qd, qdd = data[1].q[:5], data[1].qd[:5], data[1].qdd[:5]
+    for path in (new, old):
+        back = load_model(path)
+        as_json = json.loads(json.dumps({"fit": model.fit_info_, "constraints": model.constraints_}))
+        assert {"fit": back.fit_info_, "constraints": back.constraints_} == as_json, path
+        np.testing.assert_array_equal(back.predict(q, qd, qdd), model.predict(q, qd, qdd))
+        np.testing.assert_array_equal(back.alpha_, model.alpha_)

@@ -192,10 +192,10 @@ def test_cli_passes_robot_and_margin_to_the_protocol(captured_protocol, monkeypa
 
 
 def test_models_are_named_after_the_lip_family_kernel():
-    from pdgp.experiments import LIP_FAMILY_KERNELS, constrained_name, control_model_names
-    from pdgp.model import LIP_KERNELS
+    from pdgp.experiments import ENERGY_KERNELS, constrained_name, control_model_names
+    from pdgp.kernels.registry import ENERGY_KERNELS as LIP_KERNELS
 
-    assert LIP_FAMILY_KERNELS == LIP_KERNELS
+    assert ENERGY_KERNELS == LIP_KERNELS
     assert control_model_names(ReproduceConfig()) == (
         "true", "lip", "lip-c-train", "lip-c-200", "lip-c-400", "lip-c-adaptive", "delan")
     assert control_model_names(ReproduceConfig(kernel="lip-chain", constraint_sets=("random:50",), delan=False)) == (
@@ -220,14 +220,14 @@ def test_a_bad_control_bandwidth_fails_before_anything_is_written(tmp_path):
 
 def test_protocol_defaults_are_the_libraries():
     """ReproduceConfig spells library values out (it imports the pipeline lazily); they agree."""
-    from pdgp.constraints.points import DEFAULT_MAX_ROUNDS
     from pdgp.control import DEFAULT_BANDWIDTH, ControlConfig
+    from pdgp.names import DEFAULT_ADAPTIVE_ROUNDS as DEFAULT_MAX_ROUNDS
 
     assert ReproduceConfig().adaptive_rounds == DEFAULT_MAX_ROUNDS
     assert ReproduceConfig().control_omega == DEFAULT_BANDWIDTH
     assert ControlConfig.from_bandwidth(ReproduceConfig().control_omega) == ControlConfig()
     from pdgp.experiments import OPTIMIZERS
-    from pdgp.model import OPTIMIZERS as library_optimizers
+    from pdgp.names import OPTIMIZERS as library_optimizers
 
     assert OPTIMIZERS == library_optimizers
 
@@ -303,7 +303,7 @@ def test_holdout_noise_refits_the_lip_model_with_the_data_s_noise(captured_proto
     validate_results(results)
     sigma = results["data"]["noise_std_holdout"]
     assert len(sigma) == 7 and all(np.isfinite(s) and s > 0.0 for s in sigma)
-    from pdgp.model import load_model
+    from pdgp.loader import load_model
 
     lip = load_model(out / "models" / "lip.npz")
     assert lip.fit_info_["noise_fixed"]

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 import pdgp  # noqa: F401  (float64 for JAX)
+from pdgp import names
 from pdgp.constraints import (
     AdaptiveOptions,
     SdpOptions,
@@ -29,7 +30,7 @@ from test_sdp_certified import _untimed
 
 
 def test_sdp_options_keep_the_documented_defaults():
-    from pdgp.constraints import sdp
+    from pdgp.constraints import options as sdp
 
     o = SdpOptions()
     assert (o.feas_tol, o.max_add, o.gap_tol, o.subspace_dim) == (
@@ -49,7 +50,7 @@ def test_adaptive_options_are_solve_adaptive_s_settings():
     assert o.to_dict() == {
         "n_initial": 50, "probe": 100_000, "search_probe": points.DEFAULT_SEARCH_PROBE, "chunk": 256,
         "add_per_round": points.DEFAULT_ADD_PER_ROUND, "refine": 5, "min_separation": points.DEFAULT_MIN_SEPARATION,
-        "max_rounds": points.DEFAULT_MAX_ROUNDS, "max_points": 2000, "time_limit": points.DEFAULT_TIME_LIMIT,
+        "max_rounds": names.DEFAULT_ADAPTIVE_ROUNDS, "max_points": 2000, "time_limit": points.DEFAULT_TIME_LIMIT,
         "accept": None, "refine_added": True, "add_below": None}
     per_call = {"base", "maps_at", "lower", "upper", "solve", "options", "initial_points", "seed", "inertia_for",
                 "progress", "overrides"}
@@ -73,16 +74,19 @@ def test_an_options_object_a_dict_and_keywords_give_one_solve(name):
     assert _untimed(solve_sdp(build(), other).to_dict()) != _untimed(flat.to_dict())  # the override mattered
 
 
-def test_constrain_takes_option_objects_and_the_old_flat_keys_alike():
+def test_constrain_takes_option_objects_and_dicts_alike_and_no_flat_adaptive_keys():
     spec = CONSTRAINS["model_adaptive"]
     objects = {"points": "adaptive", "seed": 0, "options": SdpOptions(),
                "adaptive": AdaptiveOptions(**spec["adaptive"])}
-    flat = {"points": "adaptive", "seed": 0, **{k: v for k, v in spec["adaptive"].items() if k != "max_rounds"},
-            "adaptive_rounds": spec["adaptive"]["max_rounds"]}
-    (new_a, res_a), (new_b, res_b) = (constrain(model_for(), solver="sdp", **kw) for kw in (objects, flat))
+    dicts = {"points": "adaptive", "seed": 0, "adaptive": dict(spec["adaptive"])}
+    (new_a, res_a), (new_b, res_b) = (constrain(model_for(), solver="sdp", **kw) for kw in (objects, dicts))
     _same_solve(res_a, res_b, "model_adaptive")
     np.testing.assert_array_equal(new_a.constraints_["q_points"], new_b.constraints_["q_points"])
     assert new_a.constraints_["adaptive"]["rounds"] == new_b.constraints_["adaptive"]["rounds"] == 3
+    # the flat keywords of earlier versions (issue 38 retired the second route) are unknown options now
+    for flat in ({"adaptive_rounds": 3}, {"probe": 5_000}):
+        with pytest.raises(PdgpError, match=next(iter(flat))):
+            constrain(model_for(), points="adaptive", solver="sdp", seed=0, **flat)
 
 
 @pytest.mark.parametrize("kwargs, word", [

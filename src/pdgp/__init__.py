@@ -32,7 +32,7 @@ _LAZY = {
     "sample_excitation": "pdgp.trajectories",
     "simulate_datasets": "pdgp.trajectories",
     "GPInverseDynamics": "pdgp.model",
-    "load_model": "pdgp.model",
+    "load_model": "pdgp.loader",
     "DeLaN": "pdgp.delan",
 }
 

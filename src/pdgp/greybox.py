@@ -84,20 +84,25 @@ import hashlib
 import json
 import tempfile
 import time
-import zipfile
 from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
 import scipy.linalg
 import scipy.optimize
-import scipy.sparse as sp
 from threadpoolctl import threadpool_limits
 
 from pdgp import names
 from pdgp.errors import PdgpError
 from pdgp.friction import friction_regressor
-from pdgp.model_io import GREYBOX_FORMAT_NAME
+from pdgp.greybox_cones import (
+    clarabel_status,
+    link_scales,
+    parameter_cones,
+    scaled_pseudo_inertia,
+    solve_whitened,
+)
+from pdgp.model_io import GREYBOX_FORMAT_NAME, join_header_arrays, read_archive, split_header_arrays
 from pdgp.rigid_body import (
     N_LINK_PARAMETERS,
     RigidBodyModel,
@@ -106,66 +111,23 @@ from pdgp.rigid_body import (
 )
 
 FORMAT_NAME = GREYBOX_FORMAT_NAME
-#: 2: residual "lip" (the embedded LIP model and the training torques); version-1 files still load
-FORMAT_VERSION = 2
-READABLE_VERSIONS = (1, 2)
+#: 2: residual "lip" (the embedded LIP model and the training torques); 3: the constraint points
+#: (and any per-evaluation seconds of the fit) are NPZ arrays, not header lists
+#: (pdgp.model_io.split_header_arrays); version-1 and -2 files still load
+FORMAT_VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)
 #: D_i J_i(π̂) D_i ⪰ PSEUDO_INERTIA_MARGIN · I (scaled_pseudo_inertia; the true Panda's smallest λ is about 2e-5)
 PSEUDO_INERTIA_MARGIN = 1e-7
 #: the smoothing velocities (rad/s) of the Coulomb feature tanh(q̇ / v_s) the evidence chooses from
 COULOMB_VELOCITY_GRID = (0.02, 0.05, 0.1, 0.2, 0.4)
 #: bounds of the learned relative prior widths w, w_f
 WIDTH_BOUNDS = (1e-4, 10.0)
-#: a learned noise std (parametric or residual GP) never falls below this fraction of std(τ_j)
-NOISE_FLOOR_RATIO = 1e-4
-RESIDUALS = names.GREYBOX_RESIDUALS
 _LIP_ARRAYS = ("tau_train",)
 _ARRAYS = ("pi", "phi", "pi_nominal", "pi_unconstrained", "phi_unconstrained", "prior_std", "noise_std",
            "residual_Z", "residual_alpha", "residual_params", "z_mean", "z_scale", "q_lower", "q_upper")
 
 
 # --------------------------------------------------------------------------- pure functions
-def _svec_map(d=None) -> np.ndarray:
-    """S (10, 10) with svec(D J(π_i) D) = S π_i, D = diag(d); Clarabel's svec: upper triangle
-    column by column, off-diagonal entries times √2; d defaults to ones (D = I)."""
-    d = np.ones(4) if d is None else np.asarray(d)
-    J = pseudo_inertia(np.eye(N_LINK_PARAMETERS)) * np.outer(d, d)  # (10, 4, 4): D J D of each unit vector
-    return svec4(J).T
-
-
-def scaled_pseudo_inertia(pi, link_mass, link_length) -> np.ndarray:
-    """D_i J_i(π_i) D_i (L, 4, 4) with D_i = diag(1/ℓ_i, 1/ℓ_i, 1/ℓ_i, 1)/√m_i: the pseudo-inertia in
-    the link's own mass and length units (dimensionless, O(1) for a real link; a congruence, so
-    D J D ⪰ 0 ⇔ J ⪰ 0). The LMIs are imposed on it: D_i J_i D_i ⪰ margin·I."""
-    d = np.stack([np.ones_like(link_length) / link_length] * 3 + [np.ones_like(link_length)], axis=1)
-    d = d / np.sqrt(np.asarray(link_mass))[:, None]
-    return pseudo_inertia(np.asarray(pi).reshape(-1, N_LINK_PARAMETERS)) * d[:, :, None] * d[:, None, :]
-
-
-def svec4(X) -> np.ndarray:
-    """Clarabel's svec of symmetric 4 × 4 matrices (..., 4, 4) → (..., 10)."""
-    rows, cols = np.triu_indices(4)
-    order = np.lexsort((rows, cols))
-    rows, cols = rows[order], cols[order]
-    return np.asarray(X)[..., rows, cols] * np.where(rows == cols, 1.0, np.sqrt(2.0))
-
-
-def link_scales(pi0) -> tuple[np.ndarray, np.ndarray]:
-    """Per-link mass m_s (L,) and length ℓ (L,) scales of nominal parameters π₀ (L·10,).
-
-    m_s = m₀ and ℓ = sqrt(tr Σ₀ / m₀) = sqrt(½ tr I₀ / m₀) where these are positive; a link where
-    either is not (an inconsistent π₀) takes the mean over the others (1 kg, 0.1 m if none is)."""
-    pi0 = np.asarray(pi0, dtype=np.float64).reshape(-1, N_LINK_PARAMETERS)
-    m = pi0[:, 0]
-    half_trace = 0.5 * (pi0[:, 4] + pi0[:, 6] + pi0[:, 9])
-    ok_m = m > 0
-    m_s = np.where(ok_m, m, m[ok_m].mean() if ok_m.any() else 1.0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        ell = np.sqrt(np.where(ok_m & (half_trace > 0), half_trace / m_s, np.nan))
-    ok_l = np.isfinite(ell) & (ell > 0)
-    ell = np.where(ok_l, ell, ell[ok_l].mean() if ok_l.any() else 0.1)
-    return m_s, ell
-
-
 def parameter_scales(pi0) -> np.ndarray:
     """Unit-width prior stds (L·10,) of inertial parameters: per link [m_s, m_s ℓ (3), m_s ℓ² (6)]
     (see the module docstring); times the relative width w gives s_π."""
@@ -204,49 +166,17 @@ def consistent_map(H, g, prior_std, n_friction: int, link_mass, link_length, mar
     unconstrained minimiser (well scaled, and exactly θ_u when no constraint binds). Returns {"theta", "status",
     "iterations", "solve_time_s", "objective"}; raises PdgpError unless Clarabel ends Solved or
     AlmostSolved."""
-    import clarabel
-
     s = np.asarray(prior_std, dtype=np.float64)
     p = s.size
     H = 0.5 * (np.asarray(H) + np.asarray(H).T)
     theta_u = np.linalg.solve(H, np.asarray(g))
     # x = (θ − θ_u) / s: the objective is ½ xᵀ P x + const, and x = 0 when no constraint binds
     P = s[:, None] * H * s[None, :]
-    q = np.zeros(p)
-    n_links = len(link_mass)
-    blocks, rhs = [], []
-    for i in range(n_links):
-        ell = float(link_length[i])
-        S = _svec_map(np.array([1 / ell, 1 / ell, 1 / ell, 1.0]) / np.sqrt(float(link_mass[i])))
-        Ai = np.zeros((10, p))
-        sl = slice(10 * i, 10 * (i + 1))
-        Ai[:, sl] = -S * s[sl][None, :]
-        blocks.append(Ai)
-        rhs.append(S @ theta_u[sl] - margin * svec4(np.eye(4)))
-    cones = [clarabel.PSDTriangleConeT(4)] * n_links
-    if n_friction:
-        Af = np.zeros((n_friction, p))
-        Af[:, p - n_friction:] = -np.diag(s[p - n_friction:])
-        blocks.insert(0, Af)
-        rhs.insert(0, theta_u[p - n_friction:])
-        cones = [clarabel.NonnegativeConeT(n_friction)] + cones
-    A = np.vstack(blocks)
-    b = np.concatenate(rhs)
-    # whiten: P = L Lᵀ, y = Lᵀ x, so the objective is ½ |y|² (P's condition, up to 1e9 where the
-    # data pin some directions and only the prior others, stalled Clarabel)
-    L = np.linalg.cholesky(P)
-    A = scipy.linalg.solve_triangular(L, A.T, lower=True).T  # A L⁻ᵀ
-    P = np.eye(p)
-    settings = clarabel.DefaultSettings()
-    settings.verbose = False
-    settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = tol
-    settings.max_iter = 500
-    solver = clarabel.DefaultSolver(sp.csc_matrix(np.triu(P)), q, sp.csc_matrix(A), b, cones, settings)
-    sol = solver.solve()
-    status = str(sol.status).split(".")[-1]
+    rows, rhs, cones = parameter_cones(theta_u, s, n_friction, link_mass, link_length, margin, p)
+    x, sol = solve_whitened(P, None, np.vstack(rows), np.concatenate(rhs), cones, tol)
+    status = clarabel_status(sol)
     if status not in ("Solved", "AlmostSolved"):
         raise PdgpError(f"the physically consistent parameter estimate did not solve: clarabel status {status}")
-    x = scipy.linalg.solve_triangular(L.T, np.asarray(sol.x), lower=False)
     return {"theta": theta_u + s * x, "status": status, "iterations": int(sol.iterations),
             "solve_time_s": float(sol.solve_time), "objective": float(sol.obj_val)}
 
@@ -498,8 +428,8 @@ class GreyBoxInverseDynamics:
     def _validated(self) -> dict:
         if not isinstance(self.friction_features, bool):
             raise PdgpError(f"friction_features must be True or False, got {self.friction_features!r}")
-        if self.residual not in RESIDUALS:
-            raise PdgpError(f"residual must be one of {RESIDUALS}, got {self.residual!r}")
+        if self.residual not in names.GREYBOX_RESIDUALS:
+            raise PdgpError(f"residual must be one of {names.GREYBOX_RESIDUALS}, got {self.residual!r}")
         if isinstance(self.residual_steps, bool) or not isinstance(self.residual_steps, (int, np.integer)) \
                 or self.residual_steps < 0:
             raise PdgpError(f"residual_steps must be a non-negative integer, got {self.residual_steps!r}")
@@ -512,9 +442,7 @@ class GreyBoxInverseDynamics:
             if self.residual != "lip":
                 raise PdgpError(f"constraints are for residual='lip' (M̂ of residual {self.residual!r} is "
                                 "positive definite by construction)")
-            c = self.constraints
-            if not (isinstance(c, str) and (c in ("train", "adaptive") or c.startswith("random:"))):
-                raise PdgpError(f"constraints must be None, 'train', 'random:N' or 'adaptive', got {c!r}")
+            names.parse_point_spec(self.constraints, "constraints")  # the one grammar of point specs
         cm = self.constraint_margin
         if cm is not None and (isinstance(cm, bool) or not isinstance(cm, (int, float, np.floating, np.integer))
                                or not np.isfinite(cm) or cm < 0):
@@ -538,7 +466,7 @@ class GreyBoxInverseDynamics:
         raise PdgpError(f"prior must be a URDF path, a robot name or a RigidBodyModel, got {type(self.prior).__name__}")
 
     # ------------------------------------------------------------------ fitting
-    def fit(self, dataset, subset=250):
+    def fit(self, dataset, subset=names.DEFAULT_SUBSET):  # noqa: C901  (issue 38: split pending)
         """Fit to a :class:`~pdgp.data.Dataset` (targets ``tau``).
 
         ``subset``: an int m (m evenly spaced samples if m < len(dataset), else all), "all", or an
@@ -563,7 +491,7 @@ class GreyBoxInverseDynamics:
         Y = rb.regressor(q, qd, qdd)  # (m, n, 10n)
         n_f = 2 * n if self.friction_features else 0
         tau_std = np.maximum(tau.std(axis=0), 1e-12)
-        floor = NOISE_FLOOR_RATIO * tau_std.max()
+        floor = names.NOISE_FLOOR_RATIO * tau_std.max()
         base_scales = parameter_scales(pi0)
         f_scales = np.concatenate([tau_std / np.maximum(qd.std(axis=0), 1e-6), tau_std]) if n_f else np.zeros(0)
         theta0 = np.concatenate([pi0, np.zeros(n_f)])
@@ -970,15 +898,19 @@ class GreyBoxInverseDynamics:
             with tempfile.TemporaryDirectory() as tmp:
                 save_model(self.lip_, Path(tmp) / "residual_lip.npz")
                 lip_bytes = (Path(tmp) / "residual_lip.npz").read_bytes()
-            extra = {"residual_lip_sha256": hashlib.sha256(lip_bytes).hexdigest(),
-                     "constraints": self.constraints_}
+            extra = {"residual_lip_sha256": hashlib.sha256(lip_bytes).hexdigest()}
         header = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "kind": "greybox",
                   "n_joints": self.n_joints, "joint_names": list(self._rb.joint_names),
                   "gravity": self._rb.gravity_constant, "coulomb_velocity": self.coulomb_velocity_,
                   "urdf_name": self._rb.urdf_path.name, "package_version": __version__,
-                  "settings": self._settings(), "fit": self.fit_info_, "data_sha256": self._checksum(arrays), **extra}
+                  "settings": self._settings(), "data_sha256": self._checksum(arrays), **extra}
+        fit, constraints, record_arrays = split_header_arrays(self.fit_info_,
+                                                              self.constraints_ if self._lip is not None else {})
+        header["fit"] = fit
         if self._lip is not None:
+            header["constraints"] = constraints
             arrays["residual_lip"] = np.frombuffer(lip_bytes, dtype=np.uint8)
+        arrays.update(record_arrays)
         arrays["subset_index"] = np.asarray(self.subset_index_, dtype=np.int64)
         arrays["urdf"] = np.frombuffer(self._urdf_bytes, dtype=np.uint8)
         arrays["header"] = np.frombuffer(json.dumps(header).encode("utf-8"), dtype=np.uint8)
@@ -988,20 +920,8 @@ class GreyBoxInverseDynamics:
 def load_greybox(path) -> GreyBoxInverseDynamics:
     """Read a model written by :meth:`GreyBoxInverseDynamics.save`; predictions are identical."""
     path = Path(path)
-    if not path.is_file():
-        raise PdgpError(f"model file {path} does not exist")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            raw = {k: np.array(z[k]) for k in z.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-        raise PdgpError(f"{path} is not a readable pdgp grey-box model file: {exc}") from None
-    if "header" not in raw:
-        raise PdgpError(f"{path} is not a pdgp model file (no header)")
-    try:
-        header = json.loads(raw["header"].astype(np.uint8).tobytes().decode("utf-8"))
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise PdgpError(f"{path}: model header is not valid JSON: {exc}") from None
-    if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
+    header, raw = read_archive(path)
+    if header.get("format") != FORMAT_NAME:
         raise PdgpError(f"{path} is not a pdgp grey-box model file")
     if header.get("format_version") not in READABLE_VERSIONS:
         raise PdgpError(f"{path}: grey-box format version {header.get('format_version')!r}; this pdgp reads "
@@ -1024,19 +944,19 @@ def load_greybox(path) -> GreyBoxInverseDynamics:
             setattr(model, k + "_", arrays[k])
         model.subset_index_ = raw["subset_index"].astype(np.int64)
         model.coulomb_velocity_ = float(header.get("coulomb_velocity", 0.0))
-        model.fit_info_ = header.get("fit", {})
+        model.fit_info_, constraints = join_header_arrays(header.get("fit"), header.get("constraints"), raw)
         model._rb = rb
         model._urdf_bytes = raw["urdf"].astype(np.uint8).tobytes()
         if lip:
-            from pdgp.model_io import load_model
+            from pdgp.model import load_gp_model
 
             lip_bytes = raw["residual_lip"].astype(np.uint8).tobytes()
             if hashlib.sha256(lip_bytes).hexdigest() != header.get("residual_lip_sha256"):
                 raise PdgpError(f"{path}: residual_lip checksum mismatch — the file is corrupt or was modified")
             (Path(tmp) / "residual_lip.npz").write_bytes(lip_bytes)
-            model.lip_ = load_model(Path(tmp) / "residual_lip.npz")
+            model.lip_ = load_gp_model(Path(tmp) / "residual_lip.npz")
             model.tau_train_ = arrays["tau_train"]
-            model.constraints_ = header.get("constraints") or {}
+            model.constraints_ = constraints
         model._build()
     if model.pi_.shape != (rb.n_parameters,):
         raise PdgpError(f"{path}: pi has shape {model.pi_.shape}, the URDF's arm needs ({rb.n_parameters},)")
@@ -1048,7 +968,6 @@ __all__ = [
     "FORMAT_NAME",
     "GreyBoxInverseDynamics",
     "consistent_map",
-    "link_scales",
     "load_greybox",
     "log_evidence",
     "parameter_scales",

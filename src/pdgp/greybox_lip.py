@@ -36,23 +36,26 @@ is exact and keeps the dense conic problem small where few constraints bind. The
 result's ``max_violation``); the :class:`~pdgp.constraints.result.ConstraintResult` reports
 "converged" only when both hold (to :data:`FEASIBILITY_TOL` relative to ε).
 ``points="adaptive"`` runs :func:`pdgp.constraints.points.solve_adaptive` with this solve as its
-solver (its "α" is z = [θ, α], its maps [B, L]).
+solver (its variables are z = [θ, α], :attr:`JointSolveResult.variables`; its maps [B, L]).
 """
 
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass, field
 
+import clarabel
 import numpy as np
-import scipy.linalg
-import scipy.sparse as sp
 
-from pdgp.constraints._linalg import apply_maps, min_eigs
-from pdgp.constraints.points import AdaptiveOptions, solve_adaptive
+from pdgp.constraints._linalg import apply_maps, min_eigs, svec
+from pdgp.constraints.api import parse_points
+from pdgp.constraints.points import AdaptiveOptions, constraint_box, solve_adaptive
 from pdgp.constraints.problem import DEFAULT_MARGIN, make_problem, whiten
 from pdgp.constraints.result import ConstraintResult
 from pdgp.errors import PdgpError
 from pdgp.friction import friction_regressor
+from pdgp.greybox_cones import clarabel_status, link_scales, parameter_cones, scaled_pseudo_inertia, solve_whitened
+from pdgp.rigid_body import pseudo_inertia
 
 #: a constraint block counts as satisfied when λ_min ≥ ε − FEASIBILITY_TOL·max(ε, 1e-6) (interior-point round-off)
 FEASIBILITY_TOL = 1e-4
@@ -63,17 +66,6 @@ WORKING_SET_ROUNDS = 20
 SOLVER_TOL = 1e-8
 #: what the joint solve reports as its objective
 OBJECTIVE_NAME = "joint MAP: (y - A th - K a)^T D^-1 (y - A th - K a) + (th - th0)^T S^-1 (th - th0) + a^T K a"
-
-
-def svec(X) -> np.ndarray:
-    """Clarabel's svec of symmetric (..., k, k) matrices → (..., k(k+1)/2): the upper triangle
-    column by column, off-diagonal entries times √2."""
-    X = np.asarray(X)
-    k = X.shape[-1]
-    rows, cols = np.triu_indices(k)
-    order = np.lexsort((rows, cols))
-    rows, cols = rows[order], cols[order]
-    return X[..., rows, cols] * np.where(rows == cols, 1.0, np.sqrt(2.0))
 
 
 def inertia_basis(rb, q) -> np.ndarray:
@@ -140,28 +132,9 @@ def solve_joint(obj: JointObjective, n_pi: int, n_friction: int, link_mass, link
 
     B (N_c, n, n, n_pi), L (N_c, n, n, P). Returns {"theta", "alpha", "status" (Clarabel's),
     "iterations", "solve_time_s"}."""
-    import clarabel
-
-    from pdgp.greybox import _svec_map, svec4
-
     p, r = obj.p, obj.r
     s = obj.s
-    rows, rhs, cones = [], [], []
-    if n_friction:
-        Af = np.zeros((n_friction, p + r))
-        Af[:, p - n_friction:p] = -np.diag(s[p - n_friction:])
-        rows.append(Af)
-        rhs.append(obj.theta_c[p - n_friction:])
-        cones.append(clarabel.NonnegativeConeT(n_friction))
-    for i in range(len(link_mass)):
-        ell = float(link_length[i])
-        S = _svec_map(np.array([1 / ell, 1 / ell, 1 / ell, 1.0]) / np.sqrt(float(link_mass[i])))
-        sl = slice(10 * i, 10 * (i + 1))
-        Ai = np.zeros((10, p + r))
-        Ai[:, sl] = -S * s[sl][None, :]
-        rows.append(Ai)
-        rhs.append(S @ obj.theta_c[sl] - pi_margin * svec4(np.eye(4)))
-        cones.append(clarabel.PSDTriangleConeT(4))
+    rows, rhs, cones = parameter_cones(obj.theta_c, s, n_friction, link_mass, link_length, pi_margin, p + r)
     n_c = B.shape[0]
     if n_c:
         B, L = np.ascontiguousarray(B), np.ascontiguousarray(L)
@@ -172,25 +145,9 @@ def solve_joint(obj: JointObjective, n_pi: int, n_friction: int, link_mass, link
         rows.append(-svec(np.moveaxis(dM, 3, 1)).transpose(0, 2, 1).reshape(-1, p + r))
         rhs.append(svec(M_c - margin * np.eye(n)).reshape(-1))
         cones += [clarabel.PSDTriangleConeT(n)] * n_c
-    Amat = np.vstack(rows)
-    bvec = np.concatenate(rhs)
-    # whiten the quadratic: H = C Cᵀ, w = Cᵀ v: ½ vᵀHv + bᵀv = ½|w|² + (C⁻¹b)ᵀw
-    C = np.linalg.cholesky(obj.H)
-    Aw = scipy.linalg.solve_triangular(C, Amat.T, lower=True).T
-    qw = scipy.linalg.solve_triangular(C, obj.b, lower=True)
-    settings = clarabel.DefaultSettings()
-    settings.verbose = False
-    settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = tol
-    settings.max_iter = 500
-    solver = clarabel.DefaultSolver(sp.identity(p + r, format="csc"), qw, sp.csc_matrix(Aw), bvec, cones, settings)
-    sol = solver.solve()
-    status = str(sol.status).split(".")[-1]
-    w = np.asarray(sol.x) if sol.x is not None and len(sol.x) == p + r else np.zeros(p + r)
-    if not np.all(np.isfinite(w)):
-        w = np.zeros(p + r)
-    v = scipy.linalg.solve_triangular(C.T, w, lower=False)
+    v, sol = solve_whitened(obj.H, obj.b, np.vstack(rows), np.concatenate(rhs), cones, tol)
     theta, alpha = obj.unpack(v)
-    return {"theta": theta, "alpha": alpha, "status": status, "iterations": int(sol.iterations),
+    return {"theta": theta, "alpha": alpha, "status": clarabel_status(sol), "iterations": int(sol.iterations),
             "solve_time_s": float(sol.solve_time)}
 
 
@@ -227,10 +184,27 @@ def solve_working_set(obj: JointObjective, n_pi: int, n_f: int, link_mass, link_
     return sol, rounds
 
 
-def _result(obj, sol, B, L, n_pi, margin, pi_ok, wall) -> ConstraintResult:
-    """The joint solve as a ConstraintResult: ``alpha`` is z = [θ, α], the status verified."""
+@dataclass(frozen=True)
+class JointSolveResult(ConstraintResult):
+    """The outcome of the joint solve (:func:`solve_joint` under :func:`solve_working_set`), a
+    :class:`~pdgp.constraints.result.ConstraintResult` whose variables are two blocks:
+
+    * ``theta`` (p,) = [π (10 n), φ (n_f)]: the parametric part (links' inertial parameters, then
+      the friction coefficients when the model has friction features);
+    * ``alpha`` (P,): the LIP residual's coefficients, as ``alpha`` of every other solve.
+
+    ``variables`` is z = [θ, α] (p + P,), what adaptive placement evaluates M̂(q) = B(q)π + L(q)α on."""
+
+    theta: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    @property
+    def variables(self) -> np.ndarray:
+        return np.concatenate([self.theta, self.alpha])
+
+
+def _result(obj, sol, B, L, n_pi, margin, pi_ok, wall) -> JointSolveResult:
+    """The joint solve as a :class:`JointSolveResult`, the status verified."""
     theta, alpha = sol["theta"], sol["alpha"]
-    z = np.concatenate([theta, alpha])
     n_c = B.shape[0]
     if n_c:
         eigs = min_eigs(apply_maps(B, theta[:n_pi]) + apply_maps(L, alpha))
@@ -251,12 +225,12 @@ def _result(obj, sol, B, L, n_pi, margin, pi_ok, wall) -> ConstraintResult:
         message = (f"clarabel {sol['status']}; max violation of M(q_r) >= eps I: {viol:.3g}; "
                    f"pseudo-inertias positive definite: {pi_ok}")
     active = int(np.count_nonzero(eigs - margin <= 1e-6 * max(margin, 1e-12) + 1e-9)) if n_c else 0
-    return ConstraintResult(
-        status=status, alpha=z, objective_before=obj.value(obj.theta_c, obj.alpha_c),
+    return JointSolveResult(
+        status=status, alpha=alpha, theta=theta, objective_before=obj.value(obj.theta_c, obj.alpha_c),
         objective_after=obj.value(theta, alpha), objective_scaling=OBJECTIVE_NAME, max_violation=viol,
         min_eig=float(eigs.min()) if n_c else float("inf"), min_eig_before=float(eigs0.min()) if n_c else float("inf"),
         n_active=active, n_constraints=int(n_c), iterations=sol["iterations"], wall_time_s=float(wall),
-        solver="sdp", margin=float(margin), message=message,
+        solver="clarabel", margin=float(margin), message=message,
         info={"clarabel_status": sol["status"], "clarabel_time_s": sol["solve_time_s"], "pseudo_inertia_pd": bool(pi_ok)},
     )
 
@@ -271,14 +245,10 @@ def constrain_greybox(model, points="train", margin: float = DEFAULT_MARGIN, see
     M̂(q_r) ⪰ εI (inertia units). Returns (new_model, result): the model with the jointly
     re-estimated π̂, φ̂ and α (``constraints_`` records the solve; also when it did not converge
     -- check ``result.succeeded``) and the :class:`~pdgp.constraints.result.ConstraintResult`
-    (its ``alpha`` is z = [θ, α]). ``progress``: a bar over the adaptive rounds; the placement
+    (a :class:`JointSolveResult`: ``theta``, ``alpha`` and z = ``variables``). ``progress``: a bar over the adaptive rounds; the placement
     stops after ``adaptive.time_limit`` seconds (default `pdgp.constraints.points.DEFAULT_TIME_LIMIT`)
     and its report says so.
     """
-    from pdgp.constraints.api import parse_points
-    from pdgp.constraints.points import constraint_box
-    from pdgp.greybox import link_scales, pseudo_inertia, scaled_pseudo_inertia
-
     if getattr(model, "residual", None) != "lip" or not getattr(model, "_fitted", False):
         raise PdgpError("constrain_greybox needs a GreyBoxInverseDynamics fitted with residual='lip'")
     if not (isinstance(margin, (int, float, np.floating)) and not isinstance(margin, bool)
@@ -340,7 +310,7 @@ def constrain_greybox(model, points="train", margin: float = DEFAULT_MARGIN, see
         q_points = spec
         maps = maps_at(q_points)
         result = run(maps[..., :n_pi], maps[..., p_all:])
-    z = result.alpha
+    z = result.variables
     info = {
         "points": points if isinstance(points, str) else "array", "n_points": int(q_points.shape[0]),
         "q_points": np.asarray(q_points).tolist(), "solver": "clarabel (joint)", "margin": float(margin),
@@ -355,5 +325,5 @@ def constrain_greybox(model, points="train", margin: float = DEFAULT_MARGIN, see
     return model._with_solution(z[:p_all], z[p_all:], info), result
 
 
-__all__ = ["FEASIBILITY_TOL", "JointObjective", "constrain_greybox", "design_matrix", "inertia_basis",
-           "solve_joint", "solve_working_set", "svec"]
+__all__ = ["FEASIBILITY_TOL", "JointObjective", "JointSolveResult", "constrain_greybox", "design_matrix", "inertia_basis",
+           "solve_joint", "solve_working_set"]

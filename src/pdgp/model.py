@@ -1,9 +1,9 @@
-"""The user-facing estimator: :class:`GPInverseDynamics` and :func:`load_model`.
+"""The user-facing estimator: :class:`GPInverseDynamics` and its file reader :func:`load_gp_model`.
 
     model = GPInverseDynamics(kernel="lip").fit(dataset)          # subset=250 informative samples
     tau = model.predict(q, qd, qdd)                               # (Q, n)
     M, c, g = model.dynamics(q, qd)                               # jit-compiled, batched
-    model.save("lip.npz"); same = load_model("lip.npz")
+    model.save("lip.npz"); same = pdgp.load_model("lip.npz")
 
 Three registered kernels (:mod:`pdgp.kernels.registry`):
 
@@ -34,7 +34,8 @@ terms the optimisation switched off are restarted and the optimisation continued
 :data:`LIP_REVIVE_ROUNDS` rounds, each with the same step budget; see
 :func:`pdgp.kernels.lip_init.lip_revive_dead_terms`); ``fit_info_["revived_terms"]`` lists (term, NLL before, NLL after).
 
-File format (``save`` / :func:`load_model`): see :mod:`pdgp.model_io`. The fitted GP itself is an
+File format (``save`` / :func:`load_gp_model`): see :mod:`pdgp.model_io`; :func:`pdgp.load_model`
+(:mod:`pdgp.loader`) reads every model kind. The fitted GP itself is an
 immutable :class:`pdgp.posterior.Posterior` (``posterior_``); the estimator forwards every
 prediction to it. Any :class:`pdgp.kernels.Kernel` object (e.g. ``RBFEnergyKernel(n)``, your own
 :class:`~pdgp.kernels.EnergyKernel` subclass, or ``LIPKernel(n) + term``, see
@@ -47,6 +48,7 @@ import copy
 import inspect
 import json
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -55,32 +57,10 @@ import numpy as np
 from pdgp import _xla, gp, names, objective
 from pdgp.errors import PdgpError
 from pdgp.kernels import registry
-from pdgp.kernels.base import Kernel, SumKernel
-from pdgp.kernels.lip_init import (  # noqa: F401  (public names of this module before the split)
-    LIP_DEAD_TERM_RATIO,
-    LIP_INIT_SAMPLES,
-    LIP_NOISE_INIT_FRACTION,
-    LIP_REVIVE_GRID,
-    LIP_REVIVE_ROUNDS,
-    lip_init_params,
-    lip_revive_dead_terms,
-    lip_term_variances,
-)
-from pdgp.model_io import FORMAT_NAME, FORMAT_VERSION, load_model, save_model  # noqa: F401
-from pdgp.posterior import Posterior, as_states as _as_states, same_rows as _same_rows  # noqa: F401
-
-#: registered kernel names (pdgp.kernels.registry)
-KERNELS = registry.KERNELS
-#: the registered energy kernels: LIP's family, M̂ symmetric, can be constrained
-LIP_KERNELS = registry.ENERGY_KERNELS
-#: hyper-parameter optimisers of `GPInverseDynamics` (pdgp.gp.train's methods)
-OPTIMIZERS = names.OPTIMIZERS
-#: default VFE-bound steps of a sparse fit (``sparse_steps``; 0 keeps the exact fit's hyper-parameters).
-#: (why 10 and not 20: docs/sparse.md, "Steps on the bound")
-SPARSE_STEPS = 10
-#: a learned noise std never falls below this fraction of the largest per-joint torque std of
-#: the training subset (see ``noise_floor`` in :class:`GPInverseDynamics`)
-NOISE_FLOOR_RATIO = 1e-4
+from pdgp.kernels.base import Kernel, SumKernel, make_kernel
+from pdgp.kernels.lip_init import LIP_REVIVE_ROUNDS
+from pdgp.model_io import checksum, decode_gp_archive, join_header_arrays, read_archive, save_model
+from pdgp.posterior import Posterior
 
 
 def _check_dataset(dataset):
@@ -107,8 +87,8 @@ def _check_dataset(dataset):
 def _check_kernel(kernel):
     if isinstance(kernel, Kernel):
         return kernel
-    if not isinstance(kernel, str) or kernel not in KERNELS:
-        raise PdgpError(f"kernel must be one of {KERNELS} or a pdgp.kernels.Kernel object, got {kernel!r}")
+    if not isinstance(kernel, str) or kernel not in registry.KERNELS:
+        raise PdgpError(f"kernel must be one of {registry.KERNELS} or a pdgp.kernels.Kernel object, got {kernel!r}")
     return kernel
 
 
@@ -140,7 +120,7 @@ class GPInverseDynamics:
 
     Parameters
     ----------
-    kernel : a registered kernel name ("lip", "lip-chain", "rbf"; :data:`KERNELS`) or a
+    kernel : a registered kernel name ("lip", "lip-chain", "rbf"; :data:`pdgp.kernels.registry.KERNELS`) or a
         :class:`pdgp.kernels.Kernel` object for the data's number of joints
     optimizer : "lbfgs" (full batch on the subset, default) or "adam" (mini-batches)
     n_steps : L-BFGS iterations or Adam epochs (default 200 for L-BFGS, 300 for Adam); small
@@ -157,7 +137,7 @@ class GPInverseDynamics:
         noise is usually known; fixing it stops the likelihood from explaining a weakly excited
         joint's torque as noise (or interpolating the others), see the README.
     noise_floor : lower bound on every *learned* noise std, N·m: None (default) for
-        :data:`NOISE_FLOOR_RATIO` × the largest per-joint torque std of the training subset
+        :data:`pdgp.names.NOISE_FLOOR_RATIO` × the largest per-joint torque std of the training subset
         (2e-3 N·m on the default Panda data), a number ≥ 0 (0: plain marginal likelihood). The
         learned variance is σ_j² = floor² + exp(2 p_j). Why: with 250 samples the likelihood of
         the 7-joint LIP model keeps falling as σ → 0 (it interpolates; measured σ_2 = 1.2e-7 N·m
@@ -176,7 +156,7 @@ class GPInverseDynamics:
         :func:`pdgp.constraints.constrain` solves the sparse constrained ERM
         (:mod:`pdgp.constraints.sparse`; :meth:`gram` / :meth:`targets` /
         :meth:`noise_variances` give its exact form, objective reported as J_s).
-    sparse_steps : VFE-bound L-BFGS steps of a sparse fit (default :data:`SPARSE_STEPS`); 0 keeps
+    sparse_steps : VFE-bound L-BFGS steps of a sparse fit (default :data:`pdgp.names.DEFAULT_SPARSE_STEPS`); 0 keeps
         the exact fit's hyper-parameters (subset-of-regressors with borrowed hyper-parameters).
     friction : "none" (default) or "viscous-coulomb" (:data:`pdgp.names.FRICTION_TERMS`): add the
         per-joint friction GP f(q̇) (:class:`pdgp.kernels.friction.FrictionKernel`, the registered
@@ -198,7 +178,7 @@ class GPInverseDynamics:
     def __init__(self, kernel="lip", *, optimizer: str = "lbfgs", n_steps: int | None = None,
                  learning_rate: float = 0.01, batch_size: int = 100, seed: int = 0, progress: bool = True,
                  subset_kernel: str = "lip", noise_std=None, noise_floor=None, sparse: bool = False,
-                 sparse_steps: int = SPARSE_STEPS, friction: str = names.DEFAULT_FRICTION_TERM):
+                 sparse_steps: int = names.DEFAULT_SPARSE_STEPS, friction: str = names.DEFAULT_FRICTION_TERM):
         self.kernel = kernel
         self.optimizer = optimizer
         self.n_steps = n_steps
@@ -217,13 +197,13 @@ class GPInverseDynamics:
     def _validate(self):
         """Check every setting (PdgpError naming the first bad one); normalise the noise settings."""
         _check_kernel(self.kernel)
-        if self.optimizer not in OPTIMIZERS:
-            raise PdgpError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
+        if self.optimizer not in names.OPTIMIZERS:
+            raise PdgpError(f"optimizer must be one of {names.OPTIMIZERS}, got {self.optimizer!r}")
         if self.n_steps is not None and (isinstance(self.n_steps, bool)
                                          or not isinstance(self.n_steps, (int, np.integer)) or self.n_steps < 0):
             raise PdgpError(f"n_steps must be a non-negative integer, got {self.n_steps!r}")
-        if not isinstance(self.subset_kernel, str) or self.subset_kernel not in KERNELS:
-            raise PdgpError(f"subset_kernel must be one of {KERNELS}, got {self.subset_kernel!r}")
+        if not isinstance(self.subset_kernel, str) or self.subset_kernel not in registry.KERNELS:
+            raise PdgpError(f"subset_kernel must be one of {registry.KERNELS}, got {self.subset_kernel!r}")
         self.noise_std = _check_noise_std(self.noise_std)
         self.noise_floor = _check_noise_floor(self.noise_floor)
         if not isinstance(self.sparse, (bool, np.bool_)):
@@ -291,7 +271,7 @@ class GPInverseDynamics:
 
     def _make_kernel(self, n: int):
         """The kernel object for n joints: ``kernel``, plus the friction term unless friction="none"."""
-        kern = registry.make_kernel(self.kernel, n)
+        kern = make_kernel(self.kernel, n)
         if self.friction_term == "none":
             return kern
         term = registry.term_class(names.FRICTION_TERM_NAMES[self.friction_term])(n)
@@ -307,7 +287,7 @@ class GPInverseDynamics:
         return self.kernel if isinstance(self.kernel, str) else type(self.kernel).__name__
 
     # ------------------------------------------------------------------ fitting
-    def fit(self, dataset, subset=250, seed: int | None = None, n_steps: int | None = None, *,
+    def fit(self, dataset, subset=names.DEFAULT_SUBSET, seed: int | None = None, n_steps: int | None = None, *,
             revive: bool = True):
         """Fit to a :class:`~pdgp.data.Dataset`.
 
@@ -328,111 +308,101 @@ class GPInverseDynamics:
             steps = names.DEFAULT_STEPS[self.optimizer]
         t0 = time.perf_counter()
         X_all = np.concatenate([arrays["q"], arrays["qd"], arrays["qdd"]], axis=1)
+        idx = self._subset_index(subset, X_all, arrays["tau"])
+        t_subset = time.perf_counter() - t0
+        X, Y = X_all[idx], arrays["tau"][idx]
+        fixed_log_noise = self._fixed_log_noise(n)
+        t_init0 = time.perf_counter()
+        theta0, log_noise0 = kern.initial_params(X, Y, log_noise=fixed_log_noise)
+        t_init = time.perf_counter() - t_init0
+        params0 = np.concatenate([np.asarray(theta0, dtype=np.float64), np.asarray(log_noise0, dtype=np.float64)])
+        noise = _NoiseSetting.of(self, fixed_log_noise, Y, n)
+        obj = _Objective(kern, noise, jnp.asarray(X), jnp.asarray(Y))
+        t1 = time.perf_counter()
+        params, trace, used, revived, phases = self._optimise(kern, obj, noise.free_start(params0), X, steps, seed,
+                                                              revive)
+        sparse_info = None
+        if self.sparse:
+            params, sparse_info = self._sparse_train(kern, noise.expand, np.asarray(params), X_all, arrays["tau"], X,
+                                                     noise.n_free, noise.floor)
+        params = noise.expand(np.asarray(params), np)
+        t_train = time.perf_counter() - t1
+        self._set_posterior(kern, X, Y, params, idx, arrays, trace, X_all)
+        self.fit_info_ = {"optimizer": self.optimizer, "n_steps": int(used), "requested_steps": int(steps),
+                          "noise_fixed": fixed_log_noise is not None, "noise_shared": noise.kind == "shared",
+                          "noise_floor": noise.floor,
+                          "revived_terms": [list(r) for r in revived],
+                          "seed": seed, "n_dataset": int(N), "n_subset": int(X.shape[0]),
+                          "subset_seconds": t_subset, "init_seconds": t_init, "train_seconds": t_train,
+                          "phases": phases,
+                          "total_seconds": time.perf_counter() - t0,
+                          "nll_initial": float(trace[0]) if len(trace) else None,
+                          "nll_final": float(trace[-1]) if len(trace) else None}
+        if sparse_info is not None:
+            self.fit_info_["sparse"] = sparse_info
+        self._build()
+        return self
+
+    def _subset_index(self, subset, X_all, tau) -> np.ndarray:
+        """The training samples of ``subset`` (see :meth:`fit`) among the N of the dataset."""
+        N = X_all.shape[0]
         if isinstance(subset, str):
             if subset != "all":
                 raise PdgpError(f"subset must be an int, 'all' or an index array, got {subset!r}")
-            idx = np.arange(N)
-        elif isinstance(subset, (int, np.integer)) and not isinstance(subset, (bool, np.bool_)):
+            return np.arange(N)
+        if isinstance(subset, (int, np.integer)) and not isinstance(subset, (bool, np.bool_)):
             if subset < 1:
                 raise PdgpError(f"subset must be a positive integer, got {subset}")
             if subset < N:
                 from pdgp.subset import select_informative
 
-                idx = select_informative(X_all, int(subset), kernel=self.subset_kernel, tau=arrays["tau"])
-            else:
-                idx = np.arange(N)
-        else:
-            idx = np.asarray(subset)
-            if idx.ndim != 1 or idx.size == 0 or not np.issubdtype(idx.dtype, np.integer):
-                raise PdgpError("subset index array must be a non-empty 1-D integer array")
-            if idx.min() < -N or idx.max() >= N:
-                raise PdgpError(f"subset indices must lie in [0, {N}), got range [{idx.min()}, {idx.max()}]")
-            idx = np.mod(idx, N)
-            if np.unique(idx).size != idx.size:
-                raise PdgpError("subset index array contains repeated samples")
-        t_subset = time.perf_counter() - t0
-        X = X_all[idx]
-        Y = arrays["tau"][idx]
+                return select_informative(X_all, int(subset), kernel=self.subset_kernel, tau=tau)
+            return np.arange(N)
+        idx = np.asarray(subset)
+        if idx.ndim != 1 or idx.size == 0 or not np.issubdtype(idx.dtype, np.integer):
+            raise PdgpError("subset index array must be a non-empty 1-D integer array")
+        if idx.min() < -N or idx.max() >= N:
+            raise PdgpError(f"subset indices must lie in [0, {N}), got range [{idx.min()}, {idx.max()}]")
+        idx = np.mod(idx, N)
+        if np.unique(idx).size != idx.size:
+            raise PdgpError("subset index array contains repeated samples")
+        return idx
+
+    def _fixed_log_noise(self, n: int):
+        """log σ (n,) of a known noise std (``noise_std`` a number or one per joint), else None."""
+        if self.noise_std is None or isinstance(self.noise_std, str):  # "shared" is the only string accepted
+            return None
+        if np.ndim(self.noise_std) != 0 and np.size(self.noise_std) != n:
+            raise PdgpError(f"noise_std: expected a number or {n} values (one per joint), "
+                            f"got {np.size(self.noise_std)}")
+        return np.log(np.broadcast_to(np.asarray(self.noise_std, dtype=np.float64), (n,)))
+
+    def _optimise(self, kern, obj, params0, X, steps, seed, revive):
+        """The marginal-likelihood optimisation (and the revival rounds) from the free parameters
+        ``params0``: (free parameters, NLL trace, steps used, revived terms, phases record)."""
         m = X.shape[0]
-        y = Y.T.reshape(-1)  # joint-major
-        Xj = jnp.asarray(X)
-        Yj = jnp.asarray(Y)
-        shared = isinstance(self.noise_std, str)  # "shared" is the only string __init__ accepts
-        fixed_log_noise = None
-        if self.noise_std is not None and not shared:
-            if np.ndim(self.noise_std) != 0 and np.size(self.noise_std) != n:
-                raise PdgpError(f"noise_std: expected a number or {n} values (one per joint), "
-                                f"got {np.size(self.noise_std)}")
-            fixed_log_noise = np.log(np.broadcast_to(np.asarray(self.noise_std, dtype=np.float64), (n,)))
-        t_init0 = time.perf_counter()
-        theta0, log_noise0 = kern.initial_params(X, Y, log_noise=fixed_log_noise)
-        t_init = time.perf_counter() - t_init0
-        params0 = np.concatenate([np.asarray(theta0, dtype=np.float64), np.asarray(log_noise0, dtype=np.float64)])
-
-        # The parameters keep log σ_j as the last n entries. The optimiser sees only the free
-        # ones; `expand` maps them back to the full vector (fixed σ appended, or one shared σ
-        # repeated per joint); a learned σ is floored, log σ = ½ log(floor² + exp(2p))
-        # (pdgp.objective, where the compiled NLL takes the data and the noise as arguments).
-        floor = 0.0 if fixed_log_noise is not None else (
-            NOISE_FLOOR_RATIO * float(np.max(Y.std(axis=0))) if self.noise_floor is None else self.noise_floor)
-        kind = "fixed" if fixed_log_noise is not None else ("shared" if shared else "learned")
-        fixed_arg = np.zeros(n) if fixed_log_noise is None else np.asarray(fixed_log_noise, dtype=np.float64)
-
-        def unfloored(log_sd):  # the free parameter of an initial log σ (at least the floor)
-            return 0.5 * np.log(np.maximum(np.exp(2.0 * log_sd) - floor**2, floor**2)) if floor > 0 else log_sd
-
-        def expand(p, xp=jnp):
-            return objective.expand(kind, floor > 0, n, p, floor, fixed_arg, xp)
-
-        if kind == "fixed":
-            params0 = np.asarray(params0)[:-n]
-        elif kind == "shared":
-            params0 = np.concatenate([np.asarray(params0)[:-n], unfloored(np.mean(np.asarray(params0)[-n:], keepdims=True))])
-        else:
-            params0 = np.concatenate([np.asarray(params0)[:-n], unfloored(np.asarray(params0)[-n:])])
-
-        def loss(p, sel):  # mini-batches (Adam) and kernels that cannot be static arguments
-            return objective.nll(kern, kind, floor > 0, p, Xj[sel], Yj[sel], floor, fixed_arg)
-
-        # L-BFGS: one compiled program per (kernel, noise setting, shapes), the data its arguments,
-        # shared by every round of this fit and by later fits in this process (and the persistent cache)
-        data_args = (Xj, Yj, jnp.asarray(floor, dtype=jnp.float64), jnp.asarray(fixed_arg))
-        if objective.hashable(kern):
-            def vg(p):
-                return objective.value_and_grad(kern, kind, floor > 0, p, *data_args)
-
-            def value(p):
-                return objective.value(kern, kind, floor > 0, p, *data_args)
-        else:
-            vg = _xla.jit(jax.value_and_grad(lambda p: loss(p, jnp.arange(m))))
-            value = _xla.jit(lambda p: loss(p, jnp.arange(m)))
-
+        revived, phases = [], {}
+        if steps <= 0:
+            return np.asarray(params0), [float(obj.value(jnp.asarray(params0)))], 0, revived, phases
+        vg = obj.vg if self.optimizer == "lbfgs" else None
         t1 = time.perf_counter()
-        revived = []
-        phases = {}
-        if steps > 0:
-            res = gp.train(loss, params0, m, method=self.optimizer, max_steps=steps,
-                           learning_rate=self.learning_rate, batch_size=self.batch_size, seed=seed,
-                           progress=self.progress, desc=f"fit {self._kernel_label}",
-                           value_and_grad=vg if self.optimizer == "lbfgs" else None)
-            params, trace, used = res.params, list(res.trace), res.n_steps
-            phases["optimise"] = {"seconds": time.perf_counter() - t1, "n_steps": int(res.n_steps),
-                                  "n_evals": int(res.n_evals), "eval_seconds": list(res.eval_seconds)}
-            if kern.revivable and revive:
-                t2 = time.perf_counter()
-                params, trace, used, revived = self._revive(kern, loss, expand, params, trace, used, X, m, steps,
-                                                            seed, vg if self.optimizer == "lbfgs" else None, value,
-                                                            phases)
-                phases["revive"]["seconds"] = time.perf_counter() - t2
-        else:
-            params, trace, used = np.asarray(params0), [float(value(jnp.asarray(params0)))], 0
-        sparse_info = None
-        if self.sparse:
-            n_free_noise = {"learned": n, "shared": 1, "fixed": 0}[kind]
-            params, sparse_info = self._sparse_train(kern, expand, np.asarray(params), X_all, arrays["tau"], X,
-                                                     n_free_noise, floor)
-        params = expand(np.asarray(params), np)
-        t_train = time.perf_counter() - t1
+        res = gp.train(obj.loss, params0, m, method=self.optimizer, max_steps=steps,
+                       learning_rate=self.learning_rate, batch_size=self.batch_size, seed=seed,
+                       progress=self.progress, desc=f"fit {self._kernel_label}", value_and_grad=vg)
+        params, trace, used = res.params, list(res.trace), res.n_steps
+        phases["optimise"] = {"seconds": time.perf_counter() - t1, "n_steps": int(res.n_steps),
+                              "n_evals": int(res.n_evals), "eval_seconds": list(res.eval_seconds)}
+        if kern.revivable and revive:
+            t2 = time.perf_counter()
+            params, trace, used, revived = self._revive(kern, obj.loss, obj.noise.expand, params, trace, used, X, m,
+                                                        steps, seed, vg, obj.value, phases)
+            phases["revive"]["seconds"] = time.perf_counter() - t2
+        return params, trace, used, revived, phases
+
+    def _set_posterior(self, kern, X, Y, params, idx, arrays, trace, X_all):
+        """The fitted state: training set, parameters, Gram, α* (exact or sparse)."""
+        n, m = kern.n_joints, X.shape[0]
+        y = Y.T.reshape(-1)  # joint-major
         self.kernel_ = kern
         self.X_train_ = X
         self.y_train_ = y
@@ -443,7 +413,7 @@ class GPInverseDynamics:
         self.nll_trace_ = np.asarray(trace, dtype=np.float64)
         theta_fit = jnp.asarray(self.params_[:-n])
         # the objective's own compiled Gram where the kernel's programs are lean (the same program)
-        K = objective.gram(kern, theta_fit, Xj) if objective.hashable(kern) and kern.lean \
+        K = objective.gram(kern, theta_fit, jnp.asarray(X)) if objective.hashable(kern) and kern.lean \
             else kern.training_gram(theta_fit, jnp.asarray(X))
         self._cache = {"gram": np.asarray(K)}  # what depends on θ and X only, shared by with_alpha copies
         if self.sparse:
@@ -459,20 +429,6 @@ class GPInverseDynamics:
         self.alpha_unconstrained_ = np.asarray(alpha)
         self.alpha_ = self.alpha_unconstrained_.copy()
         self.constraints_ = {}
-        self.fit_info_ = {"optimizer": self.optimizer, "n_steps": int(used), "requested_steps": int(steps),
-                          "noise_fixed": fixed_log_noise is not None, "noise_shared": shared,
-                          "noise_floor": floor,
-                          "revived_terms": [list(r) for r in revived],
-                          "seed": seed, "n_dataset": int(N), "n_subset": int(m),
-                          "subset_seconds": t_subset, "init_seconds": t_init, "train_seconds": t_train,
-                          "phases": phases,
-                          "total_seconds": time.perf_counter() - t0,
-                          "nll_initial": float(trace[0]) if len(trace) else None,
-                          "nll_final": float(trace[-1]) if len(trace) else None}
-        if sparse_info is not None:
-            self.fit_info_["sparse"] = sparse_info
-        self._build()
-        return self
 
     def _revive(self, kern, loss, expand, params, trace, used, X, m, steps, seed, vg, value, phases):
         """Rounds of the kernel's :meth:`~pdgp.kernels.Kernel.revive` + continued optimisation
@@ -738,3 +694,105 @@ class GPInverseDynamics:
         """Write the fitted model to ``path`` (see :mod:`pdgp.model_io`)."""
         self._require_fit()
         save_model(self, path)
+
+
+class _NoiseSetting:
+    """How a fit treats the noise: ``kind`` "fixed" | "shared" | "learned", the ``floor`` on a
+    learned σ and the fixed log σ (``fixed_arg``, zeros unless fixed).
+
+    The parameters keep log σ_j as the last n entries. The optimiser sees only the free ones;
+    :meth:`expand` maps them back to the full vector (fixed σ appended, or one shared σ repeated
+    per joint); a learned σ is floored, log σ = ½ log(floor² + exp(2p)) (pdgp.objective, where the
+    compiled NLL takes the data and the noise as arguments)."""
+
+    def __init__(self, kind: str, floor: float, fixed_arg: np.ndarray, n: int):
+        self.kind, self.floor, self.fixed_arg, self.n = kind, floor, fixed_arg, n
+
+    @staticmethod
+    def of(model, fixed_log_noise, Y, n: int) -> _NoiseSetting:
+        floor = 0.0 if fixed_log_noise is not None else (
+            names.NOISE_FLOOR_RATIO * float(np.max(Y.std(axis=0))) if model.noise_floor is None else model.noise_floor)
+        kind = "fixed" if fixed_log_noise is not None else ("shared" if isinstance(model.noise_std, str) else "learned")
+        fixed_arg = np.zeros(n) if fixed_log_noise is None else np.asarray(fixed_log_noise, dtype=np.float64)
+        return _NoiseSetting(kind, floor, fixed_arg, n)
+
+    @property
+    def n_free(self) -> int:
+        """Free noise entries of the optimiser's vector."""
+        return {"learned": self.n, "shared": 1, "fixed": 0}[self.kind]
+
+    def expand(self, p, xp=jnp):
+        return objective.expand(self.kind, self.floor > 0, self.n, p, self.floor, self.fixed_arg, xp)
+
+    def _unfloored(self, log_sd):  # the free parameter of an initial log σ (at least the floor)
+        floor = self.floor
+        return 0.5 * np.log(np.maximum(np.exp(2.0 * log_sd) - floor**2, floor**2)) if floor > 0 else log_sd
+
+    def free_start(self, params0) -> np.ndarray:
+        """The optimiser's start from the full [θ₀, log σ₀]."""
+        n, p = self.n, np.asarray(params0)
+        if self.kind == "fixed":
+            return p[:-n]
+        if self.kind == "shared":
+            return np.concatenate([p[:-n], self._unfloored(np.mean(p[-n:], keepdims=True))])
+        return np.concatenate([p[:-n], self._unfloored(p[-n:])])
+
+
+class _Objective:
+    """The fit's NLL of the free parameters: ``loss(p, sel)`` (mini-batches, Adam; kernels that
+    cannot be static arguments), and compiled ``vg`` (value and gradient) and ``value`` on every
+    sample. L-BFGS: one compiled program per (kernel, noise setting, shapes), the data its
+    arguments, shared by every round of a fit and by later fits in the process (and the persistent
+    cache)."""
+
+    def __init__(self, kern, noise: _NoiseSetting, Xj, Yj):
+        self.noise = noise
+        m, kind, has_floor = Xj.shape[0], noise.kind, noise.floor > 0
+
+        def loss(p, sel):
+            return objective.nll(kern, kind, has_floor, p, Xj[sel], Yj[sel], noise.floor, noise.fixed_arg)
+
+        self.loss = loss
+        data_args = (Xj, Yj, jnp.asarray(noise.floor, dtype=jnp.float64), jnp.asarray(noise.fixed_arg))
+        if objective.hashable(kern):
+            def vg(p):
+                return objective.value_and_grad(kern, kind, has_floor, p, *data_args)
+
+            def value(p):
+                return objective.value(kern, kind, has_floor, p, *data_args)
+        else:
+            vg = _xla.jit(jax.value_and_grad(lambda p: loss(p, jnp.arange(m))))
+            value = _xla.jit(lambda p: loss(p, jnp.arange(m)))
+        self.vg, self.value = vg, value
+
+
+def load_gp_model(path) -> GPInverseDynamics:
+    """Read a GP model written by :meth:`GPInverseDynamics.save` (any of its format versions, see
+    :mod:`pdgp.model_io`); predictions are bit-identical. :func:`pdgp.load_model` reads every kind."""
+    path = Path(path)
+    return gp_model_from_archive(path, *read_archive(path))
+
+
+def gp_model_from_archive(path: Path, header: dict, raw: dict) -> GPInverseDynamics:
+    """The estimator of a GP model file already read by :func:`pdgp.model_io.read_archive`."""
+    contents = decode_gp_archive(path, header, raw)
+    arrays, settings, n = contents["arrays"], contents["settings"], header["n_joints"]
+    known = set(GPInverseDynamics._param_names()) - {"kernel", "progress"}
+    model = GPInverseDynamics(kernel=contents["kernel_arg"], progress=False,
+                              **{k: v for k, v in settings.items() if k in known})
+    model.params_ = arrays["params"]
+    for name, value in arrays.items():
+        if name != "params":
+            setattr(model, name + "_", value)
+    if contents["likelihood"] is not None:
+        model.X_likelihood_, model.Y_likelihood_ = contents["likelihood"]
+    if checksum(model) != header.get("data_sha256"):
+        raise PdgpError(f"{path}: data checksum mismatch — the file is corrupt or was modified")
+    if contents["energy_v1"]:  # version 1: one shared noise → repeat it per joint
+        model.params_ = np.concatenate([model.params_[:-1], np.repeat(model.params_[-1:], n)])
+    model.kernel_ = contents["kernel"]
+    model.fit_info_, model.constraints_ = join_header_arrays(header.get("fit"), header.get("constraints"), raw)
+    model._cache = {}
+    model.constraint_cache_ = {}
+    model._build()
+    return model

@@ -1,4 +1,9 @@
-"""Model files: :func:`save_model` / :func:`load_model` and the migration of older formats.
+"""Model files: :func:`save_model`, :func:`read_archive` / :func:`decode_gp_archive` and the migration
+of older formats.
+
+This module is the file format alone: it imports no model class. The GP estimator builds itself
+from :func:`decode_gp_archive` (:func:`pdgp.model.load_gp_model`), the grey box and DeLaN read
+through :func:`read_archive`, and :func:`pdgp.loader.load_model` hands a file to its kind's reader.
 
 File format, version :data:`FORMAT_VERSION`: one NPZ archive, no pickled objects (read with
 ``allow_pickle=False``). Arrays:
@@ -13,6 +18,8 @@ File format, version :data:`FORMAT_VERSION`: one NPZ archive, no pickled objects
     q_lower, q_upper  float64 (n,) range of q in the full training dataset
     subset_index      int64   (m,) indices of the subset in the training dataset (−1 if unknown)
     nll_trace         float64 NLL per optimiser step
+    fit_eval_seconds__PHASE float64 (k,) seconds of each NLL evaluation of fit phase PHASE (version 4)
+    constraint_q_points     float64 (N, n) the constraint points of a constrained model (version 4)
     X_likelihood      float64 (N, 3n) a sparse model only: every training input of the likelihood
     Y_likelihood      float64 (N, n)  a sparse model only: their torques
 
@@ -20,7 +27,9 @@ JSON header: ``format`` = "pdgp-model", ``format_version``, ``kernel`` (a regist
 :mod:`pdgp.kernels.registry`), ``terms`` (only for a :class:`~pdgp.kernels.SumKernel`: the
 registered names of its additive torque terms), ``n_joints``, ``package_version``,
 ``data_sha256`` (SHA-256 of X_train, y_train, params, alpha, alpha_unconstrained bytes),
-``constraints`` (dict; {} when unconstrained), ``fit`` (dict with optimizer, steps, seconds, ...),
+``constraints`` (dict; {} when unconstrained; its points are the array constraint_q_points),
+``fit`` (dict with optimizer, steps, seconds, ...; each phase its totals, the per-evaluation
+seconds an array),
 ``settings`` (the estimator's constructor settings but ``kernel`` and ``progress``, so a loaded
 model refits as the saved one would; ``friction`` = "viscous-coulomb" goes with ``terms`` =
 ["friction"]), ``sparse`` (only for a sparse model, version 3:
@@ -34,7 +43,8 @@ Older files still load: version 1 (LIP with one shared noise, params [θ, log σ
 repeated over the n joints (predictions unchanged); a file whose settings lack the noise settings
 (written before they were saved) gets them back from its ``fit`` record: ``noise_fixed`` → the
 fitted σ per joint, ``noise_shared`` → "shared"; a version-2 file is an exact model (version 3
-only adds the sparse arrays and header key).
+only adds the sparse arrays and header key); a version-3 file has the fit's per-evaluation seconds
+and the constraint points inline in its header, read as they are.
 """
 
 from __future__ import annotations
@@ -53,8 +63,9 @@ FORMAT_NAME = "pdgp-model"
 GREYBOX_FORMAT_NAME = "pdgp-greybox"
 #: the file format of pdgp.delan's models, which load_model hands to pdgp.delan.load_delan
 DELAN_FORMAT_NAME = "pdgp-delan"
-#: current version of the model file format written by :func:`save_model`
-FORMAT_VERSION = 3
+#: current version of the model file format written by :func:`save_model` (4: the fit's
+#: per-evaluation seconds and the constraint points are NPZ arrays, :func:`split_header_arrays`)
+FORMAT_VERSION = 4
 _ARRAYS = ("params", "X_train", "y_train", "alpha", "alpha_unconstrained", "q_lower", "q_upper",
            "subset_index", "nll_trace")
 #: the extra arrays of a sparse model (format version 3)
@@ -98,15 +109,55 @@ def kernel_header(kernel) -> dict:
     return out
 
 
+#: the NPZ array of a fit phase's per-evaluation seconds (fit_info_["phases"][PHASE]["eval_seconds"])
+EVAL_SECONDS_ARRAY = "fit_eval_seconds__{}"
+#: the NPZ array of the constraint points (constraints_["q_points"], (N, n))
+Q_POINTS_ARRAY = "constraint_q_points"
+
+
+def split_header_arrays(fit: dict, constraints: dict) -> tuple[dict, dict, dict]:
+    """(fit, constraints, arrays): the fit and constraint records for the JSON header without their
+    arrays, and those arrays by NPZ name. Each fit phase keeps its totals (seconds, n_steps,
+    n_evals) in the header; its per-evaluation seconds go to :data:`EVAL_SECONDS_ARRAY`, the
+    constraint points to :data:`Q_POINTS_ARRAY`. :func:`join_header_arrays` is the inverse."""
+    fit, constraints, arrays = dict(fit or {}), dict(constraints or {}), {}
+    phases = fit.get("phases")
+    if isinstance(phases, dict):
+        fit["phases"] = {}
+        for name, phase in phases.items():
+            if isinstance(phase, dict) and "eval_seconds" in phase:
+                phase = dict(phase)
+                arrays[EVAL_SECONDS_ARRAY.format(name)] = np.asarray(phase.pop("eval_seconds"), dtype=np.float64)
+            fit["phases"][name] = phase
+    if "q_points" in constraints:
+        arrays[Q_POINTS_ARRAY] = np.asarray(constraints.pop("q_points"), dtype=np.float64)
+    return fit, constraints, arrays
+
+
+def join_header_arrays(fit: dict, constraints: dict, raw: dict) -> tuple[dict, dict]:
+    """The fit and constraint records of a file as they were in memory: :func:`split_header_arrays`
+    undone (a file written before the arrays moved out of the header has them inline: unchanged)."""
+    fit, constraints = dict(fit or {}), dict(constraints or {})
+    if isinstance(fit.get("phases"), dict):
+        fit["phases"] = {name: ({**phase, "eval_seconds": raw[EVAL_SECONDS_ARRAY.format(name)].tolist()}
+                                if isinstance(phase, dict) and EVAL_SECONDS_ARRAY.format(name) in raw else phase)
+                         for name, phase in fit["phases"].items()}
+    if Q_POINTS_ARRAY in raw:
+        constraints["q_points"] = raw[Q_POINTS_ARRAY].tolist()
+    return fit, constraints
+
+
 def save_model(model, path) -> None:
     """Write a fitted :class:`~pdgp.model.GPInverseDynamics` to ``path`` (see module docstring)."""
     from pdgp import __version__
 
     settings = {k: _json_setting(v) for k, v in model.get_params().items() if k not in _UNSAVED_SETTINGS}
+    fit, constraints, record_arrays = split_header_arrays(model.fit_info_, model.constraints_)
     header = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, **kernel_header(model.kernel_),
               "n_joints": model.n_joints, "package_version": __version__, "data_sha256": checksum(model),
-              "constraints": model.constraints_, "fit": model.fit_info_, "settings": settings}
+              "constraints": constraints, "fit": fit, "settings": settings}
     arrays = {name: np.asarray(getattr(model, name + "_")) for name in _ARRAYS if name != "params"}
+    arrays.update(record_arrays)
     arrays["params"] = model.params_
     if hasattr(model, "X_likelihood_"):
         header["sparse"] = {"n_likelihood": int(model.X_likelihood_.shape[0]), "n_inducing": int(model.X_train_.shape[0])}
@@ -157,22 +208,43 @@ def _migrated_settings(header: dict, params, n: int) -> dict:
     return settings
 
 
-def load_model(path):
-    """Read a model written by :func:`save_model`; predictions are bit-identical."""
+def decode_gp_archive(path: Path, header: dict, raw: dict) -> dict:
+    """A GP model file's contents (header and arrays as :func:`read_archive` returns them),
+    validated and migrated to the current format: {"kernel" (the kernel object), "kernel_arg" (what
+    the estimator's constructor takes: the registered name, or the kernel object when its terms are
+    not those of the ``friction`` setting), "settings", "arrays" (every :data:`_ARRAYS` entry; the
+    params of version 1 still with one shared noise), "likelihood" ((X, Y) of a sparse model or
+    None), "energy_v1"}. One PdgpError names the first problem. The estimator builds itself from it
+    (:func:`pdgp.model.load_gp_model`)."""
+    from pdgp import names
     from pdgp.kernels import registry
-    from pdgp.kernels.base import SumKernel
-    from pdgp.model import GPInverseDynamics
+    from pdgp.kernels.base import SumKernel, make_kernel
 
-    path = Path(path)
-    header, raw = read_archive(path)
-    if header.get("format") == GREYBOX_FORMAT_NAME:  # a grey-box model (pdgp.greybox) reads itself
-        from pdgp.greybox import load_greybox
+    version, kernel = _checked_gp_header(path, header)
+    arrays, n = _checked_gp_arrays(path, header, raw)
+    kern = make_kernel(kernel, n)
+    terms = header.get("terms") or []
+    if terms:
+        kern = SumKernel(kern, *[registry.term_class(t)(n) for t in terms])
+    energy_v1 = version < 2 and registry.entry(kernel).energy
+    n_params = kern.n_theta + (1 if energy_v1 else n)
+    if arrays["params"].shape != (n_params,):
+        raise PdgpError(f"{path}: params must have shape ({n_params},), got {arrays['params'].shape}")
+    settings = _migrated_settings(header, arrays["params"] if not energy_v1 else np.repeat(arrays["params"][-1:], n), n)
+    # a friction setting other than "none" adds its term itself: the kernel is then the base's name
+    by_setting = [names.FRICTION_TERM_NAMES[settings["friction"]]] \
+        if settings.get("friction", "none") in names.FRICTION_TERM_NAMES else []
+    likelihood = None if header.get("sparse") is None else _checked_likelihood(path, header, raw, n)
+    return {"kernel": kern, "kernel_arg": kern if terms and terms != by_setting else kernel, "settings": settings,
+            "arrays": arrays, "likelihood": likelihood, "energy_v1": energy_v1}
 
-        return load_greybox(path)
-    if header.get("format") == DELAN_FORMAT_NAME:  # a DeLaN (pdgp.delan) reads itself
-        from pdgp.delan import load_delan
 
-        return load_delan(path)
+def _checked_gp_header(path: Path, header: dict) -> tuple[int, str]:
+    """(format version, kernel name) of a GP model header; PdgpError naming the problem."""
+    from pdgp.kernels import registry
+
+    if header.get("format") != FORMAT_NAME:
+        raise PdgpError(f"{path} is not a pdgp GP model file (format {header.get('format')!r})")
     version = header.get("format_version")
     if not isinstance(version, int):
         raise PdgpError(f"{path}: model header has no integer format_version")
@@ -184,6 +256,11 @@ def load_model(path):
     kernel = header.get("kernel")
     if not isinstance(kernel, str) or kernel not in registry.KERNELS:
         raise PdgpError(f"{path}: unknown kernel {kernel!r} in model header")
+    return version, kernel
+
+
+def _checked_gp_arrays(path: Path, header: dict, raw: dict) -> tuple[dict, int]:
+    """({name: array} of :data:`_ARRAYS`, n_joints), their presence, dtypes and shapes checked."""
     missing = [name for name in _ARRAYS if name not in raw]
     if missing:
         raise PdgpError(f"{path}: model file lacks arrays {missing}")
@@ -199,44 +276,16 @@ def load_model(path):
     for name in ("y_train", "alpha", "alpha_unconstrained"):
         if arrays[name].shape != (P,):
             raise PdgpError(f"{path}: {name} must have shape ({P},), got {arrays[name].shape}")
-    kern = registry.make_kernel(kernel, n)
-    terms = header.get("terms") or []
-    if terms:
-        kern = SumKernel(kern, *[registry.term_class(t)(n) for t in terms])
-    energy_v1 = version < 2 and registry.entry(kernel).energy
-    n_params = kern.n_theta + (1 if energy_v1 else n)
-    if arrays["params"].shape != (n_params,):
-        raise PdgpError(f"{path}: params must have shape ({n_params},), got {arrays['params'].shape}")
-    settings = _migrated_settings(header, arrays["params"] if not energy_v1 else np.repeat(arrays["params"][-1:], n), n)
-    known = set(GPInverseDynamics._param_names()) - {"kernel", "progress"}
-    # a friction setting other than "none" adds its term itself: the kernel is then the base's name
-    from pdgp import names
+    return arrays, n
 
-    by_setting = [names.FRICTION_TERM_NAMES[settings["friction"]]] \
-        if settings.get("friction", "none") in names.FRICTION_TERM_NAMES else []
-    model = GPInverseDynamics(kernel=kern if terms and terms != by_setting else kernel, progress=False,
-                              **{k: v for k, v in settings.items() if k in known})
-    model.params_ = arrays["params"]
-    for name in _ARRAYS:
-        if name != "params":
-            setattr(model, name + "_", arrays[name])
-    if header.get("sparse") is not None:
-        if not isinstance(header["sparse"], dict) or any(name not in raw for name in _SPARSE_ARRAYS):
-            raise PdgpError(f"{path}: a sparse model file needs arrays {list(_SPARSE_ARRAYS)}")
-        Xl, Yl = raw["X_likelihood"], raw["Y_likelihood"]
-        if Xl.dtype != np.float64 or Yl.dtype != np.float64 or Xl.ndim != 2 or Xl.shape[1] != 3 * n \
-                or Yl.shape != (Xl.shape[0], n):
-            raise PdgpError(f"{path}: likelihood arrays must be float64 (N, {3 * n}) and (N, {n}), "
-                            f"got {Xl.shape} and {Yl.shape}")
-        model.X_likelihood_, model.Y_likelihood_ = Xl, Yl
-    if checksum(model) != header.get("data_sha256"):
-        raise PdgpError(f"{path}: data checksum mismatch — the file is corrupt or was modified")
-    if energy_v1:  # version 1: one shared noise → repeat it per joint
-        model.params_ = np.concatenate([model.params_[:-1], np.repeat(model.params_[-1:], n)])
-    model.kernel_ = kern
-    model.constraints_ = header.get("constraints", {}) or {}
-    model.fit_info_ = header.get("fit", {}) or {}
-    model._cache = {}
-    model.constraint_cache_ = {}
-    model._build()
-    return model
+
+def _checked_likelihood(path: Path, header: dict, raw: dict, n: int):
+    """(X, Y) likelihood samples of a sparse model file, checked."""
+    if not isinstance(header["sparse"], dict) or any(name not in raw for name in _SPARSE_ARRAYS):
+        raise PdgpError(f"{path}: a sparse model file needs arrays {list(_SPARSE_ARRAYS)}")
+    Xl, Yl = raw["X_likelihood"], raw["Y_likelihood"]
+    if Xl.dtype != np.float64 or Yl.dtype != np.float64 or Xl.ndim != 2 or Xl.shape[1] != 3 * n \
+            or Yl.shape != (Xl.shape[0], n):
+        raise PdgpError(f"{path}: likelihood arrays must be float64 (N, {3 * n}) and (N, {n}), "
+                        f"got {Xl.shape} and {Yl.shape}")
+    return Xl, Yl

@@ -15,7 +15,7 @@ route) and `AdaptiveOptions` (adaptive placement), validated dataclasses.
 
 from pdgp.constraints.api import SOLVERS, constrain, parse_points, solve
 from pdgp.constraints.ipopt import leading_minors, solve_ipopt
-from pdgp.constraints.options import SdpOptions
+from pdgp.constraints.options import DEFAULT_FEAS_TOL, SdpOptions
 from pdgp.constraints.points import (
     AdaptiveOptions,
     AdaptiveReport,
@@ -32,7 +32,7 @@ from pdgp.constraints.problem import (
     objective,
 )
 from pdgp.constraints.result import Certificate, ConstraintResult
-from pdgp.constraints.sdp import DEFAULT_FEAS_TOL, solve_sdp
+from pdgp.constraints.sdp import solve_sdp
 
 __all__ = [
     "SOLVERS",

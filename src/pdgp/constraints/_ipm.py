@@ -58,7 +58,7 @@ class IpmResult:
     status: str
 
 
-def solve_dual_qp(
+def solve_dual_qp(  # noqa: C901  (issue 38: split pending)
     g: np.ndarray,
     h: np.ndarray,
     n: int,

@@ -14,15 +14,7 @@ from pdgp.constraints.problem import DEFAULT_MARGIN, Problem, make_problem
 from pdgp.constraints.result import ConstraintResult
 from pdgp.constraints.sdp import solve_sdp
 from pdgp.errors import PdgpError
-from pdgp.names import SOLVERS  # one source of every name
-
-#: flat `constrain` keywords that belong to adaptive placement: the `AdaptiveOptions` fields no
-#: solver has (``max_rounds`` stays the solver's), and ``adaptive_rounds`` for its max_rounds
-_ADAPTIVE_ALIASES = {"adaptive_rounds": "max_rounds"}
-
-
-def _adaptive_keys() -> set[str]:
-    return (AdaptiveOptions.names() - SdpOptions.names()) | set(_ADAPTIVE_ALIASES)
+from pdgp.names import SOLVERS, parse_point_spec  # one source of every name
 
 
 def solve(problem: Problem, solver: str = "sdp", options=None, **opts) -> ConstraintResult:
@@ -75,21 +67,18 @@ def parse_points(points, model_or_box, seed: int = 0, box=None):
     upper) for "random:N" instead of the training range.
     """
     if isinstance(points, str):
-        if points == "adaptive":
+        try:
+            kind, count = parse_point_spec(points)
+        except PdgpError as exc:
+            if points.startswith("random:"):
+                raise
+            raise PdgpError(f"points: expected 'train', 'random:N', 'adaptive' or an array (N, n), got {points!r}") from exc
+        if kind == "adaptive":
             return "adaptive"
-        if points == "train":
+        if kind == "train":
             return np.asarray(_train_q(model_or_box), dtype=float)
-        if points.startswith("random:"):
-            text = points.split(":", 1)[1]
-            try:
-                count = int(text)
-            except ValueError:
-                raise PdgpError(f"points: expected 'random:N' with an integer N, got {points!r}") from None
-            if count <= 0:
-                raise PdgpError(f"points: expected N > 0 in 'random:N', got {points!r}")
-            lower, upper = _box_of(model_or_box) if box is None else box
-            return random_points(count, lower, upper, seed)
-        raise PdgpError(f"points: expected 'train', 'random:N', 'adaptive' or an array (N, n), got {points!r}")
+        lower, upper = _box_of(model_or_box) if box is None else box
+        return random_points(count, lower, upper, seed)
     arr = np.asarray(points, dtype=float)
     n = _n_joints(model_or_box)
     if arr.ndim != 2 or arr.shape[1] != n or arr.shape[0] == 0:
@@ -153,9 +142,8 @@ def constrain(
             info dict under ``box``; `verify_model` probes it.
         options: the solver's settings (see `solve`): an `SdpOptions` for "sdp".
         adaptive: an `AdaptiveOptions` (or a dict of its fields) for ``points="adaptive"``.
-        opts: further solver keywords (see `solve_sdp` / `solve_ipopt`). For compatibility a flat
-            `AdaptiveOptions` field other than ``max_rounds`` (probe, search_probe, n_initial, ...)
-            goes to ``adaptive``, and ``adaptive_rounds`` is its max_rounds.
+        opts: further solver keywords (see `solve_sdp` / `solve_ipopt`); adaptive placement's
+            settings go in ``adaptive`` only (the flat keywords of earlier versions were retired).
 
     Returns:
         (new_model, result): the model with the constrained α (also when the solve did not
@@ -165,8 +153,7 @@ def constrain(
         raise PdgpError(f"solver: expected one of {SOLVERS}, got {solver!r}")
     if not (isinstance(margin, (int, float, np.floating)) and np.isfinite(margin) and margin >= 0):
         raise PdgpError(f"margin: expected a finite number >= 0, got {margin!r}")
-    flat = {_ADAPTIVE_ALIASES.get(key, key): opts.pop(key) for key in _adaptive_keys() & set(opts)}
-    adaptive_opts = AdaptiveOptions.from_kwargs(adaptive, **flat)
+    adaptive_opts = AdaptiveOptions.from_kwargs(adaptive)
     if solver == "sdp":
         options = SdpOptions.from_kwargs(options, **{k: opts.pop(k) for k in SdpOptions.names() & set(opts)})
     n = int(model.n_joints)

@@ -44,9 +44,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from pdgp.constraints._linalg import smat, svec, svec_maps, svec_to_vec
+from pdgp.constraints.options import DEFAULT_FEAS_TOL
 from pdgp.constraints.problem import Problem, block_min_eigs, max_violation, objective, whiten
 from pdgp.constraints.result import ConstraintResult
-from pdgp.constraints.sdp import DEFAULT_FEAS_TOL, active_count
+from pdgp.constraints.sdp import active_count
 from pdgp.errors import PdgpError
 
 jax.config.update("jax_enable_x64", True)
@@ -307,7 +308,7 @@ class _Nlp:
         return True
 
 
-def solve_ipopt(
+def solve_ipopt(  # noqa: C901  (issue 38: split pending)
     problem: Problem,
     kind: str = "minors",
     *,

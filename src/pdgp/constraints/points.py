@@ -42,6 +42,7 @@ import numpy as np
 import scipy.optimize
 from tqdm.auto import tqdm
 
+from pdgp import names
 from pdgp.constraints._linalg import apply_maps, min_eigs
 from pdgp.constraints.options import Options, check_int, check_number
 from pdgp.constraints.problem import MapStore, Problem
@@ -55,8 +56,6 @@ DEFAULT_MIN_SEPARATION = 0.25
 #: configurations in each round's search probe (the full probe confirms a pass)
 DEFAULT_SEARCH_PROBE = 20_000
 
-#: rounds at most; placement stops at the first pass, so the cap only binds where none comes
-DEFAULT_MAX_ROUNDS = 40
 
 #: Wall-clock bound on one adaptive placement, in seconds: checked after every round, so the round
 #: in progress finishes. The Panda's full protocol places its points in minutes; a model whose M̂
@@ -175,13 +174,13 @@ class AdaptiveOptions(Options):
     """
 
     n_initial: int = 50
-    probe: int = 100_000
+    probe: int = names.DEFAULT_PROBE
     search_probe: int = DEFAULT_SEARCH_PROBE
     chunk: int = 256
     add_per_round: int = DEFAULT_ADD_PER_ROUND
     refine: int = 5
     min_separation: float = DEFAULT_MIN_SEPARATION
-    max_rounds: int = DEFAULT_MAX_ROUNDS
+    max_rounds: int = names.DEFAULT_ADAPTIVE_ROUNDS
     max_points: int = 2000
     time_limit: float | None = DEFAULT_TIME_LIMIT
     accept: float | None = None
@@ -297,20 +296,20 @@ def solve_adaptive(
             history.append({"round": rounds, "n_points": int(pts.shape[0]), "status": result.status})
             stop = f"solve {result.status}"
             break
-        eig_pts = min_eigs(apply_maps(problem.maps, result.alpha))
+        eig_pts = min_eigs(apply_maps(problem.maps, result.variables))
         active_prev = np.flatnonzero(eig_pts - eps <= 1e-6 * max(eps, 1e-12) + 1e-9)
         rng = np.random.default_rng(seed + 1000 + rounds)
-        inertia = inertia_for(result.alpha) if inertia_for is not None else None
+        inertia = inertia_for(result.variables) if inertia_for is not None else None
         step = chunk if inertia is None else 4096
         last = rounds >= max_rounds or pts.shape[0] >= max_points
         size = int(probe) if last else int(min(probe, search_probe))
         qs = lo + (hi - lo) * rng.random((size, lo.size))
-        vals = probe_min_eigs(maps_at, result.alpha, qs, step, inertia)
+        vals = probe_min_eigs(maps_at, result.variables, qs, step, inertia)
         if size < probe and np.min(vals) >= accept:
             # the search found nothing: only the full probe may claim a pass
             size = int(probe)
             qs = lo + (hi - lo) * rng.random((size, lo.size))
-            vals = probe_min_eigs(maps_at, result.alpha, qs, step, inertia)
+            vals = probe_min_eigs(maps_at, result.variables, qs, step, inertia)
         probed = size
         order = np.argsort(vals)
         worst = order[: max(refine, add_per_round)]
@@ -320,7 +319,7 @@ def solve_adaptive(
         pool = pool[np.argsort(vals[pool])]
         cand_q, cand_v = qs[pool], vals[pool]
         if refine > 0:
-            rq, rv = refine_worst(maps_at, result.alpha, qs[worst[:refine]], lo, hi, inertia=inertia)
+            rq, rv = refine_worst(maps_at, result.variables, qs[worst[:refine]], lo, hi, inertia=inertia)
             cand_q = np.concatenate([rq, cand_q])
             cand_v = np.concatenate([rv, cand_v])
         final_min = float(min(np.min(vals), np.min(cand_v)))
@@ -343,7 +342,7 @@ def solve_adaptive(
         new = _spread(new, lo, hi, add_per_round, min_separation)
         new = new[: max(0, max_points - pts.shape[0])]
         if refine_added and new.shape[0]:
-            new, _ = refine_worst(maps_at, result.alpha, new, lo, hi, inertia=inertia)
+            new, _ = refine_worst(maps_at, result.variables, new, lo, hi, inertia=inertia)
             new = _dedupe(new, pts, tol=same_point)
         if new.shape[0] == 0:
             stop = "no new points"
@@ -406,7 +405,7 @@ def constraint_box(model, box=None) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-def verify_model(model, probe: int = 100_000, seed: int = 0, chunk: int = 4096, box=None) -> dict[str, Any]:
+def verify_model(model, probe: int = names.DEFAULT_PROBE, seed: int = 0, chunk: int = 4096, box=None) -> dict[str, Any]:
     """λ_min of a model's M̂ over a seeded random probe of a box and over its constraint points
     (``model.constraints_["q_points"]`` when constrained).
 

@@ -24,16 +24,16 @@ import scipy.linalg
 
 from pdgp.constraints._linalg import apply_maps, min_eigs
 from pdgp.errors import PdgpError
+from pdgp.names import DEFAULT_MARGIN
 
-#: Default margin ε in M̂ ⪰ εI, in the units of the inertia matrix (kg·m² for revolute joints).
-#: The simulated Panda's true M(q) has its smallest eigenvalue between 4.5e-3 and 6e-3 kg·m² on the
-#: training configurations (largest ~3 kg·m²), so 1e-3 kg·m² asks for about a fifth of the true
-#: minimum: enough that "positive definite" survives round-off and the gaps between constraint
-#: points, below what a physically plausible estimate has anyway. Caveat (measured): an LIP model
-#: whose M̂ is nearly singular in some direction *for every α* (λ_min ~1e-9 at α*, seen with
-#: briefly trained hyper-parameters) can only be lifted to ε at a cost growing like ε²; use a
-#: smaller margin (or 0) there, and read objective_after before trusting the constrained model.
-DEFAULT_MARGIN = 1e-3
+# DEFAULT_MARGIN (its value lives in pdgp.names, read by the CLI too): the margin ε in M̂ ⪰ εI,
+# in the units of the inertia matrix (kg·m² for revolute joints). The simulated Panda's true M(q) has its smallest eigenvalue between 4.5e-3 and 6e-3 kg·m² on the
+# training configurations (largest ~3 kg·m²), so 1e-3 kg·m² asks for about a fifth of the true
+# minimum: enough that "positive definite" survives round-off and the gaps between constraint
+# points, below what a physically plausible estimate has anyway. Caveat (measured): an LIP model
+# whose M̂ is nearly singular in some direction *for every α* (λ_min ~1e-9 at α*, seen with
+# briefly trained hyper-parameters) can only be lifted to ε at a cost growing like ε²; use a
+# smaller margin (or 0) there, and read objective_after before trusting the constrained model.
 
 #: Numerical rank of K: the pivoted Cholesky factorisation stops at the first pivot (the diagonal of
 #: the remaining Schur complement) below RANGE_RTOL·max(P, 10)·max_i K_ii (≈ P·machine-ε, LAPACK's

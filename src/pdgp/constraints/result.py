@@ -64,7 +64,7 @@ class ConstraintResult:
         n_constraints: number of constraint blocks N_c.
         iterations: solver iterations (for the SDP: interior-point iterations over all rounds).
         wall_time_s: wall-clock time of the solve.
-        solver: "sdp", "ipopt-minors" or "ipopt-eig".
+        solver: "sdp", "ipopt-minors" or "ipopt-eig" (the grey box's joint solve: "clarabel").
         margin: ε.
         message: a human-readable account of what happened.
         certificate: the SDP's duality certificate (None for Ipopt).
@@ -97,6 +97,13 @@ class ConstraintResult:
     def succeeded(self) -> bool:
         """True only for a verified converged solve."""
         return self.status == "converged"
+
+    @property
+    def variables(self) -> np.ndarray:
+        """The solve's variable vector, on which adaptive placement evaluates M̂ (its maps' last
+        axis): ``alpha`` here; z = [θ, α] for the grey box's joint solve
+        (:class:`pdgp.greybox_lip.JointSolveResult`)."""
+        return self.alpha
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable summary (alpha left out)."""

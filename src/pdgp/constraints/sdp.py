@@ -65,14 +65,7 @@ from pdgp.constraints._linalg import (
     smat,
     svec,
 )
-from pdgp.constraints.options import (  # noqa: F401  (the defaults, re-exported under their old names)
-    DEFAULT_FEAS_TOL,
-    DEFAULT_GAP_TOL,
-    DEFAULT_MAX_ADD,
-    DEFAULT_SUBSPACE_DIM,
-    DROP_RTOL,
-    SdpOptions,
-)
+from pdgp.constraints.options import SdpOptions
 from pdgp.constraints.problem import (
     Problem,
     block_min_eigs,
