@@ -8,7 +8,8 @@ import pytest
 from pdgp import cli
 from pdgp.data import edge_samples, import_csv, import_log, load_dataset
 from pdgp.errors import PdgpError
-from pdgp.sensor_log import SensorLogConfig, log_times, sensor_log, write_log_csv
+from pdgp.sensor_log import SensorLogConfig, log_times, write_log_csv
+from pdgp.trajectories import simulate_log
 
 # A smooth two-joint motion with a known closed form: q_j = A_j sin(ω_j t + φ_j).
 AMP = np.array([0.5, 0.3])
@@ -190,7 +191,7 @@ def test_sensor_log_holds_the_exact_values_at_its_stamps(tmp_path):
     config = ExcitationConfig(duration=5.0)
     exc = sample_excitation(np.array([-1.0, -2.0]), np.array([1.0, 0.5]), np.array([1.0, 1.5]),
                             np.array([5.0, 5.0]), config=config, rng=1)
-    log = sensor_log(_Arm(), exc, SensorLogConfig(tau_noise=0.0, qd_noise=0.0), rng=2, excitation_config=config)
+    log = simulate_log(_Arm(), exc, SensorLogConfig(tau_noise=0.0, qd_noise=0.0), rng=2, excitation_config=config)
     fresh = np.concatenate([[True], np.any(log["q"][1:] != log["q"][:-1], axis=1)])
     assert 0.03 < 1 - fresh.mean() < 0.08  # the repeated rows
     q, qd, qdd = exc.evaluate(log["t"][fresh])
@@ -201,7 +202,7 @@ def test_sensor_log_holds_the_exact_values_at_its_stamps(tmp_path):
     for name in ("q", "qd", "tau"):  # a repeated row holds the previous row's values exactly
         np.testing.assert_array_equal(log[name][stale], log[name][stale - 1])
 
-    noisy = sensor_log(_Arm(), exc, SensorLogConfig(tau_noise=0.05, qd_noise=2e-3), rng=2, excitation_config=config)
+    noisy = simulate_log(_Arm(), exc, SensorLogConfig(tau_noise=0.05, qd_noise=2e-3), rng=2, excitation_config=config)
     np.testing.assert_array_equal(noisy["q"], log["q"])  # q exact; the noise draws come after the timing
     assert np.std(noisy["tau"][fresh] - log["tau"][fresh]) == pytest.approx(0.05, rel=0.05)
     assert np.std(noisy["qd"][fresh] - log["qd"][fresh]) == pytest.approx(2e-3, rel=0.05)

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import os
 import re
 import tempfile
@@ -132,7 +133,7 @@ def _first_bad(mask: np.ndarray) -> str:
     return f"sample {where[0]}" + (f", joint {where[1]}" if len(where) > 1 else "")
 
 
-def validate_arrays(
+def validate_arrays(  # noqa: C901  (issue 38: split pending)
     q,
     qd,
     qdd,
@@ -278,6 +279,12 @@ def write_atomically(path, write: Callable[[io.BufferedWriter], None]) -> Path:
     return path
 
 
+def write_json_atomically(path, obj) -> Path:
+    """`obj` as JSON (indent 1, UTF-8) through :func:`write_atomically`: the one writer of pdgp's
+    JSON outputs (results.json, `pdgp evaluate --json`, `pdgp verify --json`)."""
+    return write_atomically(path, lambda fh: fh.write(json.dumps(obj, indent=1).encode("utf-8")))
+
+
 def save_dataset(path, dataset: Dataset) -> None:
     """Write `dataset` to `path` as an uncompressed NPZ with the seven schema arrays, atomically.
 
@@ -312,7 +319,7 @@ _ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")
 _NPY_MAGIC = b"\x93NUMPY"
 
 
-def load_dataset(path, n_joints: int | None = None) -> Dataset:
+def load_dataset(path, n_joints: int | None = None) -> Dataset:  # noqa: C901  (issue 38: split pending)
     """Read and validate an NPZ dataset (schema in the module docstring).
 
     Raises PdgpError, naming the file and the array, for: a missing path or a directory, an empty
@@ -494,7 +501,7 @@ def _numbers(path: Path, rows: list, line_numbers: list, col: int, name: str) ->
     return values
 
 
-def _read_csv(path: Path, n_joints: int | None) -> dict:
+def _read_csv(path: Path, n_joints: int | None) -> dict:  # noqa: C901  (issue 38: split pending)
     """Parse one CSV log into {t, q, [qd], [qdd], tau, [traj]} arrays, with precise error messages."""
     if not path.exists():
         raise PdgpError(f"CSV file not found: {path}")
@@ -659,7 +666,7 @@ def _grid(start: float, first: float, last: float, rate: float) -> np.ndarray:
     return start + np.arange(k0, k1 + 1) / rate
 
 
-def _import_trajectory(label: str, t: np.ndarray, cols: dict, *, rate, cutoff: float, order: int,
+def _import_trajectory(label: str, t: np.ndarray, cols: dict, *, rate, cutoff: float, order: int,  # noqa: C901  (issue 38: split pending)
                        drop_repeats: bool, trim_edges: bool, names: dict):
     """One trajectory's (t, columns) → (t, columns) and its TrajectoryImport record."""
     rows = int(t.size)

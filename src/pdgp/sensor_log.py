@@ -1,8 +1,10 @@
 """Simulated sensor logs: what a real arm's logger writes, from a trajectory whose truth is known.
 
 A real arm's log is ~1 kHz, irregularly timed, without q̈, with q̇ from the robot's own estimator and
-a noisy torque sensor. `sensor_log` turns an excitation trajectory into such a log, so that
-`pdgp.data.import_log` can be tested on data whose exact q, q̇, q̈, τ are known:
+a noisy torque sensor. `pdgp.trajectories.simulate_log` turns an excitation trajectory into such a
+log, so that `pdgp.data.import_log` can be tested on data whose exact q, q̇, q̈, τ are known. This
+module holds the log's settings, its time stamps and its CSV; it imports nothing of the simulator
+(the simulator imports it):
 
 - **Time stamps.** t_0 = 0 and t_{i+1} = t_i + Δ_i with Δ_i = (1 + f·u_i)/rate, u_i ~ U(−1, 1)
   (f = `jitter_fraction`); with probability `gap_probability` a step is a gap instead,
@@ -103,29 +105,6 @@ def log_times(duration: float, config: SensorLogConfig, rng: np.random.Generator
     return stamps, source
 
 
-def sensor_log(robot, excitation, config: SensorLogConfig, *, rng, excitation_config=None,
-               duration: float | None = None) -> dict:
-    """A simulated log of `excitation` on `robot`: {"t", "q", "qd", "tau"} arrays, rows in time order.
-
-    `duration` defaults to `excitation_config.duration` (the trajectory's horizon, where its limits
-    hold). The values are the exact ones at each stamp (or the previous row's, for a repeated row),
-    with q̇ and τ noise; see the module docstring.
-    """
-    from pdgp.trajectories import ExcitationConfig, as_generator, build_dataset
-
-    excitation_config = ExcitationConfig() if excitation_config is None else excitation_config
-    duration = excitation_config.duration if duration is None else float(duration)
-    gen = as_generator(rng)
-    stamps, source = log_times(duration, config, gen)
-    distinct = np.unique(source)
-    truth = build_dataset(robot, [excitation], noise=0.0, rng=0, config=excitation_config, times=stamps[distinct])
-    n = truth.n_joints
-    tau = truth.tau_true + config.tau_noise * gen.standard_normal((distinct.size, n))
-    qd = truth.qd + config.qd_noise * gen.standard_normal((distinct.size, n))
-    where = np.searchsorted(distinct, source)
-    return {"t": stamps, "q": truth.q[where], "qd": qd[where], "tau": tau[where]}
-
-
 def write_log_csv(path, log: dict) -> None:
     """Write a log {"t", "q", "qd", "tau"} as CSV (columns t, q1..qn, qd1..qn, tau1..taun), atomically.
 
@@ -138,4 +117,4 @@ def write_log_csv(path, log: dict) -> None:
     write_atomically(path, lambda f: np.savetxt(f, table, delimiter=",", header=header, comments="", fmt=fmt))
 
 
-__all__ = ["SensorLogConfig", "log_times", "sensor_log", "write_log_csv"]
+__all__ = ["SensorLogConfig", "log_times", "write_log_csv"]

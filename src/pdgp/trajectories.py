@@ -54,6 +54,7 @@ import numpy as np
 
 from pdgp.data import Dataset, concatenate_datasets, save_dataset, validate_arrays, write_atomically
 from pdgp.errors import PdgpError
+from pdgp.sensor_log import SensorLogConfig, log_times, write_log_csv
 
 #: Default fundamental angular frequency, rad/s: 2π·0.02 (a 50 s period), as in the authors' code.
 DEFAULT_OMEGA_F = 2.0 * math.pi * 0.02
@@ -342,23 +343,8 @@ def build_dataset(
         raise PdgpError("build_dataset needs at least one excitation trajectory")
     if isinstance(noise, bool) or not isinstance(noise, (int, float, np.floating)) or not (math.isfinite(noise) and noise >= 0):
         raise PdgpError(f"noise must be a non-negative standard deviation in N·m, got {noise!r}")
-    if isinstance(rng, (list, tuple)):
-        if len(rng) != len(excitations):
-            raise PdgpError(f"got {len(rng)} generators for {len(excitations)} trajectories")
-        rngs = [as_generator(r) for r in rng]
-    else:
-        shared = as_generator(rng)
-        rngs = [shared] * len(excitations)
-    if duration is not None and not (math.isfinite(duration) and 0 < duration <= config.duration):
-        # The limits are guaranteed on [0, config.duration] only.
-        raise PdgpError(f"duration must be in (0, {config.duration:g}] s (config.duration), got {duration!r}")
-    if times is None:
-        t_full = config.times(duration)
-        t = t_full[_downsample_index(t_full.size, samples_per_trajectory)]
-    else:
-        t = np.asarray(times, dtype=np.float64)
-        if t.ndim != 1 or t.size < 2 or not (t[0] >= 0 and t[-1] <= config.duration) or np.any(np.diff(t) <= 0):
-            raise PdgpError(f"times must be strictly increasing, at least 2, within [0, {config.duration:g}] s")
+    rngs = _generators(rng, len(excitations))
+    t = _sample_times(config, duration, samples_per_trajectory, times)
     n = int(robot.n_joints)
 
     parts = []
@@ -378,6 +364,30 @@ def build_dataset(
         if on_trajectory is not None:
             on_trajectory()
     return concatenate_datasets(parts, renumber=False)
+
+
+def _generators(rng, n_trajectories: int) -> list:
+    """One Generator per trajectory: ``rng`` a sequence of them (or seeds), or one shared in order."""
+    if isinstance(rng, (list, tuple)):
+        if len(rng) != n_trajectories:
+            raise PdgpError(f"got {len(rng)} generators for {n_trajectories} trajectories")
+        return [as_generator(r) for r in rng]
+    shared = as_generator(rng)
+    return [shared] * n_trajectories
+
+
+def _sample_times(config, duration, samples_per_trajectory, times) -> np.ndarray:
+    """The sampling times of :func:`build_dataset` (its grid, downsampled, or the given ``times``)."""
+    if duration is not None and not (math.isfinite(duration) and 0 < duration <= config.duration):
+        # The limits are guaranteed on [0, config.duration] only.
+        raise PdgpError(f"duration must be in (0, {config.duration:g}] s (config.duration), got {duration!r}")
+    if times is None:
+        t_full = config.times(duration)
+        return t_full[_downsample_index(t_full.size, samples_per_trajectory)]
+    t = np.asarray(times, dtype=np.float64)
+    if t.ndim != 1 or t.size < 2 or not (t[0] >= 0 and t[-1] <= config.duration) or np.any(np.diff(t) <= 0):
+        raise PdgpError(f"times must be strictly increasing, at least 2, within [0, {config.duration:g}] s")
+    return t
 
 
 #: Sizes under `quick=True`: at most this many test and control trajectories, control shortened.
@@ -401,6 +411,27 @@ def _prepare_out_dir(out_dir) -> Path:
 
 def _json_list(x):
     return None if x is None else np.asarray(x, dtype=float).tolist()
+
+
+def simulate_log(robot, excitation, config: SensorLogConfig, *, rng, excitation_config=None,
+                 duration: float | None = None) -> dict:
+    """A simulated log of `excitation` on `robot`: {"t", "q", "qd", "tau"} arrays, rows in time order.
+
+    `duration` defaults to `excitation_config.duration` (the trajectory's horizon, where its limits
+    hold). The values are the exact ones at each stamp (or the previous row's, for a repeated row),
+    with q̇ and τ noise; see :mod:`pdgp.sensor_log`.
+    """
+    excitation_config = ExcitationConfig() if excitation_config is None else excitation_config
+    duration = excitation_config.duration if duration is None else float(duration)
+    gen = as_generator(rng)
+    stamps, source = log_times(duration, config, gen)
+    distinct = np.unique(source)
+    truth = build_dataset(robot, [excitation], noise=0.0, rng=0, config=excitation_config, times=stamps[distinct])
+    n = truth.n_joints
+    tau = truth.tau_true + config.tau_noise * gen.standard_normal((distinct.size, n))
+    qd = truth.qd + config.qd_noise * gen.standard_normal((distinct.size, n))
+    where = np.searchsorted(distinct, source)
+    return {"t": stamps, "q": truth.q[where], "qd": qd[where], "tau": tau[where]}
 
 
 def simulate_datasets(
@@ -440,23 +471,8 @@ def simulate_datasets(
     many trajectories the set has. `quick=True` caps n_test at 5 and n_control at 2 and shortens the
     control trajectories to their first 10 s (train is unchanged). Returns a JSON-able summary.
     """
-    from pdgp import __version__
-
     config = ExcitationConfig() if config is None else config
-    if not isinstance(config, ExcitationConfig):
-        raise PdgpError(f"config must be an ExcitationConfig, got {type(config).__name__}")
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise PdgpError(f"seed must be a non-negative integer, got {seed!r}")
-    for name, v in (("n_train", n_train), ("n_test", n_test), ("n_control", n_control)):
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-            raise PdgpError(f"{name} must be a positive integer, got {v!r}")
-    if isinstance(noise, bool) or not isinstance(noise, (int, float, np.floating)) or not (math.isfinite(noise) and noise >= 0):
-        raise PdgpError(f"noise must be a non-negative standard deviation in N·m, got {noise!r}")
-    if n_train > 1 and config.n_samples // int(n_train) < 2:
-        raise PdgpError(f"n_train={n_train} leaves fewer than 2 samples per training trajectory "
-                        f"({config.n_samples} samples in all)")
-    if config.n_samples < TEST_SAMPLES:
-        raise PdgpError(f"config gives {config.n_samples} samples per trajectory; test sets need {TEST_SAMPLES}")
+    _check_simulation(config, seed, noise, n_train, n_test, n_control)
     out = _prepare_out_dir(out_dir)
 
     n_test = min(int(n_test), QUICK_N_TEST) if quick else int(n_test)
@@ -472,28 +488,7 @@ def simulate_datasets(
         "test": {"n": n_test, "duration": config.duration, "samples": TEST_SAMPLES},
         "control": {"n": n_control, "duration": control_duration, "samples": None},
     }
-
-    from tqdm.auto import tqdm
-
-    total = sum(p["n"] for p in plan.values())
-    # delay: the bar only appears if simulation takes more than a couple of seconds.
-    bar = tqdm(total=total, desc="simulating trajectories", unit="traj", disable=not progress, delay=2.0)
-    datasets, excitation_meta = {}, {}
-    try:
-        for name, p in plan.items():
-            children = streams[name].spawn(p["n"])
-            pairs = [child.spawn(2) for child in children]
-            excitations = [sample_excitation(*limits, config=config, rng=np.random.default_rng(c)) for c, _ in pairs]
-            datasets[name] = build_dataset(
-                robot, excitations, noise=float(noise), rng=[np.random.default_rng(nz) for _, nz in pairs],
-                config=config, duration=p["duration"], samples_per_trajectory=p["samples"],
-                on_trajectory=bar.update,
-            )
-            excitation_meta[name] = [{"c": _json_list(e.c), "offset": _json_list(e.offset)} for e in excitations]
-            if name == "train":
-                train_excitations = excitations
-    finally:
-        bar.close()
+    datasets, excitations = _simulate_plan(robot, plan, streams, limits, config, noise, progress)
 
     paths = {name: out / f"{name}.npz" for name in plan}
     for name, path in paths.items():
@@ -501,15 +496,83 @@ def simulate_datasets(
 
     log_paths = []
     if sensor_log is not None:
-        from pdgp.sensor_log import sensor_log as simulate_log, write_log_csv
-
         log_seeds = root.spawn(1)[0].spawn(int(n_train))  # root has spawned 3: this is spawn(4)[3]
         log_paths = [out / ("train_log.csv" if n_train == 1 else f"train_log_{k}.csv") for k in range(int(n_train))]
-        for exc, ss, path in zip(train_excitations, log_seeds, log_paths):
+        for exc, ss, path in zip(excitations["train"], log_seeds, log_paths):
             write_log_csv(path, simulate_log(robot, exc, sensor_log, rng=np.random.default_rng(ss), excitation_config=config))
 
+    files = _files_record(plan, paths, datasets, config)
+    friction = getattr(robot, "friction_model", None)
+    meta = _simulation_meta(robot, limits, config, seed, noise, quick, files, excitations)
+    if sensor_log is not None:
+        meta["sensor_log"] = {**sensor_log.to_dict(), "files": [p.name for p in log_paths],
+                              "seeding": "SeedSequence(seed).spawn(4)[3].spawn(n_train), one per training trajectory",
+                              "what": "pdgp.sensor_log: the training trajectories as a logger writes them (t, q, qd, tau)"}
+    meta_path = out / "meta.json"
+    write_atomically(meta_path, lambda f: f.write(json.dumps(meta, indent=2).encode()))
+
+    return {
+        "out_dir": str(out),
+        "train": str(paths["train"]),
+        "test": str(paths["test"]),
+        "control": str(paths["control"]),
+        "meta": str(meta_path),
+        "n_train": files["train"]["n_samples"],
+        "n_test_trajectories": n_test,
+        "n_control_trajectories": n_control,
+        "seed": int(seed),
+        "noise": float(noise),
+        **({} if friction is None else {"friction": friction.to_dict()["model"]}),
+        **({"train_log": ", ".join(str(p) for p in log_paths)} if log_paths else {}),
+    }
+
+
+def _check_simulation(config, seed, noise, n_train, n_test, n_control) -> None:
+    """PdgpError unless :func:`simulate_datasets`' arguments are valid."""
+    if not isinstance(config, ExcitationConfig):
+        raise PdgpError(f"config must be an ExcitationConfig, got {type(config).__name__}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise PdgpError(f"seed must be a non-negative integer, got {seed!r}")
+    for name, v in (("n_train", n_train), ("n_test", n_test), ("n_control", n_control)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise PdgpError(f"{name} must be a positive integer, got {v!r}")
+    if isinstance(noise, bool) or not isinstance(noise, (int, float, np.floating)) or not (math.isfinite(noise) and noise >= 0):
+        raise PdgpError(f"noise must be a non-negative standard deviation in N·m, got {noise!r}")
+    if n_train > 1 and config.n_samples // int(n_train) < 2:
+        raise PdgpError(f"n_train={n_train} leaves fewer than 2 samples per training trajectory "
+                        f"({config.n_samples} samples in all)")
+    if config.n_samples < TEST_SAMPLES:
+        raise PdgpError(f"config gives {config.n_samples} samples per trajectory; test sets need {TEST_SAMPLES}")
+
+
+def _simulate_plan(robot, plan, streams, limits, config, noise, progress):
+    """({set: Dataset}, {set: [SumOfSines, …]}): every trajectory of the plan, seeded as
+    :func:`simulate_datasets` says, behind one progress bar."""
+    from tqdm.auto import tqdm
+
+    total = sum(p["n"] for p in plan.values())
+    # delay: the bar only appears if simulation takes more than a couple of seconds.
+    bar = tqdm(total=total, desc="simulating trajectories", unit="traj", disable=not progress, delay=2.0)
+    datasets, excitations = {}, {}
+    try:
+        for name, p in plan.items():
+            children = streams[name].spawn(p["n"])
+            pairs = [child.spawn(2) for child in children]
+            excitations[name] = [sample_excitation(*limits, config=config, rng=np.random.default_rng(c)) for c, _ in pairs]
+            datasets[name] = build_dataset(
+                robot, excitations[name], noise=float(noise), rng=[np.random.default_rng(nz) for _, nz in pairs],
+                config=config, duration=p["duration"], samples_per_trajectory=p["samples"],
+                on_trajectory=bar.update,
+            )
+    finally:
+        bar.close()
+    return datasets, excitations
+
+
+def _files_record(plan, paths, datasets, config) -> dict:
+    """meta.json's "files": each set's file, trajectories, samples, duration and rate."""
     stride = {name: (config.n_samples // p["samples"] if p["samples"] else 1) for name, p in plan.items()}
-    files = {
+    return {
         name: {
             "path": paths[name].name,
             "n_trajectories": plan[name]["n"],
@@ -520,9 +583,15 @@ def simulate_datasets(
         }
         for name in plan
     }
+
+
+def _simulation_meta(robot, limits, config, seed, noise, quick, files, excitations) -> dict:
+    """meta.json of :func:`simulate_datasets` (but the sensor-log record)."""
+    from pdgp import __version__
+
     facts = robot.facts() if hasattr(robot, "facts") else {}
     friction = getattr(robot, "friction_model", None)
-    meta = {
+    return {
         "format": "pdgp-simulated-datasets",
         "pdgp_version": __version__,
         "robot": {
@@ -554,28 +623,8 @@ def simulate_datasets(
                              "position_fraction*half_range, |qd| <= velocity_fraction*vlim, |qdd| <= "
                              "acceleration_fraction*alim over the whole horizon; offset centres the excursion",
         "files": files,
-        "trajectories": excitation_meta,
-    }
-    if sensor_log is not None:
-        meta["sensor_log"] = {**sensor_log.to_dict(), "files": [p.name for p in log_paths],
-                              "seeding": "SeedSequence(seed).spawn(4)[3].spawn(n_train), one per training trajectory",
-                              "what": "pdgp.sensor_log: the training trajectories as a logger writes them (t, q, qd, tau)"}
-    meta_path = out / "meta.json"
-    write_atomically(meta_path, lambda f: f.write(json.dumps(meta, indent=2).encode()))
-
-    return {
-        "out_dir": str(out),
-        "train": str(paths["train"]),
-        "test": str(paths["test"]),
-        "control": str(paths["control"]),
-        "meta": str(meta_path),
-        "n_train": files["train"]["n_samples"],
-        "n_test_trajectories": n_test,
-        "n_control_trajectories": n_control,
-        "seed": int(seed),
-        "noise": float(noise),
-        **({} if friction is None else {"friction": friction.to_dict()["model"]}),
-        **({"train_log": ", ".join(str(p) for p in log_paths)} if log_paths else {}),
+        "trajectories": {name: [{"c": _json_list(e.c), "offset": _json_list(e.offset)} for e in exc]
+                         for name, exc in excitations.items()},
     }
 
 
@@ -585,6 +634,7 @@ __all__ = [
     "SumOfSines",
     "as_generator",
     "build_dataset",
+    "simulate_log",
     "limits_of",
     "sample_excitation",
     "simulate_datasets",
