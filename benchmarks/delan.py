@@ -46,7 +46,7 @@ def _fmt_s(x):
     return "not reached" if x is None else f"{x:.1f} s"
 
 
-def main(argv=None) -> int:
+def main(argv=None) -> int:  # noqa: C901  (issue 38: split pending)
     from pdgp.experiments import ReproduceConfig
     from pdgp.names import DEFAULT_SUBSET, DELAN_MAX_EPOCHS
 

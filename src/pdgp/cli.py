@@ -99,13 +99,22 @@ def _subset(text: str):
 
 
 def _constraints_spec(text: str) -> str:
-    """none | train | adaptive | random:N with N a positive integer; checked before any fitting."""
-    if text in ("none", "train", "adaptive"):
+    """none | train | adaptive | random:N with N a positive integer (names.parse_point_spec, the
+    grammar the library reads too); checked before any fitting."""
+    from pdgp.errors import PdgpError
+
+    if text == "none":
         return text
-    if text.startswith("random:"):
-        _positive_int(text.split(":", 1)[1])
-        return text
-    raise argparse.ArgumentTypeError(f"expected none, train, adaptive or random:N, got {text!r}")
+    try:
+        names.parse_point_spec(text)
+    except PdgpError:
+        raise argparse.ArgumentTypeError(f"expected none, train, adaptive or random:N, got {text!r}") from None
+    return text
+
+
+def _power_of_ten(x: float) -> str:
+    """1e-4 as the help texts write it (not 0.0001)."""
+    return f"{x:.0e}".replace("e-0", "e-")
 
 
 def _print_json(obj) -> None:
@@ -205,12 +214,6 @@ def _check_output_file(path, flag: str) -> None:
         raise PdgpError(f"{flag} {path}: directory {parent} does not exist")
     if not os.access(parent, os.W_OK):
         raise PdgpError(f"{flag} {path}: directory {parent} is not writable")
-
-
-def _write_json_atomic(path, obj) -> None:
-    from pdgp.data import write_atomically
-
-    write_atomically(path, lambda fh: fh.write(json.dumps(obj, indent=1).encode("utf-8")))
 
 
 BOX_HELP = ("train: the training range of each joint; limits: the joint limits of --robot (M ⪰ margin·I "
@@ -317,7 +320,7 @@ def _fit_delan(args) -> int:
     return 0
 
 
-def cmd_fit(args) -> int:
+def cmd_fit(args) -> int:  # noqa: C901  (issue 38: split pending)
     from pdgp.data import load_dataset
     from pdgp.errors import PdgpError
     from pdgp.model import GPInverseDynamics
@@ -377,8 +380,8 @@ def _constrain_and_save(model, args, box) -> int:
     copts = {} if margin is None else {"margin": margin}
     if args.constraints == "adaptive":
         # unset options keep the library's defaults (pdgp.constraints.points)
-        copts.update({k: v for k, v in (("adaptive_rounds", args.adaptive_rounds), ("probe", args.probe))
-                      if v is not None})
+        copts["adaptive"] = {k: v for k, v in (("max_rounds", args.adaptive_rounds), ("probe", args.probe))
+                             if v is not None}
     model, result = constrain(model, points=args.constraints, solver=args.solver, seed=args.seed, box=box, **copts)
     info = result.to_dict()
     where = "" if args.constraints == "train" else (
@@ -403,7 +406,8 @@ def cmd_constrain(args) -> int:
     """`pdgp constrain`: the constrained solve on a saved GP model, its hyper-parameters and subset
     kept (no refit); the same model as `pdgp fit` with the same --constraints."""
     from pdgp.errors import PdgpError
-    from pdgp.model import GPInverseDynamics, load_model
+    from pdgp.loader import load_model
+    from pdgp.model import GPInverseDynamics
 
     _check_output_file(args.out, "--out")
     if args.constraints == "none":
@@ -422,10 +426,10 @@ def cmd_constrain(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    from pdgp.data import load_dataset
+    from pdgp.data import load_dataset, write_json_atomically
     from pdgp.errors import PdgpError
     from pdgp.evaluation import evaluate
-    from pdgp.model import load_model
+    from pdgp.loader import load_model
 
     _check_output_file(args.json, "--json")
     model = load_model(args.model)
@@ -439,7 +443,7 @@ def cmd_evaluate(args) -> int:
         true_inertia = robot.mass_matrix
     result = evaluate(model, load_dataset(args.data, n_joints=model.n_joints), true_inertia=true_inertia)
     if args.json:
-        _write_json_atomic(args.json, result)
+        write_json_atomically(args.json, result)
     print("nMSE % (median over trajectories): " + " ".join(f"{v:.3g}" for v in result["nmse_percent"]))
     me = result["min_eig"]
     print(f"min eig of M: min {me['min']:.4g}, median {me['median']:.4g}, non-PD fraction {me['fraction_nonpositive']:.3g};"
@@ -455,7 +459,7 @@ def cmd_evaluate(args) -> int:
 
 def cmd_verify(args) -> int:
     from pdgp.constraints import verify_model
-    from pdgp.model import load_model
+    from pdgp.loader import load_model
 
     box = _box_of_choice(args.box, args.robot, "--box")
     model = load_model(args.model)
@@ -472,7 +476,7 @@ def cmd_verify(args) -> int:
 
 def cmd_control(args) -> int:
     from pdgp.control import ControlConfig, controller_terms, run_feedback_linearisation, summarise
-    from pdgp.data import load_dataset
+    from pdgp.data import load_dataset, write_json_atomically
     from pdgp.robot import load_robot
 
     _check_output_file(args.json, "--json")
@@ -481,7 +485,7 @@ def cmd_control(args) -> int:
     if args.model == "true":
         model = None
     else:
-        from pdgp.model import load_model
+        from pdgp.loader import load_model
 
         model = load_model(args.model)
     dynamics, friction, residual = controller_terms(model, robot)
@@ -492,7 +496,7 @@ def cmd_control(args) -> int:
     config = ControlConfig.from_bandwidth(n_joints=robot.n_joints, **omega)
     summary = summarise(run_feedback_linearisation(dynamics, robot, refs, config, friction=friction, residual=residual))
     if args.json:
-        _write_json_atomic(args.json, summary)
+        write_json_atomically(args.json, summary)
     print(f"{args.model}: tracked {summary['succeeded']}/{summary['total']} references; median |e| "
           f"{summary['abs_error_median']:.3g} rad, p95 {summary['abs_error_p95']:.3g} rad")
     return 0
@@ -538,31 +542,29 @@ MODEL_HELP = (f"the model: a GP kernel ({', '.join(names.KERNELS)}) or {names.DE
               "potential energy, trained by Adam on every sample; docs/delan.md)")
 
 
-OMEGA_HELP = "control bandwidth ω in rad/s: gains K_P = ω², K_D = 2ω on every joint (default 10)"
+OMEGA_HELP = f"control bandwidth ω in rad/s: gains K_P = ω², K_D = 2ω on every joint (default {names.DEFAULT_BANDWIDTH:g})"
 
 
 def _constraint_options(p, required: bool = False) -> None:
     """The constraint options `fit` and `constrain` share (one definition, one help text)."""
-    from pdgp.experiments import CONSTRAINT_BOXES
-
     if required:
         p.add_argument("--constraints", type=_constraints_spec, required=True, help="train | random:N | adaptive")
     else:
         p.add_argument("--constraints", type=_constraints_spec, default="none", help="none | train | random:N | adaptive")
     p.add_argument("--solver", choices=list(names.SOLVERS), default=names.DEFAULT_SOLVER)
     p.add_argument("--margin", type=_nonnegative_float, default=None,
-                   help="require M ⪰ margin·I (default: --robot's inertia_margin, else 1e-3)")
+                   help=f"require M ⪰ margin·I (default: --robot's inertia_margin, else {_power_of_ten(names.DEFAULT_MARGIN)})")
     p.add_argument("--adaptive-rounds", type=_positive_int, default=None,
-                   help="with --constraints adaptive: placement rounds at most (default 40, as pdgp reproduce)")
+                   help=f"with --constraints adaptive: placement rounds at most (default {names.DEFAULT_ADAPTIVE_ROUNDS}, "
+                        "as pdgp reproduce)")
     p.add_argument("--probe", type=_positive_int, default=None,
-                   help="with --constraints adaptive: random configurations a pass is claimed on (default 100000)")
-    p.add_argument("--constraint-box", choices=list(CONSTRAINT_BOXES), default="train",
-                   help="where random:N draws and adaptive searches; " + BOX_HELP + " (default train)")
+                   help=f"with --constraints adaptive: random configurations a pass is claimed on (default {names.DEFAULT_PROBE})")
+    p.add_argument("--constraint-box", choices=list(names.CONSTRAINT_BOXES), default=names.DEFAULT_CONSTRAINT_BOX,
+                   help=f"where random:N draws and adaptive searches; {BOX_HELP} (default {names.DEFAULT_CONSTRAINT_BOX})")
 
 
 def build_parser() -> argparse.ArgumentParser:
     from pdgp.data import DEFAULT_CUTOFF_HZ, edge_samples
-    from pdgp.experiments import CONSTRAINT_BOXES
     from pdgp.sensor_log import SensorLogConfig
 
     KERNELS, LIP_KERNELS, OPTIMIZERS = names.KERNELS, names.ENERGY_KERNELS, names.OPTIMIZERS
@@ -630,16 +632,16 @@ def build_parser() -> argparse.ArgumentParser:
                         f"--model {names.DELAN_MODEL}, which trains on every sample)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=_positive_int, default=None,
-                   help="hyper-parameter optimisation steps: L-BFGS iterations (default 200) or Adam epochs (default "
-                        f"300); --model {names.DELAN_MODEL}: the epoch budget (default {names.DELAN_MAX_EPOCHS}, early "
+                   help=f"hyper-parameter optimisation steps: L-BFGS iterations (default {names.DEFAULT_STEPS['lbfgs']}) "
+                        f"or Adam epochs (default {names.DEFAULT_STEPS['adam']}); --model {names.DELAN_MODEL}: the epoch budget (default {names.DELAN_MAX_EPOCHS}, early "
                         "stopping on the held-out share)")
-    p.add_argument("--optimizer", choices=list(OPTIMIZERS), default="lbfgs", help=OPTIMIZER_HELP)
+    p.add_argument("--optimizer", choices=list(OPTIMIZERS), default=names.DEFAULT_OPTIMIZER, help=OPTIMIZER_HELP)
     p.add_argument("--noise-std", type=_noise_std, default=None,
                    help="known torque noise std in N·m, held fixed; 'shared' (one learned std for "
                         "all joints); or 'holdout' (fit, then refit with each joint's std held at the "
                         "residual std on the samples outside the subset); default: one learned std per joint")
     p.add_argument("--noise-floor", type=_nonnegative_float, default=None,
-                   help="lower bound on a learned noise std in N·m (0: none); default: 1e-4 × the "
+                   help=f"lower bound on a learned noise std in N·m (0: none); default: {_power_of_ten(names.NOISE_FLOOR_RATIO)} × the "
                         "largest per-joint torque std of the subset")
     _constraint_options(p)
     p.add_argument("--robot", type=_robot, metavar=names.ROBOT_METAVAR, default=None,
@@ -666,7 +668,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "is in the likelihood (pdgp.sparse, docs/sparse.md)")
     p.add_argument("--sparse-steps", type=_nonnegative_int, default=None,
                    help="with --sparse: L-BFGS steps on the variational bound after the exact fit on the inducing "
-                        "set (default 10; 0 keeps the exact fit's hyper-parameters)")
+                        f"set (default {names.DEFAULT_SPARSE_STEPS}; 0 keeps the exact fit's hyper-parameters)")
     p.add_argument("--out", required=True, help="model file to write")
     p.set_defaults(func=cmd_fit)
 
@@ -692,9 +694,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("verify", help="min eigenvalue of M over a random probe and the constraint points")
     p.add_argument("--model", required=True)
-    p.add_argument("--probe", type=_positive_int, default=100_000)
+    p.add_argument("--probe", type=_positive_int, default=names.DEFAULT_PROBE)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--box", choices=list(CONSTRAINT_BOXES), default=None,
+    p.add_argument("--box", choices=list(names.CONSTRAINT_BOXES), default=None,
                    help="the box to probe; " + BOX_HELP + " (default: the box the model's constraints were "
                         "placed in, else train)")
     p.add_argument("--robot", type=_robot, metavar=names.ROBOT_METAVAR, default=None, help="the robot of --box limits (" + ROBOT_CHOICES + ")")
@@ -713,6 +715,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None)
     p.set_defaults(func=cmd_control)
 
+    from pdgp.experiments import ADAM_EPOCHS, ReproduceConfig
+
+    QUICK = ReproduceConfig.quick_mode()  # the help's quick-mode values, read from the protocol itself
     p = sub.add_parser("reproduce", help="the paper's experiments end to end, with a report")
     p.add_argument("--out", required=True)
     p.add_argument("--quick", action="store_true", help="the same protocol, shrunk to a few minutes")
@@ -726,12 +731,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="require M ⪰ margin·I at the constraint points (default: the robot's inertia_margin)")
     p.add_argument("--n-train", type=_positive_int, default=1, help=N_TRAIN_HELP)
     p.add_argument("--subset", type=_positive_int, default=None,
-                   help="informative training samples (default 250; 80 with --quick)")
+                   help=f"informative training samples (default {names.DEFAULT_SUBSET}; {QUICK.subset} with --quick)")
     p.add_argument("--omega", type=_positive_float, default=None, help=OMEGA_HELP)
     p.add_argument("--kernel", choices=list(LIP_KERNELS), default="lip",
                    help="energy kernel of the LIP-family models: lip (the paper's, default) or lip-chain "
                         "(LIP with the serial chain's invariance); its models are named after it")
-    p.add_argument("--optimizer", choices=list(OPTIMIZERS), default="lbfgs", help=OPTIMIZER_HELP)
+    p.add_argument("--optimizer", choices=list(OPTIMIZERS), default=names.DEFAULT_OPTIMIZER, help=OPTIMIZER_HELP)
     p.add_argument("--known-noise", action="store_true",
                    help="hold the models' torque-noise std at the simulated 0.01 N·m instead of learning it")
     p.add_argument("--friction", action="store_true",
@@ -744,11 +749,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--holdout-noise", action="store_true",
                    help="refit the LIP-family model with its noise std held at the residual std on the "
                         "training samples outside the subset (a noise estimate from the data)")
-    p.add_argument("--constraint-box", choices=list(CONSTRAINT_BOXES), default="train",
-                   help="where random:N draws and adaptive searches; " + BOX_HELP + " (default train)")
+    p.add_argument("--constraint-box", choices=list(names.CONSTRAINT_BOXES), default=names.DEFAULT_CONSTRAINT_BOX,
+                   help=f"where random:N draws and adaptive searches; {BOX_HELP} (default {names.DEFAULT_CONSTRAINT_BOX})")
     p.add_argument("--steps", type=_positive_int, default=None,
-                   help="hyper-parameter optimisation steps per round: L-BFGS iterations (default 100; 20 with "
-                        "--quick) or Adam epochs (default 1000)")
+                   help=f"hyper-parameter optimisation steps per round: L-BFGS iterations (default "
+                        f"{ReproduceConfig().train_steps}; {QUICK.train_steps} with --quick) or Adam epochs "
+                        f"(default {ADAM_EPOCHS})")
     from pdgp.experiments import PHYSICS
 
     p.add_argument("--physics", choices=list(PHYSICS), default=None,

@@ -23,14 +23,13 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from pdgp.errors import PdgpError
+from pdgp.names import DEFAULT_BANDWIDTH  # ω in rad/s of the default gains K_P = ω², K_D = 2ω
 from pdgp.robot import Robot
 from pdgp.sim import TorqueSimulator
 
 DynamicsFn = Callable[[np.ndarray, np.ndarray], tuple]
 
 
-#: ω in rad/s of the default gains K_P = ω², K_D = 2ω
-DEFAULT_BANDWIDTH = 10.0
 
 
 @dataclass(frozen=True)
@@ -142,7 +141,7 @@ def _reference_arrays(references):
     return t, q, qd, qdd
 
 
-def run_feedback_linearisation(
+def run_feedback_linearisation(  # noqa: C901  (issue 38: split pending)
     dynamics: DynamicsFn,
     robot: Robot,
     references,

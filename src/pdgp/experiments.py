@@ -7,7 +7,6 @@ derives from `config.seed`; the same configuration gives the same numbers.
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import time
@@ -18,13 +17,15 @@ import numpy as np
 
 from pdgp.errors import PdgpError
 from pdgp.names import (
-    ENERGY_KERNELS as LIP_FAMILY_KERNELS,  # the LIP family's energy kernels
+    CONSTRAINT_BOXES,  # where constraint points are drawn and searched
+    DEFAULT_ADAPTIVE_ROUNDS,
+    DEFAULT_BANDWIDTH,
+    DEFAULT_CONSTRAINT_BOX,
+    DEFAULT_PROBE,
+    DEFAULT_SUBSET,
+    ENERGY_KERNELS,  # the LIP family's energy kernels
     OPTIMIZERS,  # hyper-parameter optimisers
 )
-
-#: where constraint points are drawn and searched, and the region each choice names
-CONSTRAINT_BOX_REGIONS = {"train": "the training range of each joint", "limits": "the robot's joint limits"}
-CONSTRAINT_BOXES = tuple(CONSTRAINT_BOX_REGIONS)
 
 #: physics priors of `pdgp reproduce --physics`: "none" (the GP models alone) or "rigid-body" (also
 #: the grey-box model, pdgp.greybox.GreyBoxInverseDynamics, named GREYBOX_NAME)
@@ -80,13 +81,13 @@ class ReproduceConfig:
     n_test: int = 50
     n_control: int = 10
     control_seconds: float = 50.0
-    subset: int = 250
+    subset: int = DEFAULT_SUBSET
     # the energy kernel of the LIP family: "lip" (the paper's) or "lip-chain" (LIP with the serial
     # chain's invariance, pdgp.kernels.ChainLIPKernel); its models are named after it: lip,
     # lip-c-200, … or lip-chain, lip-chain-c-200, …
     kernel: str = "lip"
     # optimiser steps per round; LIP runs another round only after reviving a switched-off
-    # kinetic term (pdgp.model.lip_revive_dead_terms, at most LIP_REVIVE_ROUNDS more rounds)
+    # kinetic term (pdgp.kernels.lip_init.lip_revive_dead_terms, at most LIP_REVIVE_ROUNDS more rounds)
     train_steps: int | None = 100
     # hyper-parameter optimiser of both models: "lbfgs" (full batch on the subset, pdgp's default)
     # or "adam" (the authors' recipe: lr 0.01, mini-batches of 100 samples as exact GPs);
@@ -109,7 +110,7 @@ class ReproduceConfig:
     # fit the LIP-family models as sparse inducing-point models (GPInverseDynamics(sparse=True)):
     # inducing set = the informative subset, every training sample in the likelihood, the exact
     # fit's hyper-parameters continued on the variational bound for sparse_steps L-BFGS steps
-    # (None: GPInverseDynamics's default, pdgp.model.SPARSE_STEPS)
+    # (None: GPInverseDynamics's default, pdgp.names.DEFAULT_SPARSE_STEPS)
     sparse: bool = False
     sparse_steps: int | None = None
     # Deep Lagrangian Networks (pdgp.delan.DeLaN, its defaults, the LIP models' friction term) beside
@@ -120,25 +121,22 @@ class ReproduceConfig:
     constraint_sets: tuple = ("train", "random:200", "random:400", "adaptive")
     # where random:N draws and adaptive searches: "train" (the training range of each joint, the
     # paper's region) or "limits" (the robot's joint limits: M̂ ⪰ εI asked over its whole range)
-    constraint_box: str = "train"
+    constraint_box: str = DEFAULT_CONSTRAINT_BOX
     solver: str = "sdp"
     # None: the robot's inertia_margin (about a fifth of its true λ_min(M)), else the solver's default
     margin: float | None = None
-    adaptive_probe: int = 100_000
+    adaptive_probe: int = DEFAULT_PROBE
     # up to 40 spread-out points per round (violations and near misses below 3ε), each moved to
     # the bottom of its dip; with the final code the default Panda's LIP model passes the 10⁵
     # probe in round 17 and pybullet_data's (ε = 1e-2) in round 15. Placement stops at the first
-    # pass, so the cap only costs time where a pass has not come yet (the library's
-    # DEFAULT_MAX_ROUNDS; spelled out because this module imports the pipeline's modules only
-    # inside `reproduce`)
-    adaptive_rounds: int = 40
+    # pass, so the cap only costs time where a pass has not come yet (the library's default)
+    adaptive_rounds: int = DEFAULT_ADAPTIVE_ROUNDS
     solver_time_limit: float | None = 300.0  # s per constrained solve; past it the status says so
     # constraint-generation rounds per SDP solve (None: the solver's default); unlike a wall-clock
     # limit, a round cap stops at the same point on any machine, so results stay reproducible
     solver_max_rounds: int | None = None
-    # feedback-linearisation gains K_P = ω², K_D = 2ω (pdgp.control.ControlConfig.from_bandwidth;
-    # pdgp.control.DEFAULT_BANDWIDTH, spelled out for the same reason)
-    control_omega: float = 10.0
+    # feedback-linearisation gains K_P = ω², K_D = 2ω (pdgp.control.ControlConfig.from_bandwidth)
+    control_omega: float = DEFAULT_BANDWIDTH
     # None: "true", the unconstrained LIP-family model and every constrained one
     control_models: tuple | None = None
     jobs: int = 1
@@ -307,11 +305,11 @@ def _trim_control(dataset, seconds: float, rate: float = 100.0):
     return dataset.subset(np.flatnonzero(dataset.t - start < seconds - 0.5 / rate))
 
 
-def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print) -> dict:
+def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print) -> dict:  # noqa: C901  (issue 38: split pending)
     """Run the whole protocol; write results.json, report.md and the figures into out_dir."""
     from pdgp.constraints import constrain
     from pdgp.control import ControlConfig
-    from pdgp.data import load_dataset
+    from pdgp.data import load_dataset, write_json_atomically
     from pdgp.evaluation import evaluate, holdout_noise_std
     from pdgp.model import GPInverseDynamics
     from pdgp.report import write_report
@@ -320,8 +318,8 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
     from pdgp.trajectories import simulate_datasets
 
     robot = load_robot(config.robot, friction=config.robot_friction)  # an unknown name fails before anything is written
-    if config.kernel not in LIP_FAMILY_KERNELS:
-        raise PdgpError(f"kernel must be one of {LIP_FAMILY_KERNELS}, got {config.kernel!r}")
+    if config.kernel not in ENERGY_KERNELS:
+        raise PdgpError(f"kernel must be one of {ENERGY_KERNELS}, got {config.kernel!r}")
     ccfg = ControlConfig.from_bandwidth(config.control_omega, n_joints=robot.n_joints)  # so does a bad ω
     _check_optimizer(config.optimizer)
     box = constraint_box_of(config.constraint_box, robot)
@@ -389,7 +387,8 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
         name = constrained_name(points, config.kernel)
         with clock.stage(f"constrain_{name}"):
             log(f"constrained fit {name} ({config.solver})")
-            opts = {"probe": config.adaptive_probe, "adaptive_rounds": config.adaptive_rounds} if points == "adaptive" else {}
+            opts = {"adaptive": {"probe": config.adaptive_probe, "max_rounds": config.adaptive_rounds}} \
+                if points == "adaptive" else {}
             if config.solver_time_limit is not None and config.solver == "sdp":
                 opts["time_limit"] = config.solver_time_limit
             if config.solver_max_rounds is not None and config.solver == "sdp":
@@ -481,7 +480,7 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
     results["timings"] = {k: round(v, 3) for k, v in clock.timings.items()}
     results["timings"]["total"] = round(sum(clock.timings.values()), 3)
     validate_results(results)
-    _write_json_atomic(out / "results.json", results)
+    write_json_atomically(out / "results.json", results)
     write_report(results, errors_for_plot, out, figures=False)
     return results
 
@@ -560,7 +559,7 @@ def _control_job(job, progress: bool = False):
     """One model's control experiment; a module-level function so a spawned worker can run it."""
     from pdgp.control import controller_terms, run_feedback_linearisation, summarise
     from pdgp.data import load_dataset
-    from pdgp.model import load_model
+    from pdgp.loader import load_model
     from pdgp.robot import load_robot
 
     name, model_path, data_path, seconds, ccfg, robot_name, robot_friction = job
@@ -572,8 +571,3 @@ def _control_job(job, progress: bool = False):
                                       friction=friction, residual=residual)
     return summarise(runs), [r.errors for r in runs]
 
-
-def _write_json_atomic(path: Path, obj) -> None:
-    from pdgp.data import write_atomically
-
-    write_atomically(path, lambda fh: fh.write(json.dumps(obj, indent=1).encode("utf-8")))

@@ -163,7 +163,7 @@ def _check_finite(value, grad, step, method):
         )
 
 
-def train(
+def train(  # noqa: C901  (issue 38: split pending)
     loss,
     params0,
     n_data: int,

@@ -35,6 +35,10 @@ ROBOT_METAVAR = "NAME|PATH.urdf"
 #: solvers of the constrained problem (pdgp.constraints)
 SOLVERS = ("sdp", "ipopt-minors", "ipopt-eig")
 DEFAULT_SOLVER = "sdp"
+#: where constraint points are drawn and searched (`--constraint-box`), and the region each choice names
+CONSTRAINT_BOX_REGIONS = {"train": "the training range of each joint", "limits": "the robot's joint limits"}
+CONSTRAINT_BOXES = tuple(CONSTRAINT_BOX_REGIONS)
+DEFAULT_CONSTRAINT_BOX = "train"
 
 #: the friction term of the GP estimator (GPInverseDynamics(friction=...), `pdgp fit --friction`):
 #: "none", or "viscous-coulomb" = the registered torque term "friction"
@@ -68,3 +72,43 @@ DELAN_VALIDATION_SHARE = 0.1
 #: "std": each joint's squared error divided by its training torque variance; "none": the paper's plain sum
 DELAN_LOSS_WEIGHTINGS = ("std", "none")
 DELAN_LOSS_WEIGHTING = "std"
+
+# ---------------------------------------------------------------- defaults the library and the CLI share
+#: M̂ ⪰ margin·I: the constrained fits' default margin ε in kg·m² (why 1e-3: pdgp.constraints.problem)
+DEFAULT_MARGIN = 1e-3
+#: adaptive constraint placement (pdgp.constraints.points.AdaptiveOptions): rounds at most (it stops
+#: at the first pass, so the cap only binds where none comes), and the random configurations of the
+#: probe a pass is claimed on (also `pdgp verify --probe`)
+DEFAULT_ADAPTIVE_ROUNDS = 40
+DEFAULT_PROBE = 100_000
+#: a learned noise std (GP estimator, grey box: parametric part and residual GP) never falls below
+#: this fraction of the LARGEST per-joint torque std of the training samples
+NOISE_FLOOR_RATIO = 1e-4
+#: VFE-bound L-BFGS steps of a sparse fit (0 keeps the exact fit's hyper-parameters; why 10:
+#: docs/sparse.md, "Steps on the bound")
+DEFAULT_SPARSE_STEPS = 10
+#: ω in rad/s of the controller's default gains K_P = ω², K_D = 2ω (pdgp.control)
+DEFAULT_BANDWIDTH = 10.0
+
+#: the constraint-point specs (`--constraints`, pdgp.constraints.constrain(points=...), the grey
+#: box's constraints): the training configurations, N uniform random ones in the box, adaptive placement
+POINT_SPECS = ("train", "random:N", "adaptive")
+
+
+def parse_point_spec(spec, what: str = "points") -> tuple[str, int | None]:
+    """("train", None), ("adaptive", None) or ("random", N) of a constraint-point spec string: the
+    one grammar of the CLI, :func:`pdgp.constraints.parse_points` and the grey box. PdgpError
+    (prefixed by ``what``) for anything else, a count that is not an integer or not positive."""
+    from pdgp.errors import PdgpError
+
+    if spec in ("train", "adaptive"):
+        return spec, None
+    if isinstance(spec, str) and spec.startswith("random:"):
+        try:
+            count = int(spec.split(":", 1)[1])
+        except ValueError:
+            raise PdgpError(f"{what}: expected 'random:N' with an integer N, got {spec!r}") from None
+        if count <= 0:
+            raise PdgpError(f"{what}: expected N > 0 in 'random:N', got {spec!r}")
+        return "random", count
+    raise PdgpError(f"{what}: expected 'train', 'random:N' or 'adaptive', got {spec!r}")

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pdgp.names import CONSTRAINT_BOX_REGIONS
+
 #: the figures `write_report` draws (file name → caption), as in the paper's figures 1–3
 FIGURES = {
     "nmse.png": "nMSE per joint on the test trajectories, one box per model",
@@ -128,7 +130,7 @@ def _delan_paragraph(dl: dict, seconds) -> str:
             f"λ_min(M̂) = {_fmt(v['probe_min_eig'])}, {v['probe_nonpositive']} not positive definite).")
 
 
-def markdown_report(results: dict) -> str:
+def markdown_report(results: dict) -> str:  # noqa: C901  (issue 38: split pending)
     """report.md: the tables of the numbers, the configuration, the versions and the timings."""
     lines = ["# pdgp reproduction report", ""]
     if results["config"].get("robot_friction"):
@@ -173,8 +175,6 @@ def markdown_report(results: dict) -> str:
         lines += ["", _greybox_paragraph(results["greybox"])]
     if "delan" in results:
         lines += ["", _delan_paragraph(results["delan"], results.get("timings", {}).get("fit_delan"))]
-    from pdgp.experiments import CONSTRAINT_BOX_REGIONS
-
     where = CONSTRAINT_BOX_REGIONS.get(results["config"].get("constraint_box", "train"), "?")
     lines += ["", "## Constrained fits", "", f"Random points are drawn, and adaptive points searched, in {where}.", "",
               "| model | solver | status | time [s] | objective before | objective after | max violation | active | iterations |",

@@ -261,7 +261,7 @@ def _floats(text: str | None, n: int) -> np.ndarray:
     return values
 
 
-def perturb_urdf(urdf_path, seed: int, out_path=None, *, mass_fraction: float = PERTURB_MASS_FRACTION,
+def perturb_urdf(urdf_path, seed: int, out_path=None, *, mass_fraction: float = PERTURB_MASS_FRACTION,  # noqa: C901  (issue 38: split pending)
                  com_shift: float = PERTURB_COM_SHIFT, remove_hand: bool = True, joint_names=None) -> dict:
     """A deliberately wrong copy of a URDF, drawn from `seed` alone; returns what was changed.
 

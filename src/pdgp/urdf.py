@@ -149,7 +149,7 @@ def _check_inertial(path: Path, link: ET.Element) -> None:
                         "(the two smaller must add up to at least the largest)")
 
 
-def read_arm(path, joint_names=None) -> UrdfArm:
+def read_arm(path, joint_names=None) -> UrdfArm:  # noqa: C901  (issue 38: split pending)
     """Read and check the arm of the URDF at `path` (see the module docstring); raise PdgpError.
 
     `joint_names`: the arm joints (a shipped robot's JSON); default every revolute joint of the file.

@@ -1,0 +1,204 @@
+"""The package's import graph: no cycles, and every import points down the layers (issue 38, item 2).
+
+Every module of ``src/pdgp`` is parsed with :mod:`ast` (nothing is imported); every import of a
+``pdgp`` module counts, at module level and inside functions alike (an import inside a function
+still makes the module depend on the other one). Only ``if TYPE_CHECKING:`` blocks are skipped.
+``import pdgp`` / ``from pdgp import __version__`` is an import of the package's ``__init__``, which
+itself imports only :mod:`pdgp.errors` (its public names are loaded on first use).
+
+The layers, bottom to top (a module may import its own layer and any layer below it, never one
+above; within a layer the cycle check alone applies):
+
+0. **base**: ``pdgp`` (the package), ``errors``, ``names``, ``kernels.registry``, ``_xla``, ``jax_cache``
+1. **physics and data**: ``data``, ``urdf``, ``friction``, ``robot``, ``rigid_body``, ``sim``,
+   ``sensor_log``, ``trajectories``
+2. **GP machinery and kernels**: ``gp``, ``objective``, ``posterior``, ``operators``, ``kernels.*``,
+   ``subset``, ``sparse``
+3. **constraints**: ``constraints.*``
+4. **models**: ``model_io`` (the file format), ``model`` (the GP estimator), ``greybox_cones``,
+   ``greybox_lip``, ``greybox``, ``delan_net``, ``delan``, ``loader`` (``pdgp.load_model``)
+5. **pipeline**: ``evaluation``, ``control``, ``report``, ``experiments``
+6. **cli**: ``cli``
+7. **docs**: ``docs`` (the generated pages: it renders the CLI's own parser into docs/cli.md, so it
+   sits above the CLI)
+
+Nothing but ``pdgp.docs`` imports ``pdgp.cli``, and nothing below the pipeline imports
+``pdgp.experiments``: both follow from the layers and are checked on their own too. A new module must be given a layer here (the test fails on one it does
+not know), which is the point: its place in the architecture is decided once, in one table.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+SRC = Path(__file__).resolve().parents[1] / "src" / "pdgp"
+
+LAYERS = {
+    0: ("pdgp", "pdgp.errors", "pdgp.names", "pdgp.kernels.registry", "pdgp._xla", "pdgp.jax_cache"),
+    1: ("pdgp.data", "pdgp.urdf", "pdgp.friction", "pdgp.robot", "pdgp.rigid_body", "pdgp.sim",
+        "pdgp.sensor_log", "pdgp.trajectories"),
+    2: ("pdgp.gp", "pdgp.objective", "pdgp.posterior", "pdgp.operators", "pdgp.kernels", "pdgp.kernels.*",
+        "pdgp.subset", "pdgp.sparse"),
+    3: ("pdgp.constraints", "pdgp.constraints.*"),
+    4: ("pdgp.model_io", "pdgp.model", "pdgp.greybox_cones", "pdgp.greybox_lip", "pdgp.greybox",
+        "pdgp.delan_net", "pdgp.delan", "pdgp.loader"),
+    5: ("pdgp.evaluation", "pdgp.control", "pdgp.report", "pdgp.experiments"),
+    6: ("pdgp.cli",),
+    7: ("pdgp.docs",),
+}
+LAYER_NAMES = ("base", "physics and data", "GP machinery and kernels", "constraints", "models", "pipeline",
+               "cli", "docs")
+
+
+def modules() -> dict[str, tuple[Path, bool]]:
+    """Module name → (file, is a package's __init__) for every .py file under src/pdgp."""
+    out = {}
+    for path in sorted(SRC.rglob("*.py")):
+        parts = list(path.relative_to(SRC.parent).with_suffix("").parts)
+        is_pkg = parts[-1] == "__init__"
+        if is_pkg:
+            parts = parts[:-1]
+        out[".".join(parts)] = (path, is_pkg)
+    return out
+
+
+def _is_type_checking(node: ast.If) -> bool:
+    test = node.test
+    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
+        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
+
+
+def _imports(tree: ast.AST):
+    """Every Import / ImportFrom node, at any depth, outside ``if TYPE_CHECKING:`` blocks."""
+    stack = [tree]
+    while stack:
+        node = stack.pop()
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, ast.If) and _is_type_checking(child):
+                stack.extend(child.orelse)
+                continue
+            if isinstance(child, (ast.Import, ast.ImportFrom)):
+                yield child
+            stack.append(child)
+
+
+def import_graph() -> dict[str, dict[str, int]]:
+    """Module → {imported pdgp module: line of the first such import}."""
+    mods = modules()
+
+    def owner(name: str) -> str | None:  # the module a dotted name lives in
+        while name:
+            if name in mods:
+                return name
+            name = name.rpartition(".")[0]
+        return None
+
+    graph = {}
+    for name, (path, is_pkg) in mods.items():
+        package = name if is_pkg else name.rpartition(".")[0]
+        edges: dict[str, int] = {}
+        for node in _imports(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            else:
+                if node.level:
+                    base = package.split(".")[: len(package.split(".")) - (node.level - 1)]
+                    module = ".".join(base + ([node.module] if node.module else []))
+                else:
+                    module = node.module or ""
+                # `from pdgp import gp` imports the module pdgp.gp; `from pdgp.x import f`, pdgp.x
+                targets = [f"{module}.{a.name}" if f"{module}.{a.name}" in mods else module for a in node.names]
+            for target in targets:
+                if target == "pdgp" or target.startswith("pdgp."):
+                    dep = owner(target)
+                    if dep is not None and dep != name:
+                        edges.setdefault(dep, node.lineno)
+        graph[name] = edges
+    return graph
+
+
+def layer_of(module: str) -> int | None:
+    for level, members in LAYERS.items():
+        for m in members:
+            if module == m or (m.endswith(".*") and module.startswith(m[:-1])):
+                return level
+    return None
+
+
+def find_cycle(graph: dict[str, dict[str, int]]) -> list[str] | None:
+    """One import cycle [a, b, ..., a], or None (depth-first search, colouring)."""
+    state: dict[str, int] = {}  # 1 on the stack, 2 done
+    stack: list[str] = []
+
+    def visit(node):
+        state[node] = 1
+        stack.append(node)
+        for dep in sorted(graph.get(node, {})):
+            if state.get(dep) == 1:
+                return stack[stack.index(dep):] + [dep]
+            if dep not in state:
+                found = visit(dep)
+                if found:
+                    return found
+        stack.pop()
+        state[node] = 2
+        return None
+
+    for node in sorted(graph):
+        if node not in state:
+            found = visit(node)
+            if found:
+                return found
+    return None
+
+
+GRAPH = import_graph()
+
+
+def test_the_graph_sees_the_imports_it_must():
+    """The parser finds known edges: module level, inside a function, relative and `from pdgp import m`."""
+    assert "pdgp.errors" in GRAPH["pdgp.gp"]  # module level
+    assert "pdgp.model" in GRAPH["pdgp.cli"]  # inside a function (cli imports its commands lazily)
+    assert "pdgp.constraints.api" in GRAPH["pdgp.constraints"]  # relative, from a package's __init__
+    assert "pdgp.operators" in GRAPH["pdgp.kernels.base"]  # `from pdgp import operators`
+    assert len(GRAPH) == len(modules()) > 40
+
+
+def test_no_import_cycle():
+    cycle = find_cycle(GRAPH)
+    assert cycle is None, "import cycle: " + " -> ".join(
+        f"{a} (line {GRAPH[a][b]})" for a, b in zip(cycle, cycle[1:])) + f" -> {cycle[-1]}"
+
+
+def test_every_module_has_a_layer():
+    unknown = sorted(m for m in GRAPH if layer_of(m) is None)
+    assert not unknown, f"modules without a layer in tests/test_architecture.py LAYERS: {unknown}"
+
+
+def test_no_upward_import():
+    upward = []
+    for module, deps in GRAPH.items():
+        lm = layer_of(module)
+        for dep, line in deps.items():
+            ld = layer_of(dep)
+            if lm is not None and ld is not None and ld > lm:
+                upward.append(f"{module} ({LAYER_NAMES[lm]}) imports {dep} ({LAYER_NAMES[ld]}) at line {line}")
+    assert not upward, "upward imports:\n" + "\n".join(upward)
+
+
+def test_only_the_docs_import_the_cli():
+    importers = sorted(m for m, deps in GRAPH.items() if "pdgp.cli" in deps)
+    assert importers == ["pdgp.docs"], f"pdgp.cli is imported by {importers}"
+
+
+def test_nothing_below_the_pipeline_imports_experiments():
+    importers = sorted(m for m, deps in GRAPH.items() if "pdgp.experiments" in deps)
+    assert set(importers) <= {"pdgp.cli", "pdgp.docs"}, f"pdgp.experiments is imported by {importers}"
+
+
+def test_the_checks_catch_a_cycle_and_an_upward_import():
+    """The checks themselves, on a made-up graph: they are not vacuous."""
+    assert find_cycle({"a": {"b": 1}, "b": {"c": 2}, "c": {"a": 3}}) == ["a", "b", "c", "a"]
+    assert find_cycle({"a": {"b": 1}, "b": {}}) is None
+    assert layer_of("pdgp.kernels.lip") == 2 and layer_of("pdgp.docs") == 7 and layer_of("pdgp.nothing") is None
