@@ -39,7 +39,7 @@ def _dense_w(model, data):
     X = np.concatenate([data.q, data.qd, data.qdd], axis=1)
     Z = model.X_train_
     Kxz = np.asarray(model.kernel_.cross_gram(theta, jnp.asarray(X), jnp.asarray(Z)))
-    Kzz = np.asarray(sp.inducing_gram(model.kernel_, theta, Z))
+    Kzz = np.asarray(model.kernel_.inducing_gram(theta, jnp.asarray(Z)))
     Kzz = Kzz + sp.SPARSE_JITTER * np.diag(np.diag(Kzz))
     s_inv = np.repeat(np.exp(-2.0 * model.params_[-n:]), X.shape[0])
     y = data.tau.T.reshape(-1)

@@ -78,13 +78,6 @@ def split_params(kernel, params):
     return p[:-n], jnp.exp(2.0 * p[-n:])
 
 
-def inducing_gram(kernel, theta, Z):
-    """K_ZZ (P, P), the kernel's training Gram made exactly symmetric (a no-op where it already is,
-    as :func:`pdgp.operators.torque_gram`'s)."""
-    K = kernel.gram(theta, jnp.asarray(Z))
-    return 0.5 * (K + K.T)
-
-
 def default_chunk(n_inducing: int) -> int:
     """Training samples per chunk for M inducing samples (see :data:`SPARSE_CHUNK_PAIRS`)."""
     return max(1, SPARSE_CHUNK_PAIRS // max(1, int(n_inducing)))
@@ -246,7 +239,7 @@ def vfe_bound(kernel, theta, noise_var, X, Y, Z, *, chunk: int | None = None, ji
     noise_var = jnp.asarray(noise_var)
     N, n = Y.shape
     chunk = _resolve_chunk(chunk, Z.shape[0])
-    Kzz = _jittered(inducing_gram(kernel, theta, Z), jitter)
+    Kzz = _jittered(kernel.inducing_gram(theta, jnp.asarray(Z)), jitter)
     st = _statistics(kernel, chunk, jnp.asarray(theta), noise_var, Kzz, X, Y, Z)
     complexity = jnp.sum(jnp.log(jnp.diag(st.LB))) + 0.5 * N * jnp.sum(jnp.log(noise_var))
     trace = 0.5 * (jnp.dot(st.prior_sum, 1.0 / noise_var) - st.trace)
@@ -325,7 +318,7 @@ class SparsePosterior(NamedTuple):
 
 @functools.partial(jax.jit, static_argnums=(0, 6))
 def _posterior(kernel, theta, noise_var, X, Y, Z, chunk, jitter):
-    Kzz = _jittered(inducing_gram(kernel, theta, Z), jitter)
+    Kzz = _jittered(kernel.inducing_gram(theta, jnp.asarray(Z)), jitter)
     st = _statistics(kernel, chunk, theta, noise_var, Kzz, X, Y, Z)
     v = jax.scipy.linalg.solve_triangular(st.LB, st.r, lower=True, trans=1)
     w = jax.scipy.linalg.solve_triangular(st.L, v, lower=True, trans=1)

@@ -110,6 +110,11 @@ class Kernel:
         blocks of the sparse model (:mod:`pdgp.sparse`, which chunks X1). Default :meth:`gram`."""
         return self.gram(theta, X1, X2)
 
+    def inducing_gram(self, theta, Z):
+        """K(Z, Z) (P, P) of the sparse model's inducing set, exactly symmetric; default :meth:`gram`
+        (:func:`pdgp.operators.torque_gram`'s training Gram is exactly symmetric by construction)."""
+        return self.gram(theta, Z)
+
     def torque_blocks(self, theta):
         """(diag, cross) for the informative-subset selection (:mod:`pdgp.subset`): diag(X) the
         prior blocks K(x_a, x_a) (N, n, n), cross(X, x) the blocks K(x_b, x) (N, n, n). Default:

@@ -117,6 +117,10 @@ class RBFKernel(Kernel):
         G = jnp.eye(n)[:, None, :, None] * Ks[:, :, None, :]  # (j, a, l, b)
         return G.reshape(n * N1, n * N2)
 
+    def inducing_gram(self, theta, Z):
+        K = self.cross_gram(theta, Z, Z)
+        return 0.5 * (K + K.T)
+
     def torque_blocks(self, theta):
         n = self.n_joints
 
