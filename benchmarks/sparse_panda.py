@@ -49,7 +49,7 @@ def main(argv=None) -> int:
 
     from pdgp import sparse
     from pdgp.data import load_dataset
-    from pdgp.kernels.features import features
+    from pdgp.kernels.point_features import features
     from pdgp.loader import load_model
     from pdgp.model import GPInverseDynamics
     from pdgp.robot import load_robot

@@ -202,3 +202,18 @@ def test_the_checks_catch_a_cycle_and_an_upward_import():
     assert find_cycle({"a": {"b": 1}, "b": {"c": 2}, "c": {"a": 3}}) == ["a", "b", "c", "a"]
     assert find_cycle({"a": {"b": 1}, "b": {}}) is None
     assert layer_of("pdgp.kernels.lip") == 2 and layer_of("pdgp.docs") == 7 and layer_of("pdgp.nothing") is None
+
+
+def test_no_lazy_package_attribute_is_shadowed_by_a_submodule():
+    """A package's lazily imported names (its ``_LAZY`` table) must not be submodule names:
+    importing the submodule binds the package attribute to the module, and the lazy name (e.g.
+    the function ``pdgp.kernels.features``) then depends on import order."""
+    import importlib
+
+    clashes = []
+    for init in SRC.rglob("__init__.py"):
+        package = "pdgp" + "".join("." + p for p in init.parent.relative_to(SRC).parts)
+        lazy = getattr(importlib.import_module(package), "_LAZY", {})
+        submodules = {p.stem for p in init.parent.glob("*.py")} | {p.name for p in init.parent.iterdir() if p.is_dir()}
+        clashes += [f"{package}.{name}" for name in lazy if name in submodules]
+    assert not clashes, f"lazy names that are also submodules: {clashes}"

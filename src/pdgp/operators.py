@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pdgp.kernels.features import features, pair_features
+from pdgp.kernels.point_features import features, pair_features
 
 
 def split(x, n: int):

@@ -19,7 +19,7 @@ _LAZY = {
     "ChainLIPKernel": "pdgp.kernels.lip",
     "LIPWeights": "pdgp.kernels.lip",
     "Features": "pdgp.kernels.lip",
-    "features": "pdgp.kernels.lip",
+    "features": "pdgp.kernels.lip",  # a function: the module is kernels.point_features (no name clash)
     "RBFKernel": "pdgp.kernels.rbf",
     "RBFEnergyKernel": "pdgp.kernels.rbf",
 }

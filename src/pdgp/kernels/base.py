@@ -41,7 +41,7 @@ import numpy as np
 from pdgp import _xla, gp, operators
 from pdgp.errors import PdgpError
 from pdgp.kernels import registry
-from pdgp.kernels.features import features
+from pdgp.kernels.point_features import features
 
 #: initial noise variance of joint j as a fraction of the training torque variance var(τ_j)
 NOISE_INIT_FRACTION = 1e-2

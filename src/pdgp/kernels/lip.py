@@ -41,8 +41,8 @@ import numpy as np
 from pdgp import operators
 from pdgp.errors import PdgpError
 from pdgp.kernels.base import EnergyKernel
-from pdgp.kernels.features import Features, features, pair_features
 from pdgp.kernels.lip_init import lip_init_params, lip_revive_dead_terms
+from pdgp.kernels.point_features import Features, features, pair_features
 
 
 class LIPWeights(NamedTuple):
