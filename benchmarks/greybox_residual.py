@@ -10,7 +10,8 @@ masses ±30 %, centres of mass moved, hand removed) — an error inside the span
 regressor — and with ``--kinematic-error M`` also the origin of the fourth joint moved by M metres
 along x: a kinematic error, outside that span, which no inertial parameter can absorb.
 
-Per model: test nMSE per joint (median over the test trajectories, against the noise-free torque),
+Per model (pdgp.evaluation.evaluate): test nMSE per joint (median over the test trajectories,
+against the noise-free torque),
 λ_min(M̂) on every test sample (minimum, fraction ≤ 0), the fit's wall time, the LIP residual's
 learned signal scales against the rigid-body torque's; for the constrained model its solve time,
 status, rounds, points and active constraints. Checks (exit 1 when one fails): every model's
@@ -35,6 +36,7 @@ from bench_report import finish  # noqa: E402
 
 import pdgp  # noqa: E402,F401  (enables float64 before JAX is used)
 from pdgp.data import load_dataset  # noqa: E402
+from pdgp.evaluation import evaluate as evaluate_model  # noqa: E402
 from pdgp.greybox import GreyBoxInverseDynamics  # noqa: E402
 from pdgp.greybox_lip import constrain_greybox  # noqa: E402
 from pdgp.rigid_body import RigidBodyModel, perturb_urdf  # noqa: E402
@@ -54,19 +56,12 @@ def move_joint_origin(urdf_text: str, joint: str, dx: float) -> str:
     raise SystemExit(f"no joint {joint!r} in the URDF")
 
 
-def per_trajectory_nmse(pred, data) -> np.ndarray:
-    """Median over test trajectories of each joint's nMSE [%] against the noise-free torque."""
-    target = data.tau_true if data.tau_true is not None else data.tau
-    per = [100.0 * np.mean((pred[i] - target[i]) ** 2, axis=0) / np.var(target[i], axis=0)
-           for i in (data.traj == k for k in np.unique(data.traj))]
-    return np.median(per, axis=0)
-
-
 def evaluate(model, test) -> dict:
-    pred = model.predict(test.q, test.qd, test.qdd)
-    lam = np.linalg.eigvalsh(model.inertia(test.q))[:, 0]
-    return {"nmse": per_trajectory_nmse(pred, test).tolist(), "finite": bool(np.all(np.isfinite(pred))),
-            "min_eig": float(lam.min()), "fraction_nonpositive": float(np.mean(lam <= 0))}
+    """nMSE per joint (median over trajectories) and λ_min(M̂) on every test sample, by
+    pdgp.evaluation.evaluate (the `pdgp evaluate` numbers), plus whether τ̂ is finite."""
+    ev = evaluate_model(model, test)
+    return {"nmse": ev["nmse_percent"], "finite": bool(np.all(np.isfinite(ev["nmse_percent"]))),
+            "min_eig": ev["min_eig"]["min"], "fraction_nonpositive": ev["min_eig"]["fraction_nonpositive"]}
 
 
 def main(argv=None) -> int:

@@ -90,3 +90,20 @@ SLOWEST_FILES = (
 def pytest_collection_modifyitems(config, items):
     rank = {name: k for k, name in enumerate(SLOWEST_FILES)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: a file's own order kept
+
+
+# --- `pdgp reproduce` from the CLI, without the protocol ------------------------------------------
+
+@pytest.fixture
+def captured_protocol(monkeypatch):
+    """`pdgp reproduce` with the protocol replaced by a stub: the dict gets the config it was given."""
+    import pdgp.experiments as experiments
+
+    seen = {}
+
+    def fake(config, out, **_):
+        seen["config"] = config
+        return {"timings": {"total": 0.0}}
+
+    monkeypatch.setattr(experiments, "reproduce", fake)
+    return seen

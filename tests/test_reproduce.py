@@ -197,21 +197,6 @@ def test_readme_documents_every_results_key(runs):
     assert not missing, f"README's results.json section misses {missing}"
 
 
-@pytest.fixture
-def captured_protocol(monkeypatch):
-    """`pdgp reproduce` with the protocol replaced by a stub: the dict gets the config it was given."""
-    import pdgp.experiments as experiments
-
-    seen = {}
-
-    def fake(config, out, **_):
-        seen["config"] = config
-        return {"timings": {"total": 0.0}}
-
-    monkeypatch.setattr(experiments, "reproduce", fake)
-    return seen
-
-
 def test_cli_passes_robot_and_margin_to_the_protocol(captured_protocol, monkeypatch, tmp_path):
     seen = captured_protocol
     assert main(["reproduce", "--quick", "--out", str(tmp_path), "--robot", "panda-pybullet", "--margin", "0.02"]) == 0

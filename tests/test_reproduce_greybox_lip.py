@@ -73,15 +73,7 @@ def test_a_bad_residual_setting_fails_before_anything_is_written(tmp_path, capfd
     assert not out.exists()
 
 
-def test_cli_passes_the_residual_to_the_protocol(monkeypatch, tmp_path):
-    import pdgp.experiments as experiments
-
-    seen = {}
-
-    def fake(config, out, **_):
-        seen["config"] = config
-        return {"timings": {"total": 0.0}}
-
-    monkeypatch.setattr(experiments, "reproduce", fake)
+def test_cli_passes_the_residual_to_the_protocol(captured_protocol, tmp_path):
     assert main(["reproduce", "--quick", "--out", str(tmp_path), "--residual", "lip"]) == 0
+    seen = captured_protocol
     assert seen["config"].greybox_residual == "lip" and seen["config"].physics == "rigid-body"

@@ -421,17 +421,9 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
                                             "message": str(exc)}
                 log(f"  {name}: failed ({exc})")
                 continue
-            constraint_results[name] = result.to_dict()
-            if "adaptive" in model_c.constraints_:
-                # the SDP can converge on the final points while the probe still finds violations
-                constraint_results[name]["adaptive"] = {k: v for k, v in model_c.constraints_["adaptive"].items()
-                                                        if k != "history"}
+            constraint_results[name] = _constraint_entry(name, model_c, result, log)
             if result.succeeded:
                 models[name] = model_c
-            else:
-                # Its α is α* (or an unverified iterate): not a constrained model, so it is neither
-                # evaluated nor flown; the status and the solver's message say why.
-                log(f"  {name}: solver status {result.status} — not evaluated ({result.message[:160]})")
 
     greybox = None
     if config.physics == "rigid-body":
@@ -585,14 +577,22 @@ def _constrain_greybox(config: ReproduceConfig, model, box, log):
     except PdgpError as exc:
         log(f"  {GREYBOX_CONSTRAINED_NAME}: failed ({exc})")
         return None, {"status": "failed", "succeeded": False, "solver": "clarabel", "message": str(exc)}
+    entry = _constraint_entry(GREYBOX_CONSTRAINED_NAME, model_c, result, log)
+    return (model_c if result.succeeded else None), entry
+
+
+def _constraint_entry(name: str, model_c, result, log) -> dict:
+    """results.json's constraints entry of one constrained solve: the result, and the adaptive
+    placement's report (its history aside) when there is one — the solve can converge on its final
+    points while the probe still finds violations. A solve that did not succeed is logged: its
+    coefficients are α* or an unverified iterate, so the model is neither evaluated nor flown."""
     entry = result.to_dict()
     report = model_c.constraints_.get("adaptive")
     if report is not None:
         entry["adaptive"] = {k: v for k, v in report.items() if k != "history"}
     if not result.succeeded:
-        log(f"  {GREYBOX_CONSTRAINED_NAME}: status {result.status} — not evaluated ({result.message[:160]})")
-        return None, entry
-    return model_c, entry
+        log(f"  {name}: solver status {result.status} — not evaluated ({result.message[:160]})")
+    return entry
 
 
 def _fit_delan(config: ReproduceConfig, train, box, log):
