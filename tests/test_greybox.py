@@ -15,9 +15,11 @@ from pdgp.errors import PdgpError
 from pdgp.evaluation import evaluate
 from pdgp.greybox import (
     GreyBoxInverseDynamics,
+    ResidualRBF,
     load_greybox,
     log_evidence,
     parameter_scales,
+    residual_predict,
 )
 from pdgp.greybox_cones import scaled_pseudo_inertia
 from pdgp.rigid_body import perturb_urdf, pseudo_inertia
@@ -260,3 +262,70 @@ def test_cli_fit_physics_rigid_body(robot, wrong_urdf, tmp_path, capsys):
     assert cli.main(["fit", "--data", str(data_path), "--physics", "rigid-body", "--constraints", "train",
                      "--out", str(tmp_path / "x.npz")]) == 2
     assert "by construction" in capsys.readouterr().err
+
+
+def test_the_batched_residual_is_the_defining_formula():
+    """ResidualRBF (the models' code path: one matrix product for every joint, the squared distance
+    expanded) equals residual_predict (the per-joint difference tensor) to round-off, at random
+    states, at the training inputs themselves (exponent 0, where the expansion is clipped) and far
+    outside them (every exponential underflows), for q̇ given and q̇ = 0."""
+    rng = np.random.default_rng(3)
+    n, m = 3, 40
+    d = 2 * n
+    X_train = rng.normal(size=(m, d)) * rng.uniform(0.5, 2.0, d) + rng.normal(size=d)
+    z_mean, z_scale = X_train.mean(axis=0), X_train.std(axis=0)
+    Z_train = (X_train - z_mean) / z_scale
+    params = np.column_stack([rng.normal(scale=0.5, size=(n, d)), rng.normal(size=n), rng.normal(size=n)])
+    alpha = rng.normal(size=(n, m))
+    rbf = ResidualRBF(params, alpha, Z_train, z_mean, z_scale)
+
+    def reference(X):
+        return residual_predict(params, alpha, Z_train, (X - z_mean) / z_scale)
+
+    for X in (rng.normal(size=(50, d)) * 2.0, X_train[:7], 1e3 * rng.normal(size=(3, d))):
+        want = reference(X)
+        got = rbf(X[:, :n], X[:, n:])
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * max(1.0, float(np.abs(want).max())))
+        static = np.concatenate([X[:, :n], np.zeros_like(X[:, n:])], axis=1)
+        np.testing.assert_allclose(rbf(X[:, :n]), reference(static), rtol=1e-12,
+                                   atol=1e-12 * max(1.0, float(np.abs(want).max())))
+    assert np.all(rbf(1e3 * np.ones((1, n)), 1e3 * np.ones((1, n))) == 0.0)  # underflow, not inf or NaN
+
+
+def test_dynamics_is_pinocchio_rnea_plus_the_residual_at_one_state_and_in_a_batch(robot, wrong_urdf):
+    """dynamics() (CRBA, generalised gravity and non-linear effects, the batched residual; a lean
+    path for one state) is the textbook split of RNEA: g = RNEA(q, 0, 0) + r̂(q, 0),
+    c = RNEA(q, q̇, 0) − RNEA(q, 0, 0), M symmetric; one state equals its row of a batch, and the
+    read-outs agree with it."""
+    import pinocchio as pin
+
+    data = _dataset(robot, 30, 11)
+    gb = GreyBoxInverseDynamics(wrong_urdf, residual_steps=10).fit(data, subset=25)
+    test = _dataset(robot, 6, 12)
+    M, c, g = gb.dynamics(test.q, test.qd)
+    zero = np.zeros(7)
+    Z = np.concatenate([test.q, np.zeros_like(test.qd)], axis=1)
+    r0 = residual_predict(gb.residual_params_, gb.residual_alpha_, gb.residual_Z_, (Z - gb.z_mean_) / gb.z_scale_)
+    for k in range(len(test.q)):
+        g_ref = np.array(pin.rnea(gb._pin, gb._pin_data, test.q[k], zero, zero))
+        c_ref = np.array(pin.rnea(gb._pin, gb._pin_data, test.q[k], test.qd[k], zero)) - g_ref
+        np.testing.assert_allclose(g[k], g_ref + r0[k], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(c[k], c_ref, rtol=1e-12, atol=1e-12)
+        np.testing.assert_array_equal(M[k], M[k].T)
+        for a, b in zip(gb.dynamics(test.q[k], test.qd[k]), (M[k], c[k], g[k])):
+            np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(M, gb._rb.mass_matrix(test.q, gb.pi_), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(gb.gravity(test.q), g, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(gb.inertia(test.q[0]), M[0], rtol=1e-13, atol=1e-13)
+    tau = gb.predict(test.q, test.qd, test.qdd)
+    np.testing.assert_allclose(
+        tau, np.einsum("qij,qj->qi", M, test.qdd) + c + g + gb.friction(test.qd) + gb.residual_torque(test.q, test.qd),
+        rtol=1e-10, atol=1e-10)
+    # the one-state fast check still rejects a non-finite state and takes other dtypes and huge values
+    for bad in (np.nan, np.inf, -np.inf):
+        with pytest.raises(PdgpError, match="NaN"):
+            gb.dynamics(np.where(np.arange(7) == 2, bad, test.q[0]), test.qd[0])
+        with pytest.raises(PdgpError, match="NaN"):
+            gb.dynamics(test.q[0], np.where(np.arange(7) == 6, bad, test.qd[0]))
+    gb.dynamics(test.q[0].astype(np.float32), test.qd[0].tolist())
+    assert np.all(np.isfinite(gb.inertia(np.full(7, 1e200))))

@@ -82,6 +82,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
+import math
 import tempfile
 import time
 from pathlib import Path
@@ -262,7 +263,9 @@ def _fit_residual_gp(Z, R, steps, noise_std, progress=False):
 
 
 def residual_predict(params, alpha, Z_train, Z) -> np.ndarray:
-    """r̂(z) (Q, n) of the per-joint residual GPs at standardised inputs Z (Q, d)."""
+    """r̂(z) (Q, n) of the per-joint residual GPs at standardised inputs Z (Q, d), from the
+    defining formula r̂_j(z) = σ_j² Σ_m exp(−½‖(z − z_m)/ℓ_j‖²) α_jm (the reference that
+    :class:`ResidualRBF`, the models' code path, is tested against)."""
     d = Z_train.shape[1]
     out = np.empty((Z.shape[0], params.shape[0]))
     for j, p in enumerate(params):
@@ -271,8 +274,68 @@ def residual_predict(params, alpha, Z_train, Z) -> np.ndarray:
     return out
 
 
+class ResidualRBF:
+    """The per-joint RBF residual r̂(q, q̇) (Q, n) at raw states: one matrix product for every joint.
+
+    With u = (x − z̄) / (s ℓ_j) (the standardisation and joint j's length-scales folded into one
+    scale w_j = 1 / (s ℓ_j) per input) and u_m the training inputs scaled the same way, the
+    exponent −½‖u − u_m‖² = u·u_m − ½‖u‖² − ½‖u_m‖² is, in the raw input x = [q, q̇], a linear
+    function of the augmented input [x, x ⊙ x, 1]:
+
+        −½‖u − u_m‖² = x·(w_j ⊙ u_m + w_j² ⊙ z̄) − ½ (x ⊙ x)·w_j² − (w_j ⊙ z̄)·u_m − ½‖w_j ⊙ z̄‖² − ½‖u_m‖²
+
+    so r̂(x) = exp(min([x, x ⊙ x, 1] A, 0)) W with A (2d + 1, n·m) (joint-major columns) and the
+    block-diagonal W (n·m, n), W[j·m + i, j] = σ_j² α_ji, both computed here once: two matrix
+    products and two element-wise operations for all joints and training points, where
+    :func:`residual_predict` (the defining formula, which this equals to round-off) builds a
+    (Q, m, d) difference tensor per joint. The clip at 0 keeps the expansion's round-off from
+    pushing an exact match above it. At q̇ = 0 (gravity) the q̇ rows of A drop out.
+    """
+
+    def __init__(self, params, alpha, Z_train, z_mean, z_scale):
+        n_out, m = alpha.shape
+        d = Z_train.shape[1]
+        inv_ls = np.exp(-params[:, :d])  # (n, d)
+        w = inv_ls / z_scale  # (n, d): raw input → u, with u = w ⊙ (x − z̄)
+        zw = np.asarray(z_mean, dtype=np.float64) * w  # (n, d)
+        U = Z_train[None, :, :] * inv_ls[:, None, :]  # (n, m, d): the training inputs as u_m
+        linear = w[:, :, None] * U.transpose(0, 2, 1) + (w * zw)[:, :, None]  # (n, d, m)
+        square = np.broadcast_to(-0.5 * (w * w)[:, :, None], linear.shape)
+        const = (-np.einsum("nd,nmd->nm", zw, U) - 0.5 * np.einsum("nd,nd->n", zw, zw)[:, None]
+                 - 0.5 * np.einsum("nmd,nmd->nm", U, U))[:, None, :]
+        A = np.concatenate([linear, square, const], axis=1)  # (n, 2d + 1, m)
+        self.A = np.ascontiguousarray(A.transpose(1, 0, 2).reshape(2 * d + 1, n_out * m))
+        h = d // 2  # the inputs are [q, q̇]: rows q, q ⊙ q and 1 serve q̇ = 0
+        self.A_static = np.ascontiguousarray(self.A[np.r_[0:h, d:d + h, 2 * d]])
+        W = np.zeros((n_out, m, n_out))
+        W[np.arange(n_out), :, np.arange(n_out)] = np.exp(2 * params[:, d])[:, None] * alpha
+        self.W = W.reshape(n_out * m, n_out)
+        self._one = np.ones((1, 1))
+
+    def __call__(self, q, qd=None) -> np.ndarray:
+        """r̂ at raw states q, q̇ (Q, n) each; qd None means q̇ = 0."""
+        one = self._one if q.shape[0] == 1 else np.ones((q.shape[0], 1))
+        if qd is None:
+            e = np.concatenate([q, q * q, one], axis=1) @ self.A_static
+        else:
+            e = np.concatenate([q, qd, q * q, qd * qd, one], axis=1) @ self.A
+        np.minimum(e, 0.0, out=e)
+        np.exp(e, out=e)
+        return e @ self.W
+
+
 # --------------------------------------------------------------------------- helpers
+def _finite_sum(x) -> bool:
+    """Whether the float sum of x is finite: True means every entry is (an overflow says nothing)."""
+    try:
+        return math.isfinite(math.fsum(x))
+    except OverflowError:
+        return False
+
+
 def _as_states(name, x, n):
+    if type(x) is np.ndarray and x.shape == (n,) and x.dtype.char == "d" and _finite_sum(x):
+        return x[None, :], True  # one finite state, the control-rate call (else: the full check below)
     try:
         a = np.asarray(x, dtype=np.float64)
     except (TypeError, ValueError):
@@ -688,6 +751,10 @@ class GreyBoxInverseDynamics:
 
     def _build(self):
         self._pin, self._pin_data = _model_with(self._rb.pinocchio_model, self.pi_)
+        self._n = n = self.n_joints
+        self._lower = np.tril_indices(n, -1)
+        self._rbf = (ResidualRBF(self.residual_params_, self.residual_alpha_, self.residual_Z_, self.z_mean_,
+                                 self.z_scale_) if self.residual_Z_.shape[0] else None)
 
     @property
     def _lip(self):
@@ -709,10 +776,35 @@ class GreyBoxInverseDynamics:
         return np.stack([np.array(pin.rnea(self._pin, self._pin_data, q[k], qd[k], qdd[k])) for k in range(q.shape[0])])
 
     def _residual(self, q, qd):
-        if self.residual_Z_.shape[0] == 0:
+        if self._rbf is None:
             return np.zeros_like(q)
-        Z = (np.concatenate([q, qd], axis=1) - self.z_mean_) / self.z_scale_
-        return residual_predict(self.residual_params_, self.residual_alpha_, self.residual_Z_, Z)
+        return self._rbf(q, qd)
+
+    def _rb_state(self, q, qd):
+        """(M, c, g) of the parametric part at ONE state (n,): Pinocchio's CRBA (symmetrised from
+        the upper triangle it fills), generalised gravity and non-linear effects (c = nle − g);
+        c is None for qd None. Fresh arrays (Pinocchio's are views into its workspace)."""
+        M = np.array(pin.crba(self._pin, self._pin_data, q))
+        lo, up = self._lower
+        M[lo, up] = M[up, lo]
+        g = np.array(pin.computeGeneralizedGravity(self._pin, self._pin_data, q))
+        c = None if qd is None else pin.nonLinearEffects(self._pin, self._pin_data, q, qd) - g
+        return M, c, g
+
+    def _rb_gravity(self, q):
+        """g(q; π̂) (Q, n): Pinocchio's generalised gravity per row of q."""
+        if q.shape[0] == 1:
+            return np.array(pin.computeGeneralizedGravity(self._pin, self._pin_data, q[0]))[None]
+        return np.stack([pin.computeGeneralizedGravity(self._pin, self._pin_data, x) for x in q])
+
+    def _rb_terms(self, q, qd=None):
+        """:meth:`_rb_state` over the rows of q (Q, n) (and qd): (M (Q, n, n), c (Q, n) or None, g (Q, n))."""
+        if q.shape[0] == 1:
+            M, c, g = self._rb_state(q[0], None if qd is None else qd[0])
+            return M[None], None if c is None else c[None], g[None]
+        terms = [self._rb_state(x, None if qd is None else qd[k]) for k, x in enumerate(q)]
+        M, c, g = (None if t[0] is None else np.stack(t) for t in zip(*terms))
+        return M, c, g
 
     def _friction(self, qd):
         if not np.any(self.phi_):
@@ -721,13 +813,14 @@ class GreyBoxInverseDynamics:
 
     def _states(self, **kw):
         self._require_fit()
-        n = self.n_joints
+        n = self._n
         out, single = [], None
         for name, x in kw.items():
             a, s = _as_states(name, x, n)
             single = s if single is None else single
             out.append(a)
-        _same_rows(**dict(zip(kw, out)))
+        if any(a.shape[0] != out[0].shape[0] for a in out[1:]):
+            _same_rows(**dict(zip(kw, out)))
         return out, single
 
     @staticmethod
@@ -745,10 +838,7 @@ class GreyBoxInverseDynamics:
     def inertia(self, q) -> np.ndarray:
         """M̂(q) = M(q; π̂) by Pinocchio's CRBA (symmetric), (Q, n, n) or (n, n)."""
         (q,), single = self._states(q=q)
-        out = np.empty((q.shape[0], q.shape[1], q.shape[1]))
-        for k in range(q.shape[0]):
-            mk = np.array(pin.crba(self._pin, self._pin_data, q[k]))
-            out[k] = np.triu(mk) + np.triu(mk, 1).T
+        out = self._rb_terms(q)[0]
         if self._lip is not None:
             out = out + np.asarray(self._lip.inertia(q))
         return self._out(out, single)
@@ -756,8 +846,9 @@ class GreyBoxInverseDynamics:
     def gravity(self, q) -> np.ndarray:
         """ĝ(q) = g(q; π̂) + r̂(q, 0)."""
         (q,), single = self._states(q=q)
-        z = np.zeros_like(q)
-        out = self._rnea(q, z, z) + self._residual(q, z)
+        out = self._rb_gravity(q)
+        if self._rbf is not None:
+            out += self._rbf(q)
         if self._lip is not None:
             out = out + np.asarray(self._lip.gravity(q))
         return self._out(out, single)
@@ -773,7 +864,9 @@ class GreyBoxInverseDynamics:
         controller feeds it forward as it does `friction` (`pdgp.control.model_residual`). Zeros
         for residual "none" and "lip"."""
         (q, qd), single = self._states(q=q, qd=qd)
-        return self._out(self._residual(q, qd) - self._residual(q, np.zeros_like(q)), single)
+        if self._rbf is None:
+            return self._out(np.zeros_like(q), single)
+        return self._out(self._rbf(q, qd) - self._rbf(q), single)
 
     @property
     def has_residual(self) -> bool:
@@ -784,15 +877,14 @@ class GreyBoxInverseDynamics:
         """(M̂, ĉ, ĝ) with ĉ conservative (see `coriolis`; the residual's velocity part is
         `residual_torque`); a single state (n,) gives unbatched shapes."""
         (q, qd), single = self._states(q=q, qd=qd)
-        z = np.zeros_like(q)
-        g0 = self._rnea(q, z, z)
-        g = g0 + self._residual(q, z)
-        c = self._rnea(q, qd, z) - g0
+        M, c, g = self._rb_state(q[0], qd[0]) if single else self._rb_terms(q, qd)
+        if self._rbf is not None:
+            r = self._rbf(q)
+            g += r[0] if single else r
         if self._lip is not None:
-            _, c_l, g_l = self._lip.dynamics(q, qd)
-            g, c = g + np.asarray(g_l), c + np.asarray(c_l)
-        M = self.inertia(q)
-        return (M[0], c[0], g[0]) if single else (M, c, g)
+            M_l, c_l, g_l = self._lip.dynamics(q[0], qd[0]) if single else self._lip.dynamics(q, qd)
+            M, c, g = M + np.asarray(M_l), c + np.asarray(c_l), g + np.asarray(g_l)
+        return M, c, g
 
     def rigid_body_dynamics(self, q, qd):
         """(M(q; π̂), c(q, q̇; π̂), g(q; π̂)): the parametric part alone (c energy-conserving)."""
