@@ -39,7 +39,7 @@ LAYERS = {
     1: ("pdgp.data", "pdgp.urdf", "pdgp.friction", "pdgp.robot", "pdgp.rigid_body", "pdgp.sim",
         "pdgp.sensor_log", "pdgp.trajectories"),
     2: ("pdgp.gp", "pdgp.objective", "pdgp.posterior", "pdgp.operators", "pdgp.kernels", "pdgp.kernels.*",
-        "pdgp.subset", "pdgp.sparse"),
+        "pdgp.subset", "pdgp.sparse", "pdgp.trig_readout"),
     3: ("pdgp.constraints", "pdgp.constraints.*"),
     4: ("pdgp.model_io", "pdgp.model", "pdgp.greybox_cones", "pdgp.greybox_lip", "pdgp.greybox",
         "pdgp.delan_net", "pdgp.delan", "pdgp.loader"),

@@ -23,7 +23,7 @@ import functools
 import jax.numpy as jnp
 import numpy as np
 
-from pdgp import _xla, gp
+from pdgp import _xla, gp, trig_readout
 from pdgp.errors import PdgpError
 
 
@@ -121,12 +121,15 @@ def _extra(kern, theta, X, alpha, Xs, names):
 
 
 # --------------------------------------------------------------------------- the posterior
+_UNSET = object()  # a readout not decided yet
+
+
 class Posterior:
     """An immutable fitted GP: ``kernel`` (a :class:`pdgp.kernels.Kernel`), ``theta`` (its
     hyper-parameters), ``X`` (m, 3n) training inputs, ``alpha`` (P,) coefficients, ``log_noise``
     (n,) noise std per joint. Inputs: one state (n,) gives unbatched outputs, (Q, n) batched."""
 
-    __slots__ = ("kernel", "theta", "X", "alpha", "log_noise", "_cache", "_pre", "_j")
+    __slots__ = ("kernel", "theta", "X", "alpha", "log_noise", "_cache", "_pre", "_j", "_trig")
 
     def __init__(self, kernel, theta, X, alpha, log_noise, *, _cache=None):
         n = int(kernel.n_joints)
@@ -149,6 +152,7 @@ class Posterior:
         j = (jnp.asarray(theta), jnp.asarray(X), jnp.asarray(alpha))  # device copies, made once
         object.__setattr__(self, "_j", j)
         object.__setattr__(self, "_pre", _readout_constants(kernel, *j))
+        object.__setattr__(self, "_trig", _UNSET)
 
     def __setattr__(self, name, value):
         raise AttributeError("a Posterior is immutable; use with_alpha")
@@ -191,10 +195,38 @@ class Posterior:
     def _args(self):
         return self.kernel, self._j[0], self._j[1]
 
+    def readout(self):
+        """The :class:`pdgp.trig_readout.TrigReadout` that serves :meth:`inertia`,
+        :meth:`dynamics`, :meth:`coriolis`, :meth:`gravity` (and :meth:`predict` for a kernel
+        without torque terms), or None where the sample route serves them: built once, on first
+        use, where the kernel declares the trigonometric form and it pays
+        (:func:`pdgp.trig_readout.pays`: 5^n coefficients per entry at most four times the m
+        training samples), and kept only if it reproduces the sample route at random states."""
+        if self._trig is _UNSET:
+            readout = None
+            if self.kernel.trig_degrees is not None and trig_readout.pays(self.n_joints, self.X.shape[0]):
+                readout = trig_readout.TrigReadout.of(self)
+            object.__setattr__(self, "_trig", readout)
+        return self._trig
+
+    def sample_inertia(self, q) -> np.ndarray:
+        """M̂(q) (Q, n, n) by the sample route (Σ over the training samples), states (Q, n)."""
+        return np.asarray(_inertia(self.kernel, self._j[0], self._pre, jnp.asarray(q)))
+
+    def sample_dynamics(self, q, qd):
+        """(M̂, ĉ, ĝ) by the sample route, states (Q, n)."""
+        return tuple(np.asarray(x) for x in _dynamics(self.kernel, self._j[0], self._pre, jnp.asarray(q),
+                                                      jnp.asarray(qd)))
+
     # ------------------------------------------------------------------ predictions
     def predict(self, q, qd, qdd) -> np.ndarray:
         """Posterior mean torque τ̂ (Q, n) (or (n,)) = K_{xX} α."""
         Xs, single = self._inputs(q, qd, qdd)
+        readout = self.readout() if not self.kernel.term_names() else None
+        if readout is not None:
+            n = self.n_joints
+            M, c, g = readout.dynamics(Xs[:, :n], Xs[:, n:2 * n])
+            return _out((M @ Xs[:, 2 * n:, None])[..., 0] + c + g, single)
         return _out(_predict(*self._args(), self._j[2], jnp.asarray(Xs)), single)
 
     def predict_var(self, q, qd, qdd, include_noise: bool = False) -> np.ndarray:
@@ -215,7 +247,8 @@ class Posterior:
     def inertia(self, q) -> np.ndarray:
         """M̂(q) (Q, n, n) (or (n, n))."""
         q, single = as_states("q", q, self.n_joints)
-        return _out(_inertia(self.kernel, self._j[0], self._pre, jnp.asarray(q)), single)
+        readout = self.readout()
+        return _out(self.sample_inertia(q) if readout is None else readout.inertia(q), single)
 
     def dynamics(self, q, qd):
         """(M̂ (Q, n, n), ĉ (Q, n), ĝ (Q, n)) in one compiled call; a single state (n,) gives
@@ -225,7 +258,8 @@ class Posterior:
         qd, _ = as_states("qd", qd, n)
         if q.shape[0] != qd.shape[0]:
             same_rows(q=q, qd=qd)
-        M, c, g = (np.asarray(x) for x in _dynamics(self.kernel, self._j[0], self._pre, q, qd))
+        readout = self.readout()
+        M, c, g = self.sample_dynamics(q, qd) if readout is None else readout.dynamics(q, qd)
         return (M[0], c[0], g[0]) if single else (M, c, g)
 
     def coriolis(self, q, qd) -> np.ndarray:
@@ -241,8 +275,8 @@ class Posterior:
         q, single = as_states("q", q, self.n_joints)
         qd, _ = as_states("qd", qd, self.n_joints)
         same_rows(q=q, qd=qd)
-        return _out(_dynamics(self.kernel, self._j[0], self._pre, jnp.asarray(q), jnp.asarray(qd))[k],
-                    single)
+        readout = self.readout()
+        return _out((self.sample_dynamics(q, qd) if readout is None else readout.dynamics(q, qd))[k], single)
 
     def kinetic_energy(self, q, qd) -> np.ndarray:
         """T̂(q, q̇) (Q,) (kernels with an energy split only)."""

@@ -63,6 +63,9 @@ class Kernel:
     energy = False
     #: the revival of switched-off terms after the optimisation applies (:meth:`revive`)
     revivable = False
+    #: (D_T, D_V): the posterior's M̂ and ĝ are trigonometric polynomials of these degrees in every
+    #: joint angle, whatever the data (pdgp.trig_readout); None: no such form is declared
+    trig_degrees = None
 
     # ------------------------------------------------------------------ parameters
     @property
@@ -375,6 +378,10 @@ class SumKernel(Kernel):
     @property
     def revivable(self):
         return self.base.revivable
+
+    @property
+    def trig_degrees(self):
+        return self.base.trig_degrees
 
     @property
     def has_energies(self) -> bool:

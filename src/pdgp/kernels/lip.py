@@ -128,6 +128,8 @@ class LIPKernel(EnergyKernel):
 
     lean = True
     revivable = True
+    #: k_T: squared factors bs s s' + bc c c' + b0 per joint (degree 2); k_V: one factor (degree 1)
+    trig_degrees = (2, 1)
 
     def __post_init__(self):
         if int(self.n_joints) < 1:
