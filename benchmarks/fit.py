@@ -64,7 +64,7 @@ def worker(args) -> dict:
     if jax_cache is not None:
         jax_cache.enable()
 
-    from pdgp.data import load_dataset
+    from pdgp.data.dataset import load_dataset
     from pdgp.evaluation import evaluate
     from pdgp.model import GPInverseDynamics
 

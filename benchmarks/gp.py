@@ -179,12 +179,12 @@ def _median_time(fn, repeats: int) -> tuple[float, list[float]]:
 
 
 def _load_train(data_dir: Path):
-    from pdgp.data import load_dataset
+    from pdgp.data.dataset import load_dataset
 
     path = data_dir / "train.npz"
     if not path.exists():
-        from pdgp.robot import load_robot
-        from pdgp.trajectories import simulate_datasets
+        from pdgp.physics.robot import load_robot
+        from pdgp.physics.trajectories import simulate_datasets
 
         print(f"simulating the default Panda data into {data_dir}", file=sys.stderr)
         simulate_datasets(load_robot("panda"), data_dir, progress=False)

@@ -5,7 +5,7 @@ constrained at adaptive points) on the same data and prior, in one run.
         [--steps 100] [--subset 250] [--no-constrain] [--time-limit S] [--json out.json]
 
 DIR: a `pdgp simulate` folder (train.npz, test.npz) of a shipped robot (its URDF is the truth the
-prior is made from). The prior: the robot's URDF perturbed by pdgp.rigid_body.perturb_urdf (seed 0:
+prior is made from). The prior: the robot's URDF perturbed by pdgp.physics.rigid_body.perturb_urdf (seed 0:
 masses ±30 %, centres of mass moved, hand removed) — an error inside the span of the rigid-body
 regressor — and with ``--kinematic-error M`` also the origin of the fourth joint moved by M metres
 along x: a kinematic error, outside that span, which no inertial parameter can absorb.
@@ -35,12 +35,12 @@ sys.path.insert(0, str(Path(__file__).parent))
 from bench_report import finish  # noqa: E402
 
 import pdgp  # noqa: E402,F401  (enables float64 before JAX is used)
-from pdgp.data import load_dataset  # noqa: E402
+from pdgp.data.dataset import load_dataset  # noqa: E402
 from pdgp.evaluation import evaluate as evaluate_model  # noqa: E402
 from pdgp.greybox import GreyBoxInverseDynamics  # noqa: E402
 from pdgp.greybox_lip import constrain_greybox  # noqa: E402
-from pdgp.rigid_body import RigidBodyModel, perturb_urdf  # noqa: E402
-from pdgp.robot import load_robot  # noqa: E402
+from pdgp.physics.rigid_body import RigidBodyModel, perturb_urdf  # noqa: E402
+from pdgp.physics.robot import load_robot  # noqa: E402
 
 
 def move_joint_origin(urdf_text: str, joint: str, dx: float) -> str:

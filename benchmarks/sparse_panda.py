@@ -48,11 +48,11 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
 
     from pdgp import sparse
-    from pdgp.data import load_dataset
+    from pdgp.data.dataset import load_dataset
     from pdgp.kernels.point_features import features
     from pdgp.loader import load_model
     from pdgp.model import GPInverseDynamics
-    from pdgp.robot import load_robot
+    from pdgp.physics.robot import load_robot
 
     data = Path(args.data)
     out_path = Path(args.json or data / "sparse_panda.json")

@@ -34,18 +34,26 @@ from pathlib import Path
 
 SRC = Path(__file__).resolve().parents[1] / "src" / "pdgp"
 
-LAYERS = {
-    0: ("pdgp", "pdgp.errors", "pdgp.names", "pdgp.kernels.registry", "pdgp._xla", "pdgp.jax_cache"),
-    1: ("pdgp.data", "pdgp.urdf", "pdgp.friction", "pdgp.robot", "pdgp.rigid_body", "pdgp.sim",
-        "pdgp.sensor_log", "pdgp.trajectories"),
-    2: ("pdgp.gp", "pdgp.objective", "pdgp.posterior", "pdgp.operators", "pdgp.kernels", "pdgp.kernels.*",
-        "pdgp.subset", "pdgp.sparse"),
-    3: ("pdgp.constraints", "pdgp.constraints.*"),
-    4: ("pdgp.model_io", "pdgp.model", "pdgp.greybox_cones", "pdgp.greybox_lip", "pdgp.greybox",
-        "pdgp.delan_net", "pdgp.delan", "pdgp.loader"),
-    5: ("pdgp.evaluation", "pdgp.control", "pdgp.report", "pdgp.experiments"),
-    6: ("pdgp.cli",),
-    7: ("pdgp.docs",),
+#: a subpackage's layer: every module in ``src/pdgp/<folder>/`` has it (the layer is read off the tree)
+FOLDERS = {
+    "physics": 1, "data": 1,
+    "gp": 2, "kernels": 2,
+    "constraints": 3,
+    "models": 4,
+    "experiments": 5,
+    "cli": 6,
+}
+#: the top-level modules (base, and the docs above the CLI) and the one exception to its folder's layer
+MODULES = {
+    "pdgp": 0, "pdgp.errors": 0, "pdgp.names": 0, "pdgp._xla": 0, "pdgp.jax_cache": 0,
+    "pdgp.kernels.registry": 0,  # the kernel names, read by names.py and the CLI without importing JAX
+    "pdgp.docs": 7,
+    # not moved yet
+    "pdgp.gp": 2, "pdgp.objective": 2, "pdgp.posterior": 2, "pdgp.operators": 2, "pdgp.subset": 2, "pdgp.sparse": 2,
+    "pdgp.model_io": 4, "pdgp.model": 4, "pdgp.greybox_cones": 4, "pdgp.greybox_lip": 4, "pdgp.greybox": 4,
+    "pdgp.delan_net": 4, "pdgp.delan": 4, "pdgp.loader": 4,
+    "pdgp.evaluation": 5, "pdgp.control": 5, "pdgp.report": 5, "pdgp.experiments": 5,
+    "pdgp.cli": 6,
 }
 LAYER_NAMES = ("base", "physics and data", "GP machinery and kernels", "constraints", "models", "pipeline",
                "cli", "docs")
@@ -119,11 +127,11 @@ def import_graph() -> dict[str, dict[str, int]]:
 
 
 def layer_of(module: str) -> int | None:
-    for level, members in LAYERS.items():
-        for m in members:
-            if module == m or (m.endswith(".*") and module.startswith(m[:-1])):
-                return level
-    return None
+    """The layer of a module: its own entry in MODULES, else its folder's in FOLDERS, else None."""
+    if module in MODULES:
+        return MODULES[module]
+    parts = module.split(".")
+    return FOLDERS.get(parts[1]) if len(parts) > 1 and parts[0] == "pdgp" else None
 
 
 def find_cycle(graph: dict[str, dict[str, int]]) -> list[str] | None:

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from pdgp.cli import main
-from pdgp.data import Dataset, save_dataset
+from pdgp.data.dataset import Dataset, save_dataset
 
 
 def _dataset(n=60, joints=7, seed=0, rate=100.0):
@@ -298,7 +298,7 @@ def test_fit_takes_the_optimizer(files, tmp_path):
 def test_fit_holdout_noise_refits_with_the_residual_std(files, tmp_path, capsys):
     """`pdgp fit --noise-std holdout`: the written model holds, on the same subset, the noise std
     that `holdout_noise_std` gives for a plain fit (the residual std outside the subset)."""
-    from pdgp.data import load_dataset
+    from pdgp.data.dataset import load_dataset
     from pdgp.evaluation import holdout_noise_std
     from pdgp.loader import load_model
 
@@ -320,7 +320,7 @@ def test_fit_places_constraints_within_the_robot_limits(files, tmp_path, capsys)
     """`--constraint-box limits --robot panda` draws the random constraint points over the Panda's
     joint limits (beyond the training range), and `verify` then probes that box."""
     from pdgp.loader import load_model
-    from pdgp.robot import load_robot
+    from pdgp.physics.robot import load_robot
 
     out = tmp_path / "limits.npz"
     # (with 20 samples M̂ ⪰ 1e-3·I over the Panda's whole range is infeasible: the solve says so)

@@ -12,7 +12,7 @@ import pytest
 
 import pdgp
 from pdgp.cli import main
-from pdgp.data import Dataset, save_dataset
+from pdgp.data.dataset import Dataset, save_dataset
 from pdgp.delan import DeLaN
 from pdgp.errors import PdgpError
 from pdgp.evaluation import energy_balance, nmse_percent

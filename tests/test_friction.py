@@ -10,7 +10,7 @@ import pytest
 import pdgp
 from pdgp.control import ControlConfig, model_friction, run_feedback_linearisation, true_dynamics, true_friction
 from pdgp.errors import PdgpError
-from pdgp.friction import (
+from pdgp.physics.friction import (
     GazFriction,
     ViscousCoulombFriction,
     friction_from_dict,
@@ -18,7 +18,7 @@ from pdgp.friction import (
     gaz_friction,
     viscous_coulomb_friction,
 )
-from pdgp.sim import TorqueSimulator
+from pdgp.physics.sim import TorqueSimulator
 
 # Gaz et al., RA-L 2019, the identified friction of the real Panda, typed in from the paper.
 PHI1 = np.array([0.54615, 0.87224, 0.64068, 1.2794, 0.83904, 0.30301, 0.56489])
@@ -74,11 +74,11 @@ def robots():
 
 def test_every_shipped_robot_carries_a_friction_model():
     """Every shipped Panda; the UR5 has no published friction model and refuses friction=True."""
-    without = [name for name in pdgp.robot.ROBOTS if "friction" not in pdgp.robot.robot_spec(name)]
+    without = [name for name in pdgp.physics.robot.ROBOTS if "friction" not in pdgp.physics.robot.robot_spec(name)]
     assert without == ["ur5"]
     with pytest.raises(pdgp.PdgpError, match="no friction model"):
         pdgp.load_robot("ur5", friction=True)
-    for name in (n for n in pdgp.robot.ROBOTS if n not in without):
+    for name in (n for n in pdgp.physics.robot.ROBOTS if n not in without):
         r = pdgp.load_robot(name, friction=True)
         qd = np.random.default_rng(2).uniform(-1, 1, (20, 7))
         tf = r.friction_torque(qd)
@@ -92,7 +92,7 @@ def test_every_shipped_robot_carries_a_friction_model():
 
 
 def test_dataset_torque_is_rigid_body_plus_gaz_friction(robots):
-    from pdgp.trajectories import ExcitationConfig, build_dataset, sample_excitation
+    from pdgp.physics.trajectories import ExcitationConfig, build_dataset, sample_excitation
 
     plain, frictional = robots
     cfg = ExcitationConfig(n_sines=5, duration=2.0)
@@ -158,7 +158,7 @@ def test_controller_compensates_friction_through_the_hook(robots):
 def test_frictional_simulation_records_its_model(tmp_path):
     import json
 
-    from pdgp.trajectories import ExcitationConfig, simulate_datasets
+    from pdgp.physics.trajectories import ExcitationConfig, simulate_datasets
 
     cfg = ExcitationConfig(n_sines=5, duration=2.0, rate=100.0)
     summary = simulate_datasets(pdgp.load_robot("panda", friction=True), tmp_path, seed=1, n_test=1, n_control=1,
@@ -170,7 +170,7 @@ def test_frictional_simulation_records_its_model(tmp_path):
 
 def test_cli_friction_flags(tmp_path, capsys):
     from pdgp import cli
-    from pdgp.data import load_dataset
+    from pdgp.data.dataset import load_dataset
 
     assert cli.main(["simulate", "--out", str(tmp_path / "f"), "--friction", "--quick", "--n-test", "1",
                      "--n-control", "1", "--seed", "2"]) == 0
@@ -190,8 +190,8 @@ def test_cli_friction_flags(tmp_path, capsys):
 
 def test_reproduce_wires_friction_into_simulation_control_and_report(tmp_path, monkeypatch):
     from pdgp import cli, experiments
+    from pdgp.physics.trajectories import ExcitationConfig, simulate_datasets
     from pdgp.report import markdown_report
-    from pdgp.trajectories import ExcitationConfig, simulate_datasets
 
     seen = {}
     monkeypatch.setattr(experiments, "reproduce", lambda config, out, **_: seen.update(config=config) or
@@ -215,7 +215,7 @@ def test_reproduce_wires_friction_into_simulation_control_and_report(tmp_path, m
     rigid_median = frictionless["abs_error_median"]
     assert abs(with_friction["abs_error_median"] - rigid_median) <= 0.05 * rigid_median
     # ... while the arm really is frictional: uncompensated, it tracks the same references ≥ 5× worse (measured 16×)
-    from pdgp.data import load_dataset
+    from pdgp.data.dataset import load_dataset
 
     frictional = pdgp.load_robot("panda", friction=True)
     refs = [d for _, d in load_dataset(tmp_path / "control.npz").trajectories()]

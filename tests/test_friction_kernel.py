@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from pdgp import GPInverseDynamics, operators
-from pdgp.data import Dataset
+from pdgp.data.dataset import Dataset
 from pdgp.errors import PdgpError
 from pdgp.kernels import LIPKernel
 from pdgp.kernels.friction import (

@@ -8,7 +8,7 @@ import pytest
 
 from pdgp import GPInverseDynamics, load_model, names, operators
 from pdgp.cli import main
-from pdgp.data import Dataset, save_dataset
+from pdgp.data.dataset import Dataset, save_dataset
 from pdgp.errors import PdgpError
 from pdgp.kernels import LIPKernel
 from pdgp.kernels.base import SumKernel

@@ -10,7 +10,7 @@ import scipy.stats
 
 import pdgp
 from pdgp.control import ControlConfig, model_friction, run_feedback_linearisation
-from pdgp.data import Dataset
+from pdgp.data.dataset import Dataset
 from pdgp.errors import PdgpError
 from pdgp.evaluation import evaluate
 from pdgp.greybox import (
@@ -20,8 +20,8 @@ from pdgp.greybox import (
     parameter_scales,
 )
 from pdgp.greybox_cones import scaled_pseudo_inertia
-from pdgp.rigid_body import perturb_urdf, pseudo_inertia
-from pdgp.robot import robot_urdf_path
+from pdgp.physics.rigid_body import perturb_urdf, pseudo_inertia
+from pdgp.physics.robot import robot_urdf_path
 
 NOISE = 0.01
 
@@ -81,7 +81,7 @@ def test_perturbed_prior_moves_towards_the_truth_as_data_grow(robot, wrong_urdf)
         gb = GreyBoxInverseDynamics(wrong_urdf, residual="none").fit(_dataset(robot, n, 2), subset="all")
         errors[n] = _rel(gb.inertia(held_out), M_true)
         if n == 50:
-            from pdgp.rigid_body import RigidBodyModel
+            from pdgp.physics.rigid_body import RigidBodyModel
 
             nominal = _rel(RigidBodyModel(wrong_urdf).mass_matrix(held_out), M_true)
     assert errors[500] < 0.5 * errors[50] < 0.5 * nominal
@@ -105,7 +105,7 @@ def test_pseudo_inertia_lmis_hold_and_verify_says_so(robot, wrong_urdf):
 def test_an_inconsistent_prior_is_repaired(robot, tmp_path):
     """π₀: the true Panda with link 3's inertia breaking the triangle inequality (I_xx > I_yy + I_zz)
     and link 5's mass negative."""
-    from pdgp.rigid_body import rigid_body_model
+    from pdgp.physics.rigid_body import rigid_body_model
 
     pi0 = rigid_body_model("panda").nominal_parameters().reshape(7, 10).copy()
     pi0[2, 4] = 5.0 * (pi0[2, 6] + pi0[2, 9])
@@ -154,7 +154,7 @@ def test_parameter_scales_handle_zero_and_negative_nominal_entries():
 
 def test_friction_features_are_identified_and_nonnegative(robot):
     fv, fc, vs = np.linspace(0.05, 0.2, 7), np.linspace(0.3, 0.6, 7), 0.05
-    from pdgp.friction import viscous_coulomb_friction
+    from pdgp.physics.friction import viscous_coulomb_friction
 
     data = _dataset(robot, 60, 6, friction=lambda qd: viscous_coulomb_friction(qd, fv, fc, vs))
     gb = GreyBoxInverseDynamics("panda", friction_features=True, prior_width=1e-3, coulomb_velocity=vs,
@@ -245,7 +245,7 @@ def test_bad_input_raises_pdgp_error(robot, tmp_path):
 
 def test_cli_fit_physics_rigid_body(robot, wrong_urdf, tmp_path, capsys):
     from pdgp import cli
-    from pdgp.data import save_dataset
+    from pdgp.data.dataset import save_dataset
 
     data_path, out = tmp_path / "train.npz", tmp_path / "gb.npz"
     data = _dataset(robot, 30, 11)

@@ -15,7 +15,7 @@ from pdgp.errors import PdgpError
 from pdgp.greybox import GreyBoxInverseDynamics, load_greybox
 from pdgp.greybox_cones import link_scales, scaled_pseudo_inertia
 from pdgp.greybox_lip import constrain_greybox, inertia_basis
-from pdgp.rigid_body import pseudo_inertia
+from pdgp.physics.rigid_body import pseudo_inertia
 
 from twolink import TwoLinkArm, make_dataset, sample_states
 
@@ -204,7 +204,7 @@ def test_bad_settings_raise(urdf, data, model):
 
 def test_cli_fit_residual_lip_with_constraints(urdf, data, tmp_path, capsys):
     from pdgp import cli
-    from pdgp.data import save_dataset
+    from pdgp.data.dataset import save_dataset
 
     data_path, out = tmp_path / "train.npz", tmp_path / "gb.npz"
     save_dataset(data_path, data)

@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 
 from pdgp import cli
-from pdgp.data import edge_samples, import_csv, import_log, load_dataset
+from pdgp.data.dataset import load_dataset
+from pdgp.data.log_import import edge_samples, import_csv, import_log
 from pdgp.errors import PdgpError
-from pdgp.sensor_log import SensorLogConfig, log_times, write_log_csv
-from pdgp.trajectories import simulate_log
+from pdgp.physics.sensor_log import SensorLogConfig, log_times, write_log_csv
+from pdgp.physics.trajectories import simulate_log
 
 # A smooth two-joint motion with a known closed form: q_j = A_j sin(ω_j t + φ_j).
 AMP = np.array([0.5, 0.3])
@@ -186,7 +187,7 @@ class _Arm:
 
 
 def test_sensor_log_holds_the_exact_values_at_its_stamps(tmp_path):
-    from pdgp.trajectories import ExcitationConfig, sample_excitation
+    from pdgp.physics.trajectories import ExcitationConfig, sample_excitation
 
     config = ExcitationConfig(duration=5.0)
     exc = sample_excitation(np.array([-1.0, -2.0]), np.array([1.0, 0.5]), np.array([1.0, 1.5]),
@@ -219,8 +220,8 @@ def test_simulated_jittered_log_imports_to_the_exact_samples(tmp_path):
     --rate 100` against the exact 100 Hz training samples on their common time grid. Bounds: q̈
     relative rms error < 1 % per joint (measured 0.2-0.4 %), τ rms error < 0.004 N·m against the
     noise-free torque (measured 0.0017; the 1 kHz log's τ noise is 0.01 N·m, as the datasets')."""
-    from pdgp.robot import load_robot
-    from pdgp.trajectories import ExcitationConfig, simulate_datasets
+    from pdgp.physics.robot import load_robot
+    from pdgp.physics.trajectories import ExcitationConfig, simulate_datasets
 
     simulate_datasets(load_robot("panda"), tmp_path, n_test=1, n_control=1, config=ExcitationConfig(duration=10.0),
                       progress=False, sensor_log=SensorLogConfig())
@@ -241,10 +242,10 @@ def test_simulated_jittered_log_imports_to_the_exact_samples(tmp_path):
 
 
 def test_cli_simulate_passes_the_log_options(tmp_path, monkeypatch, capsys):
-    import pdgp.trajectories
+    import pdgp.physics.trajectories
 
     seen = {}
-    monkeypatch.setattr(pdgp.trajectories, "simulate_datasets", lambda *a, **kw: seen.update(kw) or {"ok": 1})
+    monkeypatch.setattr(pdgp.physics.trajectories, "simulate_datasets", lambda *a, **kw: seen.update(kw) or {"ok": 1})
     assert cli.main(["simulate", "--out", str(tmp_path), "--log-rate", "500", "--log-jitter", "--noise", "0.02"]) == 0
     assert seen["sensor_log"] == SensorLogConfig(rate=500.0, jitter=True, tau_noise=0.02)
     assert cli.main(["simulate", "--out", str(tmp_path)]) == 0 and seen["sensor_log"] is None

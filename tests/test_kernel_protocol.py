@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from pdgp import GPInverseDynamics
-from pdgp.data import Dataset
+from pdgp.data.dataset import Dataset
 from pdgp.kernels import Kernel, registry
 from pdgp.subset import informative_subset, select_informative
 

@@ -5,7 +5,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 from hypothesis.extra import numpy as hnp
 
-from pdgp.data import validate_arrays
+from pdgp.data.dataset import validate_arrays
 from pdgp.errors import PdgpError
 from pdgp.kernels.lip import LIPKernel
 from pdgp.model import GPInverseDynamics

@@ -166,7 +166,7 @@ def test_the_robot_is_part_of_the_recorded_configuration(runs):
     assert runs[1]["config"]["robot"] == "panda"
     assert "robot: panda" in (runs[0] / "report.md").read_text()
     # margin None in the config means the robot's own, and the run records the value it used
-    from pdgp.robot import load_robot
+    from pdgp.physics.robot import load_robot
 
     margin = load_robot("panda").inertia_margin
     assert runs[1]["config"]["margin"] == margin
@@ -342,7 +342,7 @@ def test_holdout_noise_refits_the_lip_model_with_the_data_s_noise(known_subsets,
 
 def test_constraint_box_limits_places_the_points_within_the_joint_limits(known_subsets, captured_protocol, monkeypatch, tmp_path):
     import pdgp.constraints as constraints
-    from pdgp.robot import load_robot
+    from pdgp.physics.robot import load_robot
 
     seen = captured_protocol
     assert main(["reproduce", "--quick", "--out", str(tmp_path)]) == 0
@@ -390,10 +390,10 @@ def greybox_run(tmp_path_factory):
 
 
 def test_rigid_body_run_evaluates_and_flies_the_greybox_model(greybox_run):
-    from pdgp.data import load_dataset
+    from pdgp.data.dataset import load_dataset
     from pdgp.greybox import load_greybox
-    from pdgp.rigid_body import perturb_urdf
-    from pdgp.robot import robot_urdf_path
+    from pdgp.physics.rigid_body import perturb_urdf
+    from pdgp.physics.robot import robot_urdf_path
 
     out, results = greybox_run
     on_disk = json.loads((out / "results.json").read_text())
@@ -425,7 +425,7 @@ def test_rigid_body_run_evaluates_and_flies_the_greybox_model(greybox_run):
 
 
 def _panda_joints():
-    from pdgp.robot import robot_spec
+    from pdgp.physics.robot import robot_spec
 
     return robot_spec("panda")["joint_names"]
 
@@ -441,7 +441,7 @@ def test_greybox_fit_gets_the_subset_the_friction_and_a_given_prior(known_subset
     import pdgp.greybox as greybox
     import pdgp.model as model
     import pdgp.subset as subset
-    from pdgp.robot import robot_urdf_path
+    from pdgp.physics.robot import robot_urdf_path
 
     seen = {}
 

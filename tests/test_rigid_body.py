@@ -9,7 +9,7 @@ import pytest
 
 import pdgp
 from pdgp.errors import PdgpError
-from pdgp.rigid_body import (
+from pdgp.physics.rigid_body import (
     RigidBodyModel,
     friction_regressor,
     link_parameters,
@@ -17,7 +17,7 @@ from pdgp.rigid_body import (
     pseudo_inertia,
     rigid_body_model,
 )
-from pdgp.robot import ROBOTS, robot_urdf_path
+from pdgp.physics.robot import ROBOTS, robot_urdf_path
 
 
 def _states(robot, n, seed):
@@ -125,7 +125,7 @@ def test_perturbed_urdf(name, tmp_path):
     factors = np.array(list(a["mass_factor"].values()))
     assert np.all((factors >= 0.7) & (factors <= 1.3)) and np.ptp(factors) > 0.1
     assert np.all(np.abs(np.array(list(a["com_shift"].values()))) <= 0.02)
-    wrong = RigidBodyModel(tmp_path / "a.urdf", joint_names=pdgp.robot.robot_spec(name)["joint_names"])
+    wrong = RigidBodyModel(tmp_path / "a.urdf", joint_names=pdgp.physics.robot.robot_spec(name)["joint_names"])
     # the URDF's own link inertials, read from the XML: body i of the wrong model is link i alone
     links = {lk.get("name"): lk.find("inertial") for lk in ET.parse(src).getroot().findall("link")}
     for i in range(1, 8):

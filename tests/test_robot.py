@@ -6,7 +6,7 @@ import pytest
 
 import pdgp
 from pdgp.errors import PdgpError
-from pdgp.sim import TorqueSimulator
+from pdgp.physics.sim import TorqueSimulator
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import pdgp
-from pdgp.robot import pybullet, robot_urdf_path
+from pdgp.physics.robot import pybullet, robot_urdf_path
 
 # Gaz et al. (RA-L 2019), identified link 7: mass, centre of mass, inertia about the centre of mass
 LINK7_MASS = 0.735522

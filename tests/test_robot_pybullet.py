@@ -52,7 +52,7 @@ def test_true_model_tracks(robot):
 
 def test_cli_lists_every_shipped_robot(capsys):
     from pdgp import cli
-    from pdgp.robot import ROBOTS
+    from pdgp.physics.robot import ROBOTS
 
     assert cli.ROBOT_NAMES == ROBOTS
     assert cli.main(["robot", "--name", "panda-pybullet", "--json"]) == 0

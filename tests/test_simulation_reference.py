@@ -38,10 +38,10 @@ import numpy as np
 import pytest
 
 import pdgp
-from pdgp import trajectories
 from pdgp.control import ControlConfig, run_feedback_linearisation, true_dynamics
-from pdgp.data import load_dataset
-from pdgp.trajectories import ExcitationConfig, SumOfSines, simulate_datasets
+from pdgp.data.dataset import load_dataset
+from pdgp.physics import trajectories
+from pdgp.physics.trajectories import ExcitationConfig, SumOfSines, simulate_datasets
 
 REFERENCE = Path(__file__).resolve().parent / "data" / "frictionless_simulation.npz"
 ROBOTS = ("panda", "panda-pybullet")

@@ -9,7 +9,7 @@ import pytest
 
 from pdgp import GPInverseDynamics, load_model, model_io
 from pdgp.cli import main
-from pdgp.data import save_dataset
+from pdgp.data.dataset import save_dataset
 from pdgp.errors import PdgpError
 from pdgp.evaluation import evaluate, inertia_accuracy
 from pdgp.names import DEFAULT_SPARSE_STEPS as SPARSE_STEPS
@@ -205,9 +205,9 @@ def test_cli_fit_sparse_and_evaluate_robot(sparse, data, tmp_path, capsys, monke
         n_joints = 2
         mass_matrix = staticmethod(arm.inertia)
 
-    import pdgp.robot
+    import pdgp.physics.robot
 
-    monkeypatch.setattr(pdgp.robot, "load_robot", lambda name, **kw: Arm())
+    monkeypatch.setattr(pdgp.physics.robot, "load_robot", lambda name, **kw: Arm())
     js = tmp_path / "e.json"
     assert main(["evaluate", "--model", str(tmp_path / "s.npz"), "--data", str(test_path), "--robot", "panda",
                  "--json", str(js)]) == 0

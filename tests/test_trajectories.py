@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from pdgp.data import ARRAYS, load_dataset
+from pdgp.data.dataset import ARRAYS, load_dataset
 from pdgp.errors import PdgpError
-from pdgp.trajectories import (
+from pdgp.physics.trajectories import (
     DEFAULT_OMEGA_F,
     ExcitationConfig,
     SumOfSines,

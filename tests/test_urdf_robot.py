@@ -13,9 +13,9 @@ import pytest
 import pdgp
 from pdgp import cli
 from pdgp.errors import PdgpError
-from pdgp.rigid_body import RigidBodyModel
-from pdgp.robot import robot_urdf_path
-from pdgp.urdf import ACCELERATION_PER_VELOCITY, inertia_margin_rule
+from pdgp.physics.rigid_body import RigidBodyModel
+from pdgp.physics.robot import robot_urdf_path
+from pdgp.physics.urdf import ACCELERATION_PER_VELOCITY, inertia_margin_rule
 
 # -- a 3-joint arm, written as a user would --------------------------------------------------------
 

@@ -78,7 +78,7 @@ def sample_states(n: int, seed: int, q_range=2.0, qd_range=1.5, qdd_range=3.0):
 
 def make_dataset(n: int, seed: int, noise: float = 0.0, arm: TwoLinkArm | None = None):
     """A pdgp Dataset of n random states of the arm, torques with optional Gaussian noise."""
-    from pdgp.data import Dataset
+    from pdgp.data.dataset import Dataset
 
     arm = arm or TwoLinkArm()
     q, qd, qdd = sample_states(n, seed)

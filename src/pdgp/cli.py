@@ -85,7 +85,7 @@ def _robot_margin(robot_arg):
     """The default --margin of a robot argument: its inertia_margin (None without --robot)."""
     if robot_arg is None:
         return None
-    from pdgp.robot import load_robot
+    from pdgp.physics.robot import load_robot
 
     return load_robot(robot_arg).inertia_margin
 
@@ -126,12 +126,12 @@ def _print_json(obj) -> None:
 
 def cmd_robot(args) -> int:
     from pdgp.errors import PdgpError
-    from pdgp.robot import load_robot
+    from pdgp.physics.robot import load_robot
 
     if (args.perturb is None) != (args.out is None):
         raise PdgpError("--perturb SEED and --out FILE go together (write a perturbed copy of the robot's URDF)")
     if args.perturb is not None:
-        from pdgp.rigid_body import perturb_urdf
+        from pdgp.physics.rigid_body import perturb_urdf
 
         _check_output_file(args.out, "--out")
         robot = load_robot(args.name)  # checked, so a bad file fails before anything is written
@@ -160,14 +160,14 @@ def cmd_robot(args) -> int:
 
 def cmd_simulate(args) -> int:
     from pdgp.errors import PdgpError
-    from pdgp.robot import load_robot
-    from pdgp.trajectories import simulate_datasets
+    from pdgp.physics.robot import load_robot
+    from pdgp.physics.trajectories import simulate_datasets
 
     log = None
     if args.log_jitter and args.log_rate is None:
         raise PdgpError("--log-jitter needs --log-rate (the logging rate in Hz)")
     if args.log_rate is not None:
-        from pdgp.sensor_log import SensorLogConfig
+        from pdgp.physics.sensor_log import SensorLogConfig
 
         log = SensorLogConfig(rate=args.log_rate, jitter=args.log_jitter, tau_noise=args.noise)
     summary = simulate_datasets(
@@ -185,7 +185,8 @@ IMPORT_OPTION_NAMES = {"rate": "--rate", "cutoff_hz": "--cutoff", "keep_edges": 
 
 
 def cmd_import(args) -> int:
-    from pdgp.data import import_log, save_dataset
+    from pdgp.data.dataset import save_dataset
+    from pdgp.data.log_import import import_log
 
     _check_output_file(args.out, "--out")
     dataset, report = import_log(args.csv, rate=args.rate, cutoff_hz=args.cutoff, n_joints=args.n_joints,
@@ -224,7 +225,7 @@ def _box_of_choice(choice, robot, flag: str):
     """None (the model's training range) or the (lower, upper) joint limits of the named robot."""
     from pdgp.errors import PdgpError
     from pdgp.experiments import constraint_box_of
-    from pdgp.robot import load_robot
+    from pdgp.physics.robot import load_robot
 
     if choice == "limits" and robot is None:
         raise PdgpError(f"{flag} limits needs --robot (the robot whose joint limits bound the box)")
@@ -233,7 +234,7 @@ def _box_of_choice(choice, robot, flag: str):
 
 def _fit_greybox(args) -> int:
     """`pdgp fit --physics rigid-body`: pdgp.greybox.GreyBoxInverseDynamics, prior --urdf or --robot."""
-    from pdgp.data import load_dataset
+    from pdgp.data.dataset import load_dataset
     from pdgp.errors import PdgpError
     from pdgp.greybox import GreyBoxInverseDynamics
 
@@ -252,9 +253,9 @@ def _fit_greybox(args) -> int:
     if args.steps is not None:
         opts["residual_steps"] = args.steps
     if args.robot is not None:
-        from pdgp.robot import load_robot
+        from pdgp.physics.robot import load_robot
 
-        robot = load_robot(args.robot)  # a URDF given by path is checked here (pdgp.urdf.read_arm)
+        robot = load_robot(args.robot)  # a URDF given by path is checked here (pdgp.physics.urdf.read_arm)
         if robot.n_joints != data.n_joints:
             raise PdgpError(f"--robot {args.robot} has {robot.n_joints} joints, the data {data.n_joints}")
     box = _box_of_choice(args.constraint_box, args.robot, "--constraint-box")
@@ -293,7 +294,7 @@ def _fit_greybox(args) -> int:
 
 def _fit_delan(args) -> int:
     """`pdgp fit --model delan`: pdgp.delan.DeLaN on every training sample (--steps: the epoch budget)."""
-    from pdgp.data import load_dataset
+    from pdgp.data.dataset import load_dataset
     from pdgp.delan import DeLaN
     from pdgp.errors import PdgpError
 
@@ -321,7 +322,7 @@ def _fit_delan(args) -> int:
 
 
 def cmd_fit(args) -> int:  # noqa: C901  (issue 38: split pending)
-    from pdgp.data import load_dataset
+    from pdgp.data.dataset import load_dataset
     from pdgp.errors import PdgpError
     from pdgp.model import GPInverseDynamics
 
@@ -426,7 +427,7 @@ def cmd_constrain(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    from pdgp.data import load_dataset, write_json_atomically
+    from pdgp.data.dataset import load_dataset, write_json_atomically
     from pdgp.errors import PdgpError
     from pdgp.evaluation import evaluate
     from pdgp.loader import load_model
@@ -435,7 +436,7 @@ def cmd_evaluate(args) -> int:
     model = load_model(args.model)
     true_inertia = None
     if args.robot is not None:
-        from pdgp.robot import load_robot
+        from pdgp.physics.robot import load_robot
 
         robot = load_robot(args.robot)
         if robot.n_joints != model.n_joints:
@@ -476,8 +477,8 @@ def cmd_verify(args) -> int:
 
 def cmd_control(args) -> int:
     from pdgp.control import ControlConfig, controller_terms, run_feedback_linearisation, summarise
-    from pdgp.data import load_dataset, write_json_atomically
-    from pdgp.robot import load_robot
+    from pdgp.data.dataset import load_dataset, write_json_atomically
+    from pdgp.physics.robot import load_robot
 
     _check_output_file(args.json, "--json")
     robot = load_robot(args.robot, friction=args.friction)
@@ -564,8 +565,8 @@ def _constraint_options(p, required: bool = False) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from pdgp.data import DEFAULT_CUTOFF_HZ, edge_samples
-    from pdgp.sensor_log import SensorLogConfig
+    from pdgp.data.log_import import DEFAULT_CUTOFF_HZ, edge_samples
+    from pdgp.physics.sensor_log import SensorLogConfig
 
     KERNELS, LIP_KERNELS, OPTIMIZERS = names.KERNELS, names.ENERGY_KERNELS, names.OPTIMIZERS
 

@@ -24,8 +24,8 @@ from tqdm.auto import tqdm
 
 from pdgp.errors import PdgpError
 from pdgp.names import DEFAULT_BANDWIDTH  # ω in rad/s of the default gains K_P = ω², K_D = 2ω
-from pdgp.robot import Robot
-from pdgp.sim import TorqueSimulator
+from pdgp.physics.robot import Robot
+from pdgp.physics.sim import TorqueSimulator
 
 DynamicsFn = Callable[[np.ndarray, np.ndarray], tuple]
 

@@ -80,7 +80,7 @@ def _number(name, value, low, high=np.inf, low_open=False):
 def _check_dataset(dataset):
     for field in ("q", "qd", "qdd", "tau"):
         if not hasattr(dataset, field):
-            raise PdgpError(f"dataset must be a pdgp.data.Dataset (missing {field!r})")
+            raise PdgpError(f"dataset must be a pdgp.data.dataset.Dataset (missing {field!r})")
     q = np.asarray(dataset.q, dtype=np.float64)
     if q.ndim != 2 or q.shape[0] < 2 or q.shape[1] < 1:
         raise PdgpError(f"dataset.q must be (N, n) with N >= 2, got {q.shape}")
@@ -270,7 +270,7 @@ class DeLaN:
 
     # ------------------------------------------------------------------ fitting
     def fit(self, dataset) -> DeLaN:
-        """Train on every sample of ``dataset`` (a :class:`pdgp.data.Dataset`) but the held-out
+        """Train on every sample of ``dataset`` (a :class:`pdgp.data.dataset.Dataset`) but the held-out
         validation share; keeps the parameters of the best validation loss. Returns self."""
         self._validate()
         a = _check_dataset(dataset)
@@ -466,7 +466,7 @@ def save_delan(model: DeLaN, path) -> None:
     n_joints, settings, fit, package_version, data_sha256 over the float arrays)."""
     model._require_fit()
     from pdgp import __version__
-    from pdgp.data import write_atomically
+    from pdgp.data.dataset import write_atomically
 
     arrays = _float_arrays(model)
     settings = {k: (list(v) if isinstance(v, tuple) else v) for k, v in model.get_params().items() if k != "progress"}

@@ -99,7 +99,7 @@ RESULTS_NOTES = {
                "`robot_friction`), whose evaluation is `models.greybox` and whose tracking is `control.greybox`",
     "greybox.prior_urdf": "the prior's URDF: `prior.urdf` (in the output folder: the robot's URDF perturbed with "
                           "the run's seed) or the `prior_urdf` given",
-    "greybox.prior": "`source` and, for `perturbed`, `pdgp.rigid_body.perturb_urdf`'s record: `seed`, "
+    "greybox.prior": "`source` and, for `perturbed`, `pdgp.physics.rigid_body.perturb_urdf`'s record: `seed`, "
                      "`mass_factor` {link: factor}, `com_shift` {link: [m, m, m]}, `removed_links`",
     "greybox.prior.source": "`perturbed` or `given`",
     "greybox.friction_features": "whether the model has the viscous + Coulomb friction features",

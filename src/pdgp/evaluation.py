@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pdgp.data import Dataset
+from pdgp.data.dataset import Dataset
 from pdgp.errors import PdgpError
 
 
@@ -88,7 +88,7 @@ def evaluate(model, dataset: Dataset, true_inertia=None) -> dict:
     """The `pdgp evaluate` JSON for a fitted model on a dataset (targets: `tau_true`).
 
     ``true_inertia``: when the true M is known (simulated data), a callable q (N, n) → M (N, n, n)
-    (e.g. a :class:`pdgp.robot.Robot`'s ``inertia``) or an array (N, n, n) of M at the dataset's
+    (e.g. a :class:`pdgp.physics.robot.Robot`'s ``inertia``) or an array (N, n, n) of M at the dataset's
     q. Then the result has ``inertia_accuracy``: the eigenvalues of M⁻¹M̂ on every test state
     (:func:`inertia_accuracy`), as their ``range`` [min, max], ``fraction_inside`` the band and
     the ``band``."""

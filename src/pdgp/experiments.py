@@ -68,10 +68,10 @@ class ReproduceConfig:
     """The protocol. `full()` is the paper's; `quick()` keeps its shape and shrinks its sizes."""
 
     seed: int = 0
-    # a robot shipped with pdgp (pdgp.robot.ROBOTS; "panda-pybullet" is the paper's PyBullet model,
-    # "ur5" a 6-joint arm) or a URDF file's path (pdgp.robot.load_robot)
+    # a robot shipped with pdgp (pdgp.physics.robot.ROBOTS; "panda-pybullet" is the paper's PyBullet model,
+    # "ur5" a 6-joint arm) or a URDF file's path (pdgp.physics.robot.load_robot)
     robot: str = "panda"
-    # simulate the robot with the joint friction of its JSON (pdgp.robot.load_robot(friction=True)):
+    # simulate the robot with the joint friction of its JSON (pdgp.physics.robot.load_robot(friction=True)):
     # the data record the motor torque (rigid body + friction), the control experiment's arm has
     # the friction, and each controller adds its model's friction feed-forward where it has one
     robot_friction: bool = False
@@ -109,7 +109,7 @@ class ReproduceConfig:
     # a q̈-free residual GP) on the LIP subset; evaluated and flown as "greybox", M̂ ≻ 0 by construction
     physics: str = "none"
     # the grey-box prior's URDF; None: the simulated robot's URDF perturbed by
-    # pdgp.rigid_body.perturb_urdf(seed=seed) (masses ±30 %, centres of mass moved, hand removed),
+    # pdgp.physics.rigid_body.perturb_urdf(seed=seed) (masses ±30 %, centres of mass moved, hand removed),
     # written to <out>/prior.urdf
     prior_urdf: str | None = None
     # the grey box's residual GP (pdgp.names.GREYBOX_RESIDUALS): "rbf" (the default, no kinetic
@@ -326,13 +326,13 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
     """Run the whole protocol; write results.json, report.md and the figures into out_dir."""
     from pdgp.constraints import constrain
     from pdgp.control import ControlConfig
-    from pdgp.data import load_dataset, write_json_atomically
+    from pdgp.data.dataset import load_dataset, write_json_atomically
     from pdgp.evaluation import evaluate, holdout_noise_std
     from pdgp.model import GPInverseDynamics
+    from pdgp.physics.robot import load_robot
+    from pdgp.physics.trajectories import simulate_datasets
     from pdgp.report import write_report
-    from pdgp.robot import load_robot
     from pdgp.subset import select_informative
-    from pdgp.trajectories import simulate_datasets
 
     robot = load_robot(config.robot, friction=config.robot_friction)  # an unknown name fails before anything is written
     if config.kernel not in ENERGY_KERNELS:
@@ -502,7 +502,7 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
 
 def _check_physics(config: ReproduceConfig, robot):
     """Refuse a bad physics setting before anything is written; the given prior URDF's rigid body
-    (pdgp.rigid_body.RigidBodyModel on the robot's joints), or None."""
+    (pdgp.physics.rigid_body.RigidBodyModel on the robot's joints), or None."""
     if config.physics not in PHYSICS:
         raise PdgpError(f"physics must be one of {PHYSICS}, got {config.physics!r}")
     if config.greybox_residual not in GREYBOX_RESIDUALS:
@@ -513,7 +513,7 @@ def _check_physics(config: ReproduceConfig, robot):
         return None
     if config.physics != "rigid-body":
         raise PdgpError("prior_urdf is the grey-box model's prior: it needs physics 'rigid-body'")
-    from pdgp.rigid_body import RigidBodyModel
+    from pdgp.physics.rigid_body import RigidBodyModel
 
     path = Path(config.prior_urdf)
     if not path.is_file():
@@ -529,7 +529,7 @@ def _fit_greybox(config: ReproduceConfig, robot, prior_rb, train, subset_index, 
     exactly when the data are frictional, the noise held at the simulated one with known_noise.
     Its `verify` probes config.adaptive_probe configurations in `box` (None: the training range)."""
     from pdgp.greybox import GreyBoxInverseDynamics
-    from pdgp.rigid_body import RigidBodyModel, perturb_urdf
+    from pdgp.physics.rigid_body import RigidBodyModel, perturb_urdf
 
     if prior_rb is None:
         prior_path = out / PRIOR_URDF_NAME
@@ -618,9 +618,9 @@ def _fit_delan(config: ReproduceConfig, train, box, log):
 def _control_job(job, progress: bool = False):
     """One model's control experiment; a module-level function so a spawned worker can run it."""
     from pdgp.control import controller_terms, run_feedback_linearisation, summarise
-    from pdgp.data import load_dataset
+    from pdgp.data.dataset import load_dataset
     from pdgp.loader import load_model
-    from pdgp.robot import load_robot
+    from pdgp.physics.robot import load_robot
 
     name, model_path, data_path, seconds, ccfg, robot_name, robot_friction = job
     robot = load_robot(robot_name, friction=robot_friction)

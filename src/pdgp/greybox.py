@@ -4,10 +4,10 @@ GP on what it misses that has no kinetic part (issue 26, items 2-3).
     τ = Y(q, q̇, q̈) π + Φ(q̇) φ + r(q, q̇) + ε,     ε_j ~ N(0, σ_j²)
 
 * **Parametric part.** Y is Pinocchio's joint-torque regressor of the URDF's kinematics
-  (:class:`pdgp.rigid_body.RigidBodyModel`), π (10n,) the links' inertial parameters, Φ the
-  viscous + smooth-Coulomb features (:func:`pdgp.friction.friction_regressor`, smoothing velocity
+  (:class:`pdgp.physics.rigid_body.RigidBodyModel`), π (10n,) the links' inertial parameters, Φ the
+  viscous + smooth-Coulomb features (:func:`pdgp.physics.friction.friction_regressor`, smoothing velocity
   v_s), φ = [f_v (n), f_c (n)] ≥ 0. Prior π ~ N(π₀, diag(s_π²)), φ ~ N(0, diag(s_φ²)), π₀ the
-  URDF's own parameters (the URDF may be deliberately wrong, :func:`pdgp.rigid_body.perturb_urdf`).
+  URDF's own parameters (the URDF may be deliberately wrong, :func:`pdgp.physics.rigid_body.perturb_urdf`).
 
 * **Prior widths** (:func:`parameter_scales`). s_π = w · (per-link scale): a link of nominal mass
   m₀ and length ℓ = sqrt(tr Σ₀ / m₀) = sqrt(∫|x|² dm / m) (its RMS mass radius about the joint,
@@ -94,7 +94,6 @@ from threadpoolctl import threadpool_limits
 
 from pdgp import names
 from pdgp.errors import PdgpError
-from pdgp.friction import friction_regressor
 from pdgp.greybox_cones import (
     clarabel_status,
     link_scales,
@@ -103,7 +102,8 @@ from pdgp.greybox_cones import (
     solve_whitened,
 )
 from pdgp.model_io import GREYBOX_FORMAT_NAME, join_header_arrays, read_archive, split_header_arrays
-from pdgp.rigid_body import (
+from pdgp.physics.friction import friction_regressor
+from pdgp.physics.rigid_body import (
     N_LINK_PARAMETERS,
     RigidBodyModel,
     pseudo_inertia,
@@ -298,7 +298,7 @@ def _check_dataset(dataset, n):
     out = {}
     for field in ("q", "qd", "qdd", "tau"):
         if not hasattr(dataset, field):
-            raise PdgpError(f"dataset must be a pdgp.data.Dataset (missing {field!r})")
+            raise PdgpError(f"dataset must be a pdgp.data.dataset.Dataset (missing {field!r})")
         a = np.asarray(getattr(dataset, field), dtype=np.float64)
         if a.ndim != 2 or a.shape[1] != n or a.shape[0] < 1:
             raise PdgpError(f"dataset.{field} must have shape (N, {n}) for this {n}-joint model, got {a.shape}")
@@ -327,7 +327,7 @@ def _positive_or(name, value, allowed, vector_n=None):
 def _fit_lip_residual(q, qd, qdd, R, steps: int, seed: int, progress: bool = False):
     """pdgp's LIP GP (GPInverseDynamics("lip"), every given sample, `steps` L-BFGS steps of its own
     marginal likelihood, its default noise settings) fitted to the residual torques R (m, n)."""
-    from pdgp.data import Dataset
+    from pdgp.data.dataset import Dataset
     from pdgp.model import GPInverseDynamics
 
     m = q.shape[0]
@@ -349,8 +349,8 @@ class GreyBoxInverseDynamics:
 
     Parameters
     ----------
-    prior : the nominal model: a URDF path, a shipped robot name (pdgp.robot.ROBOTS) or a
-        :class:`~pdgp.rigid_body.RigidBodyModel`. Its kinematics are trusted, its inertials are the
+    prior : the nominal model: a URDF path, a shipped robot name (pdgp.physics.robot.ROBOTS) or a
+        :class:`~pdgp.physics.rigid_body.RigidBodyModel`. Its kinematics are trusted, its inertials are the
         prior mean π₀.
     joint_names, gravity_constant : for a URDF path (default: every revolute joint; 9.81 m/s²; named so as not to hide the `gravity(q)` read-out).
     friction_features : include the viscous + Coulomb features Φ(q̇) φ (default False; the
@@ -456,7 +456,7 @@ class GreyBoxInverseDynamics:
         if isinstance(self.prior, RigidBodyModel):
             return self.prior
         if isinstance(self.prior, str) and not self.prior.lower().endswith(".urdf"):
-            from pdgp.robot import ROBOTS
+            from pdgp.physics.robot import ROBOTS
 
             if self.prior not in ROBOTS:
                 raise PdgpError(f"prior must be a URDF path, one of {ROBOTS} or a RigidBodyModel, got {self.prior!r}")
@@ -467,7 +467,7 @@ class GreyBoxInverseDynamics:
 
     # ------------------------------------------------------------------ fitting
     def fit(self, dataset, subset=names.DEFAULT_SUBSET):  # noqa: C901  (issue 38: split pending)
-        """Fit to a :class:`~pdgp.data.Dataset` (targets ``tau``).
+        """Fit to a :class:`~pdgp.data.dataset.Dataset` (targets ``tau``).
 
         ``subset``: an int m (m evenly spaced samples if m < len(dataset), else all), "all", or an
         index array (e.g. :func:`pdgp.subset.select_informative`). Returns self."""
@@ -887,7 +887,7 @@ class GreyBoxInverseDynamics:
         """Write the fitted model (NPZ + JSON header, the URDF's text included; no pickle)."""
         self._require_fit()
         from pdgp import __version__
-        from pdgp.data import write_atomically
+        from pdgp.data.dataset import write_atomically
 
         arrays = self._float_arrays()
         extra = {}

@@ -22,7 +22,7 @@ import scipy.linalg
 import scipy.sparse as sp
 
 from pdgp.constraints._linalg import svec
-from pdgp.rigid_body import N_LINK_PARAMETERS, pseudo_inertia
+from pdgp.physics.rigid_body import N_LINK_PARAMETERS, pseudo_inertia
 
 #: Clarabel's iteration limit in both grey-box solves
 MAX_ITER = 500

@@ -53,9 +53,9 @@ from pdgp.constraints.points import AdaptiveOptions, constraint_box, solve_adapt
 from pdgp.constraints.problem import DEFAULT_MARGIN, make_problem, whiten
 from pdgp.constraints.result import ConstraintResult
 from pdgp.errors import PdgpError
-from pdgp.friction import friction_regressor
 from pdgp.greybox_cones import clarabel_status, link_scales, parameter_cones, scaled_pseudo_inertia, solve_whitened
-from pdgp.rigid_body import pseudo_inertia
+from pdgp.physics.friction import friction_regressor
+from pdgp.physics.rigid_body import pseudo_inertia
 
 #: a constraint block counts as satisfied when λ_min ≥ ε − FEASIBILITY_TOL·max(ε, 1e-6) (interior-point round-off)
 FEASIBILITY_TOL = 1e-4

@@ -66,7 +66,7 @@ from pdgp.posterior import Posterior
 def _check_dataset(dataset):
     for field in ("q", "qd", "qdd", "tau"):
         if not hasattr(dataset, field):
-            raise PdgpError(f"dataset must be a pdgp.data.Dataset (missing {field!r})")
+            raise PdgpError(f"dataset must be a pdgp.data.dataset.Dataset (missing {field!r})")
     q = np.asarray(dataset.q, dtype=np.float64)
     if q.ndim != 2 or q.shape[1] < 1:
         raise PdgpError(f"dataset.q must be (N, n), got {q.shape}")
@@ -289,7 +289,7 @@ class GPInverseDynamics:
     # ------------------------------------------------------------------ fitting
     def fit(self, dataset, subset=names.DEFAULT_SUBSET, seed: int | None = None, n_steps: int | None = None, *,
             revive: bool = True):
-        """Fit to a :class:`~pdgp.data.Dataset`.
+        """Fit to a :class:`~pdgp.data.dataset.Dataset`.
 
         ``subset``: an int m (the m most informative samples if m < len(dataset), else all),
         "all", or an index array. Then hyper-parameters by marginal likelihood on the subset and

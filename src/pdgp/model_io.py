@@ -164,7 +164,7 @@ def save_model(model, path) -> None:
         for name in _SPARSE_ARRAYS:
             arrays[name] = np.asarray(getattr(model, name + "_"), dtype=np.float64)
     arrays["header"] = np.frombuffer(json.dumps(header).encode("utf-8"), dtype=np.uint8)
-    from pdgp.data import write_atomically
+    from pdgp.data.dataset import write_atomically
 
     # Temporary name + rename: an interrupted save never leaves a half-written model.
     write_atomically(Path(path), lambda fh: np.savez(fh, **arrays))

@@ -26,7 +26,7 @@ DEFAULT_SUBSET = 250
 #: "panda-pybullet": pybullet_data's own panda.urdf, placeholder inertias (diag 0.1 kg·m²), whose
 #: inertia is ten times the real Panda's at the wrist; for comparing with the paper's setup.
 #: "ur5": the Universal Robots UR5 (6 joints) of example-robot-data (ros-industrial's ur_description).
-#: Every command that takes a robot also takes a URDF file's path instead (pdgp.robot.load_robot).
+#: Every command that takes a robot also takes a URDF file's path instead (pdgp.physics.robot.load_robot).
 ROBOTS = ("panda", "panda-nohand", "panda-pybullet", "ur5")
 DEFAULT_ROBOT = "panda"
 #: how the CLI names a robot argument: a shipped robot's name or a URDF file

@@ -110,7 +110,7 @@ def _greybox_paragraph(gb: dict) -> str:
     prior = gb["prior"]
     if prior.get("source") == "perturbed":
         factors = [v for k, v in prior.get("mass_factor", {}).items() if k not in prior.get("removed_links", [])]
-        what = (f"a deliberately wrong copy of the robot's URDF (`{gb['prior_urdf']}`, pdgp.rigid_body.perturb_urdf seed "
+        what = (f"a deliberately wrong copy of the robot's URDF (`{gb['prior_urdf']}`, pdgp.physics.rigid_body.perturb_urdf seed "
                 f"{prior.get('seed')}: masses × {min(factors):.2f} … {max(factors):.2f}, centres of mass moved, removed: "
                 f"{', '.join(prior.get('removed_links', [])) or 'nothing'})") if factors else f"`{gb['prior_urdf']}`"
     else:

@@ -79,7 +79,7 @@ def informative_subset(X, m: int, kernel, theta, *, noise_var: float | None = No
 
 
 def select_informative(dataset, m: int = names.DEFAULT_SUBSET, *, kernel: str | object = "lip", theta=None, noise_var=None, tau=None):
-    """Informative subset of a :class:`~pdgp.data.Dataset` (or an (N, 3n) input array).
+    """Informative subset of a :class:`~pdgp.data.dataset.Dataset` (or an (N, 3n) input array).
 
     ``kernel`` is a registered kernel name (:mod:`pdgp.kernels.registry`) — "lip" (default: the
     LIP kernel at its documented initial hyper-parameters θ₀ = 0, one multi-output physics prior

@@ -52,9 +52,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pdgp.data import Dataset, concatenate_datasets, save_dataset, validate_arrays, write_atomically
+from pdgp.data.dataset import Dataset, concatenate_datasets, save_dataset, validate_arrays, write_atomically
 from pdgp.errors import PdgpError
-from pdgp.sensor_log import SensorLogConfig, log_times, write_log_csv
+from pdgp.physics.sensor_log import SensorLogConfig, log_times, write_log_csv
 
 #: Default fundamental angular frequency, rad/s: 2π·0.02 (a 50 s period), as in the authors' code.
 DEFAULT_OMEGA_F = 2.0 * math.pi * 0.02
@@ -419,7 +419,7 @@ def simulate_log(robot, excitation, config: SensorLogConfig, *, rng, excitation_
 
     `duration` defaults to `excitation_config.duration` (the trajectory's horizon, where its limits
     hold). The values are the exact ones at each stamp (or the previous row's, for a repeated row),
-    with q̇ and τ noise; see :mod:`pdgp.sensor_log`.
+    with q̇ and τ noise; see :mod:`pdgp.physics.sensor_log`.
     """
     excitation_config = ExcitationConfig() if excitation_config is None else excitation_config
     duration = excitation_config.duration if duration is None else float(duration)
@@ -450,7 +450,7 @@ def simulate_datasets(
 ) -> dict:
     """Simulate the paper's training, test and control data and write them to `out_dir`.
 
-    Files (every NPZ in the `pdgp.data` schema; written atomically, meta.json last):
+    Files (every NPZ in the `pdgp.data.dataset` schema; written atomically, meta.json last):
 
     - `train.npz`: one trajectory, config.duration (50 s) at config.rate (100 Hz) = 5000 samples
       (the paper's protocol); with `n_train` = K > 1, K such trajectories, each downsampled with
@@ -460,7 +460,7 @@ def simulate_datasets(
     - `control.npz`: `n_control` other reference trajectories, 50 s at 100 Hz;
     - `meta.json`: robot, seed, noise, rates, limits, generator parameters, seeding scheme, per-
       trajectory coefficient bounds c and offsets, package version;
-    - with `sensor_log` (a `pdgp.sensor_log.SensorLogConfig`): `train_log.csv` (`train_log_k.csv`
+    - with `sensor_log` (a `pdgp.physics.sensor_log.SensorLogConfig`): `train_log.csv` (`train_log_k.csv`
       for n_train > 1), a simulated sensor log of each training trajectory over its whole duration,
       its draws from `SeedSequence(seed).spawn(4)[3]` spawned once per trajectory (the other files
       do not change).
@@ -507,7 +507,7 @@ def simulate_datasets(
     if sensor_log is not None:
         meta["sensor_log"] = {**sensor_log.to_dict(), "files": [p.name for p in log_paths],
                               "seeding": "SeedSequence(seed).spawn(4)[3].spawn(n_train), one per training trajectory",
-                              "what": "pdgp.sensor_log: the training trajectories as a logger writes them (t, q, qd, tau)"}
+                              "what": "pdgp.physics.sensor_log: the training trajectories as a logger writes them (t, q, qd, tau)"}
     meta_path = out / "meta.json"
     write_atomically(meta_path, lambda f: f.write(json.dumps(meta, indent=2).encode()))
 

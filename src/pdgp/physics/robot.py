@@ -15,10 +15,10 @@ link 7, the default everywhere; "panda-nohand", the same identified arm with not
 and "panda-pybullet", pybullet_data's own panda.urdf (placeholder inertias, diag 0.1 kg·m² on every
 link, movable fingers held at mid-range), for runs in the paper's setup.
 
-**Friction.** Each robot's JSON carries a joint friction model (pdgp.friction). `load_robot(name,
+**Friction.** Each robot's JSON carries a joint friction model (pdgp.physics.friction). `load_robot(name,
 friction=True)` gives a robot that has it: its `friction_model` is set, `measured_torque` (the
 motor torque, what the datasets record) is the rigid-body torque plus τ_f(q̇), and the simulator
-(pdgp.sim) subtracts τ_f(q̇) from the applied motor torque at every physics step. M, c, g and
+(pdgp.physics.sim) subtracts τ_f(q̇) from the applied motor torque at every physics step. M, c, g and
 `inverse_dynamics` stay the rigid body's in either case. Without it (the default) nothing about
 the robot changes.
 
@@ -70,14 +70,14 @@ def _robot_dir(name: str) -> Path:
 def connect_pybullet(urdf_path: str | Path, gravity: float):
     """A new DIRECT client with the URDF loaded as a fixed-base body; returns (client, body).
 
-    PyBullet loads the file's dynamics copy (pdgp.urdf.dynamics_text: no visual or collision
+    PyBullet loads the file's dynamics copy (pdgp.physics.urdf.dynamics_text: no visual or collision
     meshes, which dynamics do not need and which PyBullet refuses the file for when it cannot
     find them), written next to nothing: a temporary file, removed once loaded.
     """
     import os
     import tempfile
 
-    from pdgp.urdf import dynamics_text
+    from pdgp.physics.urdf import dynamics_text
 
     text = dynamics_text(urdf_path)
     client = pybullet.connect(pybullet.DIRECT)
@@ -108,7 +108,7 @@ class Robot:
     `effort_limit` (N·m), `gravity` (m/s²), `urdf_path`, `description`.
 
     `friction`: the robot's joint friction model when it has one (an object with `torque(qd)` and
-    `to_dict()`, pdgp.friction), else None: it becomes `friction_model`, which the datasets'
+    `to_dict()`, pdgp.physics.friction), else None: it becomes `friction_model`, which the datasets'
     torques (`measured_torque`) and the simulator apply. `friction_spec`: the friction model its
     JSON describes, whether applied or not (what `--friction` turns on).
     """
@@ -116,9 +116,9 @@ class Robot:
     def __init__(self, name: str, urdf_path: Path, joint_names=None, acceleration_limit=None, gravity: float = 9.81,
                  inertia_margin: float | None = None, friction=None, description: str = "",
                  friction_spec: dict | None = None):
-        from pdgp.urdf import acceleration_limit_rule, read_arm
+        from pdgp.physics.urdf import acceleration_limit_rule, read_arm
 
-        arm = read_arm(urdf_path, joint_names)  # the checks every robot passes (pdgp.urdf)
+        arm = read_arm(urdf_path, joint_names)  # the checks every robot passes (pdgp.physics.urdf)
         joint_names = arm.joint_names
         if acceleration_limit is None:
             acceleration_limit = acceleration_limit_rule(arm.velocity_limit)
@@ -282,9 +282,9 @@ class Robot:
         return out[0] if single else out
 
     def min_inertia_eigenvalue(self, n: int | None = None, seed: int | None = None) -> float:
-        """min λ_min(M(q)) over n configurations uniform within the joint limits (default: pdgp.urdf's
+        """min λ_min(M(q)) over n configurations uniform within the joint limits (default: pdgp.physics.urdf's
         MARGIN_PROBE, MARGIN_SEED); PdgpError naming the joint whose M_jj vanishes when M is singular."""
-        from pdgp.urdf import MARGIN_PROBE, MARGIN_SEED
+        from pdgp.physics.urdf import MARGIN_PROBE, MARGIN_SEED
 
         rng = np.random.default_rng(MARGIN_SEED if seed is None else seed)
         m = self.mass_matrix(self.random_configurations(MARGIN_PROBE if n is None else n, rng))
@@ -345,22 +345,22 @@ def robot_urdf_path(name_or_path) -> Path:
 def load_robot(name_or_path: str | Path = "panda", friction: bool = False) -> Robot:
     """Load a robot: one shipped with pdgp by name (one of ROBOTS; default "panda"), or any URDF file.
 
-    Both go through the same reader and checks (pdgp.urdf.read_arm: a fixed-base serial chain of
+    Both go through the same reader and checks (pdgp.physics.urdf.read_arm: a fixed-base serial chain of
     revolute joints with limits and physical inertials; PdgpError, a ValueError, otherwise). A URDF
     given by path has: every revolute joint as an arm joint, the file's position / velocity / effort
-    limits, the acceleration limit of pdgp.urdf.acceleration_limit_rule, the inertia margin of
-    pdgp.urdf.inertia_margin_rule (a fifth of its true smallest eigenvalue of M, measured here) and
+    limits, the acceleration limit of pdgp.physics.urdf.acceleration_limit_rule, the inertia margin of
+    pdgp.physics.urdf.inertia_margin_rule (a fifth of its true smallest eigenvalue of M, measured here) and
     no friction model. A shipped robot's JSON may set each of these instead.
 
     friction=True gives it the joint friction model of its JSON (see the module docstring);
     the default False gives the frictionless rigid body, exactly as before friction existed.
     """
-    from pdgp.friction import friction_from_dict
+    from pdgp.physics.friction import friction_from_dict
 
     if not isinstance(friction, bool):
         raise PdgpError(f"friction must be True or False, got {friction!r}")
     if is_urdf_path(name_or_path):
-        from pdgp.urdf import inertia_margin_rule
+        from pdgp.physics.urdf import inertia_margin_rule
 
         path = Path(name_or_path)
         if friction:

@@ -1,8 +1,8 @@
 """Simulated sensor logs: what a real arm's logger writes, from a trajectory whose truth is known.
 
 A real arm's log is ~1 kHz, irregularly timed, without q̈, with q̇ from the robot's own estimator and
-a noisy torque sensor. `pdgp.trajectories.simulate_log` turns an excitation trajectory into such a
-log, so that `pdgp.data.import_log` can be tested on data whose exact q, q̇, q̈, τ are known. This
+a noisy torque sensor. `pdgp.physics.trajectories.simulate_log` turns an excitation trajectory into such a
+log, so that `pdgp.data.log_import.import_log` can be tested on data whose exact q, q̇, q̈, τ are known. This
 module holds the log's settings, its time stamps and its CSV; it imports nothing of the simulator
 (the simulator imports it):
 
@@ -10,7 +10,7 @@ module holds the log's settings, its time stamps and its CSV; it imports nothing
   (f = `jitter_fraction`); with probability `gap_probability` a step is a gap instead,
   Δ_i ~ U(gap_min_s, gap_max_s) (the logger stalled for several ms). Stamps stop at `duration`.
 - **Values.** Each row holds the exact state at its stamp — q, q̇ of the excitation, τ the
-  simulator's torque there (`pdgp.trajectories.build_dataset` at those times, so the log's torque
+  simulator's torque there (`pdgp.physics.trajectories.build_dataset` at those times, so the log's torque
   is the datasets' torque) — except that with probability `repeat_probability` a row repeats the
   previous row's values exactly under its new stamp (the logger read the same state twice).
 - **Noise.** τ + tau_noise·N(0, 1) and q̇ + qd_noise·N(0, 1), drawn once per distinct sample (a
@@ -28,7 +28,7 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
-from pdgp.data import write_atomically
+from pdgp.data.dataset import write_atomically
 from pdgp.errors import PdgpError
 
 

@@ -27,7 +27,7 @@ physical body (a non-negative mass density) iff its pseudo-inertia
 (`pseudo_inertia`). J_i ⪰ 0 for every link makes M(q) ⪰ 0 at every q.
 
 **Friction** features (viscous q̇_j and smooth Coulomb tanh(q̇_j/v_s) per joint) are
-`friction_regressor` (from pdgp.friction): τ = Y π + Y_f φ.
+`friction_regressor` (from pdgp.physics.friction): τ = Y π + Y_f φ.
 
 **Perturbed URDFs** (`perturb_urdf`): a deliberately wrong prior from a seed, for grey-box tests.
 
@@ -43,8 +43,8 @@ import numpy as np
 import pinocchio as pin
 
 from pdgp.errors import PdgpError
-from pdgp.friction import friction_regressor
-from pdgp.urdf import parse_urdf
+from pdgp.physics.friction import friction_regressor
+from pdgp.physics.urdf import parse_urdf
 
 #: Inertial parameters per body, in Pinocchio's order (see the module docstring).
 PARAMETER_NAMES = ("m", "mcx", "mcy", "mcz", "Ixx", "Ixy", "Iyy", "Ixz", "Iyz", "Izz")
@@ -238,9 +238,9 @@ class RigidBodyModel:
 
 
 def rigid_body_model(name_or_robot) -> RigidBodyModel:
-    """The RigidBodyModel of a shipped robot (by name, see pdgp.robot.ROBOTS) or of a Robot."""
+    """The RigidBodyModel of a shipped robot (by name, see pdgp.physics.robot.ROBOTS) or of a Robot."""
     if isinstance(name_or_robot, str):
-        from pdgp.robot import robot_spec, robot_urdf_path
+        from pdgp.physics.robot import robot_spec, robot_urdf_path
 
         spec = robot_spec(name_or_robot)
         return RigidBodyModel(robot_urdf_path(name_or_robot), joint_names=spec["joint_names"], gravity=spec["gravity"])
@@ -337,7 +337,7 @@ def perturb_urdf(urdf_path, seed: int, out_path=None, *, mass_fraction: float = 
             if child in links:
                 root.remove(links[child])
                 removed.append(child)
-    note = (f" pdgp.rigid_body.perturb_urdf of {path.name}, seed {int(seed)}: masses x U[{1 - mass_fraction:g}, "
+    note = (f" pdgp.physics.rigid_body.perturb_urdf of {path.name}, seed {int(seed)}: masses x U[{1 - mass_fraction:g}, "
             f"{1 + mass_fraction:g}] (inertias about the centre of mass scaled alike), centres of mass moved by "
             f"U[-{com_shift:g}, {com_shift:g}] m per axis"
             + (f", removed: {', '.join(removed)}" if removed else "") + ". A deliberately wrong model. ")
@@ -345,7 +345,7 @@ def perturb_urdf(urdf_path, seed: int, out_path=None, *, mass_fraction: float = 
     ET.indent(root)
     text = '<?xml version="1.0"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
     if out_path is not None:
-        from pdgp.data import write_atomically
+        from pdgp.data.dataset import write_atomically
 
         write_atomically(Path(out_path), lambda fh: fh.write(text.encode("utf-8")))
     return {"seed": int(seed), "mass_factor": factors, "com_shift": shifts, "removed_links": removed, "urdf": text}

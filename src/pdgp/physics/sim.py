@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pdgp.errors import PdgpError
-from pdgp.robot import Robot, connect_pybullet, pybullet
+from pdgp.physics.robot import Robot, connect_pybullet, pybullet
 
 # Motor force (N or N·m) that locks a held joint; far above what the arm's motion exerts on it.
 HELD_JOINT_FORCE = 1e4

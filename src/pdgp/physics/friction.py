@@ -15,7 +15,7 @@ velocity q̇_j (it opposes motion: f_j(q̇) q̇ ≥ 0 away from the offsets belo
   velocity (v_s,j = 0: the discontinuous Coulomb term f_c,j sign(q̇_j)).
 
 `friction_regressor` gives the linear features of the viscous-Coulomb model, τ_f = Y_f(q̇) φ with
-φ = [f_v (n), f_c (n)], for identification (pdgp.rigid_body).
+φ = [f_v (n), f_c (n)], for identification (pdgp.physics.rigid_body).
 
 Arrays: q̇ of shape (..., n) gives τ_f of shape (..., n); every parameter is an (n,) array (or a
 scalar broadcast over the joints).

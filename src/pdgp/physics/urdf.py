@@ -1,6 +1,6 @@
 """A robot arm read from a URDF file: its arm joints, their limits, and the checks that make it usable.
 
-`read_arm(path)` is the one reader behind every robot pdgp loads (`pdgp.robot.load_robot`, shipped
+`read_arm(path)` is the one reader behind every robot pdgp loads (`pdgp.physics.robot.load_robot`, shipped
 by name or given as a path). It accepts any **fixed-base serial chain of revolute joints**:
 
 * **the arm**: every ``revolute`` (and ``continuous``, refused below) joint of the file (or the `joint_names` a shipped robot's JSON
@@ -18,10 +18,10 @@ Each violation is one PdgpError (a ValueError) naming the file and the joint or 
 base, a prismatic or continuous joint in the arm's chain, a missing file, a file without inertials
 or with a non-physical one, missing limits, a branching chain.
 
-**Rules for what a URDF does not say** (pure functions, used by pdgp.robot):
+**Rules for what a URDF does not say** (pure functions, used by pdgp.physics.robot):
 
 * `acceleration_limit_rule`: ā_i = v̄_i · ω_top, ω_top = N_s ω_f = 50 · 2π·0.02 = 2π rad/s, the
-  highest harmonic of the default excitation (pdgp.trajectories): a full-speed sinusoid at the
+  highest harmonic of the default excitation (pdgp.physics.trajectories): a full-speed sinusoid at the
   excitation's highest frequency just reaches it, so the URDF's velocity and position limits, not
   an invented acceleration limit, set the excitation's amplitudes.
 * `inertia_margin_rule`: ε = λ_min/5 rounded to one significant figure, λ_min the smallest
