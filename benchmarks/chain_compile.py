@@ -63,8 +63,9 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
 
     import pdgp
-    from pdgp import _xla, gp, operators
+    from pdgp import _xla
     from pdgp.evaluation import evaluate
+    from pdgp.gp import exact as gp, operators
     from pdgp.kernels.base import make_kernel
 
     from gp import _load_train, _nll_inputs

@@ -20,7 +20,8 @@ if __name__ == "__main__":
     import numpy as np
 
     import pdgp
-    from pdgp import _xla, gp, operators
+    from pdgp import _xla
+    from pdgp.gp import exact as gp, operators
     from pdgp.kernels import LIPKernel
 
     from gp import _nll_inputs, _proc_status_mb  # benchmarks/gp.py, this script's directory

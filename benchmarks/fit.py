@@ -14,7 +14,7 @@ Phases (wall seconds; from the model's ``fit_info_``):
 
 * ``outside`` — the process start, imports and the test-set evaluation after the fit (measured
   by the parent: wall − the fit's total);
-* ``subset`` — informative subset selection (:mod:`pdgp.subset`);
+* ``subset`` — informative subset selection (:mod:`pdgp.gp.subset`);
 * ``init`` — the initial hyper-parameters (the LIP scale grid);
 * ``compile`` — the first NLL + gradient evaluation minus the median later one (XLA's compilation
   of that program, or a cache load);

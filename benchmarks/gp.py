@@ -206,7 +206,8 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
 
     import pdgp
-    from pdgp import _xla, gp, operators
+    from pdgp import _xla
+    from pdgp.gp import exact as gp, operators
     from pdgp.kernels import ChainLIPKernel, LIPKernel
 
     baseline_mb = _maxrss_mb()
@@ -282,7 +283,7 @@ def main(argv=None) -> int:
         idx = idx_even
         res["subset_s"] = None
     else:
-        from pdgp.subset import select_informative
+        from pdgp.gp.subset import select_informative
 
         t = time.perf_counter()
         idx = select_informative(train, 250)

@@ -89,7 +89,8 @@ def main(argv=None) -> int:
     import jax
     import jax.numpy as jnp
 
-    from pdgp import _xla, gp, operators
+    from pdgp import _xla
+    from pdgp.gp import exact as gp, operators
     from pdgp.kernels import LIPKernel
 
     from gp import (

@@ -14,7 +14,7 @@ default), in a fresh subprocess so that each peak-memory reading is its own:
 * peak memory: the subprocess's peak resident set size (``resource.getrusage(RUSAGE_SELF).ru_maxrss``,
   the Python/JAX runtime and XLA's compilation included) after everything above.
 
-"exact-250" is the exact model's NLL + gradient (``pdgp.gp.nll`` on ``operators.torque_gram``) and
+"exact-250" is the exact model's NLL + gradient (``pdgp.gp.exact.nll`` on ``operators.torque_gram``) and
 its α* = (K + Σ)⁻¹ y on 250 samples, measured the same way.
 
 Inputs are seeded random states of a 7-joint arm (q, q̇, q̈ uniform) with random torques: the cost
@@ -78,7 +78,7 @@ def worker(kind: str, N: int, M: int, repeats: int) -> dict:
     import numpy as np
 
     import pdgp  # noqa: F401  (float64)
-    from pdgp import gp, operators, sparse
+    from pdgp.gp import exact as gp, operators, sparse
     from pdgp.kernels import LIPKernel
 
     kern = LIPKernel(N_JOINTS)

@@ -10,7 +10,7 @@ written to the JSON as it finishes (a long run can be read while it goes on):
    inertia accuracy (eigenvalues of M⁻¹M̂, true M from the simulator's robot);
 2. sor: the sparse posterior on every training sample, inducing set = the exact model's subset,
    hyper-parameters borrowed from the exact fit (no training);
-3. vfe: hyper-parameters by ``pdgp.sparse.train_vfe`` (``--steps`` L-BFGS iterations on the bound,
+3. vfe: hyper-parameters by ``pdgp.gp.sparse.train_vfe`` (``--steps`` L-BFGS iterations on the bound,
    started from the exact fit's), then the sparse posterior; same metrics.
 """
 
@@ -47,8 +47,8 @@ def main(argv=None) -> int:
     import jax
     import jax.numpy as jnp
 
-    from pdgp import sparse
     from pdgp.data.dataset import load_dataset
+    from pdgp.gp import sparse
     from pdgp.kernels.point_features import features
     from pdgp.loader import load_model
     from pdgp.model import GPInverseDynamics

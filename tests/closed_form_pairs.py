@@ -4,13 +4,13 @@ two input sets (shared by the chain kernel's tests)."""
 import jax
 import jax.numpy as jnp
 
-from pdgp import operators as ops
+from pdgp.gp import operators as ops
 from pdgp.kernels import features
 
 
 def closed_forms_and_autodiff(k, theta, X1, X2):
     """(fast, slow) for every pair (X1[r], X2[s]), r-major: fast = the kernel's ``torque_block``,
-    ``kinetic_cov`` and ``inertia_cov``; slow = :func:`pdgp.operators.torque_block_autodiff`,
+    ``kinetic_cov`` and ``inertia_cov``; slow = :func:`pdgp.gp.operators.torque_block_autodiff`,
     ``kinetic_cov_autodiff`` and ``inertia_cov_autodiff`` of its ``lagrangian`` / ``kinetic``."""
     n = k.n_joints
     energy = lambda a, b, c, d: k.lagrangian(theta, a, b, c, d)  # noqa: E731

@@ -49,7 +49,6 @@ MODULES = {
     "pdgp.kernels.registry": 0,  # the kernel names, read by names.py and the CLI without importing JAX
     "pdgp.docs": 7,
     # not moved yet
-    "pdgp.gp": 2, "pdgp.objective": 2, "pdgp.posterior": 2, "pdgp.operators": 2, "pdgp.subset": 2, "pdgp.sparse": 2,
     "pdgp.model_io": 4, "pdgp.model": 4, "pdgp.greybox_cones": 4, "pdgp.greybox_lip": 4, "pdgp.greybox": 4,
     "pdgp.delan_net": 4, "pdgp.delan": 4, "pdgp.loader": 4,
     "pdgp.evaluation": 5, "pdgp.control": 5, "pdgp.report": 5, "pdgp.experiments": 5,
@@ -115,7 +114,7 @@ def import_graph() -> dict[str, dict[str, int]]:
                     module = ".".join(base + ([node.module] if node.module else []))
                 else:
                     module = node.module or ""
-                # `from pdgp import gp` imports the module pdgp.gp; `from pdgp.x import f`, pdgp.x
+                # `from pdgp.gp import exact` imports the module pdgp.gp.exact; `from pdgp.x import f`, pdgp.x
                 targets = [f"{module}.{a.name}" if f"{module}.{a.name}" in mods else module for a in node.names]
             for target in targets:
                 if target == "pdgp" or target.startswith("pdgp."):
@@ -165,11 +164,11 @@ GRAPH = import_graph()
 
 
 def test_the_graph_sees_the_imports_it_must():
-    """The parser finds known edges: module level, inside a function, relative and `from pdgp import m`."""
-    assert "pdgp.errors" in GRAPH["pdgp.gp"]  # module level
+    """The parser finds known edges: module level, inside a function, relative and `from pdgp.x import m`."""
+    assert "pdgp.errors" in GRAPH["pdgp.gp.exact"]  # module level
     assert "pdgp.model" in GRAPH["pdgp.cli"]  # inside a function (cli imports its commands lazily)
     assert "pdgp.constraints.api" in GRAPH["pdgp.constraints"]  # relative, from a package's __init__
-    assert "pdgp.operators" in GRAPH["pdgp.kernels.base"]  # `from pdgp import operators`
+    assert "pdgp.gp.operators" in GRAPH["pdgp.kernels.base"]  # `from pdgp.gp import operators`
     assert len(GRAPH) == len(modules()) > 40
 
 

@@ -1,4 +1,4 @@
-"""pdgp.objective (the fit's NLL + gradient, compiled once per shape) and pdgp.jax_cache."""
+"""pdgp.gp.objective (the fit's NLL + gradient, compiled once per shape) and pdgp.jax_cache."""
 
 from pathlib import Path
 
@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from pdgp import jax_cache, objective
+from pdgp import jax_cache
+from pdgp.gp import objective
 from pdgp.kernels.base import make_kernel
 
 N_JOINTS = 2
@@ -23,7 +24,7 @@ def _data(seed):
 
 def _dense_nll(kern, full, X, Y):
     """The textbook NLL, ½ yᵀA⁻¹y + ½ log|A| + P/2 log 2π, by slogdet and solve (autodiff-able)."""
-    from pdgp.gp import NLL_JITTER
+    from pdgp.gp.exact import NLL_JITTER
 
     n = kern.n_joints
     K = kern.gram(full[:-n], X)

@@ -6,9 +6,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from pdgp import GPInverseDynamics, operators
+from pdgp import GPInverseDynamics
 from pdgp.data.dataset import Dataset
 from pdgp.errors import PdgpError
+from pdgp.gp import operators
 from pdgp.kernels import LIPKernel
 from pdgp.kernels.friction import (
     VS_FLOOR,

@@ -6,10 +6,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from pdgp import GPInverseDynamics, load_model, names, operators
+from pdgp import GPInverseDynamics, load_model, names
 from pdgp.cli import main
 from pdgp.data.dataset import Dataset, save_dataset
 from pdgp.errors import PdgpError
+from pdgp.gp import operators
 from pdgp.kernels import LIPKernel
 from pdgp.kernels.base import SumKernel
 from pdgp.kernels.friction import FrictionKernel, friction_torque

@@ -7,8 +7,8 @@ import pytest
 import scipy.stats
 
 import pdgp
-from pdgp import gp
 from pdgp.errors import PdgpError
+from pdgp.gp import exact as gp
 from pdgp.kernels import RBFKernel
 
 from twolink import make_dataset

@@ -21,8 +21,8 @@ def train():
 
 
 def test_defect2_lip_chain_subset_kernel_fits_and_bad_names_are_refused(train):
+    from pdgp.gp.subset import select_informative
     from pdgp.kernels import ChainLIPKernel
-    from pdgp.subset import select_informative
 
     model = GPInverseDynamics("lip", subset_kernel="lip-chain", n_steps=0, progress=False).fit(train, subset=12)
     # the subset is the chain kernel's, at its documented θ₀ = 0

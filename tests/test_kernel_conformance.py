@@ -12,12 +12,13 @@ import numpy as np
 import pytest
 
 import pdgp  # noqa: F401  (float64)
-from pdgp import GPInverseDynamics, load_model, operators as ops
+from pdgp import GPInverseDynamics, load_model
 from pdgp.constraints import constrain
 from pdgp.errors import PdgpError
+from pdgp.gp import operators as ops
+from pdgp.gp.posterior import Posterior
 from pdgp.kernels import EnergyKernel, LIPKernel, RBFEnergyKernel, SumKernel, TorqueTerm, registry
 from pdgp.kernels.base import make_kernel
-from pdgp.posterior import Posterior
 
 from twolink import TwoLinkArm, make_dataset, sample_states
 

@@ -15,8 +15,8 @@ import pytest
 
 from pdgp import GPInverseDynamics
 from pdgp.data.dataset import Dataset
+from pdgp.gp.subset import informative_subset, select_informative
 from pdgp.kernels import Kernel, registry
-from pdgp.subset import informative_subset, select_informative
 
 from twolink import make_dataset
 

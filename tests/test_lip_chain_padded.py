@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import pdgp  # noqa: F401  (float64)
-from pdgp import operators as ops
+from pdgp.gp import operators as ops
 from pdgp.kernels import ChainLIPKernel, features
 
 from closed_form_pairs import closed_forms_and_autodiff

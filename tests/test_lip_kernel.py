@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 import pdgp  # noqa: F401  (float64)
-from pdgp import operators as ops
+from pdgp.gp import operators as ops
 from pdgp.kernels import LIPKernel, features
 
 REF = Path(__file__).resolve().parents[2] / "shared" / "reference" / "lip_panda_reference.npz"

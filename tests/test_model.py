@@ -307,7 +307,7 @@ def test_dead_kinetic_term_is_detected_and_revived(lip):
     it, restarts it from the grid and keeps the restart because the NLL drops."""
     import jax.numpy as jnp
 
-    from pdgp import gp, operators
+    from pdgp.gp import exact as gp, operators
     from pdgp.kernels import LIPKernel
     from pdgp.kernels.lip_init import lip_revive_dead_terms, lip_term_variances
 

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 import pdgp  # noqa: F401
-from pdgp import operators as ops
+from pdgp.gp import operators as ops
 from pdgp.kernels import LIPKernel, RBFEnergyKernel
 
 from random_posterior import random_posterior
@@ -81,7 +81,8 @@ def test_gram_chunking_and_symmetric_tiling_agree(lip3):
 def test_pdgp_compile_options_keep_the_gram_and_its_gradient(lip3):
     """pdgp compiles with XLA's loop emitters (pdgp/_xla.py, for the compile memory); the training
     Gram, the NLL and its gradient agree with XLA's default code generation to rounding."""
-    from pdgp import _xla, gp
+    from pdgp import _xla
+    from pdgp.gp import exact as gp
 
     n, k, theta, X, _ = lip3
     y = jnp.asarray(np.random.default_rng(7).standard_normal(n * 12))

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from pdgp import gp
+from pdgp.gp import exact as gp
 
 COMPILE_SECONDS = 0.6
 

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from pdgp import gp, operators
+from pdgp.gp import exact as gp, operators
 from pdgp.kernels import LIPKernel
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -50,9 +50,9 @@ def _subset_key(dataset, m):
 
 @contextlib.contextmanager
 def _subsets(record_only: bool):
-    """`pdgp.subset.select_informative(dataset, m)` that records its results in _SUBSETS and,
+    """`pdgp.gp.subset.select_informative(dataset, m)` that records its results in _SUBSETS and,
     unless ``record_only``, returns a recorded one (a copy) instead of recomputing it."""
-    import pdgp.subset as subset
+    import pdgp.gp.subset as subset
 
     real = subset.select_informative
 
@@ -438,9 +438,9 @@ def test_without_physics_the_run_has_no_greybox(runs):
 
 
 def test_greybox_fit_gets_the_subset_the_friction_and_a_given_prior(known_subsets, monkeypatch, tmp_path):
+    import pdgp.gp.subset as subset
     import pdgp.greybox as greybox
     import pdgp.model as model
-    import pdgp.subset as subset
     from pdgp.physics.robot import robot_urdf_path
 
     seen = {}

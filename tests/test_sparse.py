@@ -1,8 +1,8 @@
 """Sparse (inducing-point) model: posterior, variational bound, chunking, constraints; inertia accuracy.
 
-References are independent of the streamed code: the exact GP of `pdgp.gp` on the dense Gram of
-`pdgp.operators.torque_gram`, SciPy's Gaussian log-density on dense Q_XX + Σ, finite
-differences, and LMIs checked on M̂ from `pdgp.operators.posterior_inertia`."""
+References are independent of the streamed code: the exact GP of `pdgp.gp.exact` on the dense Gram of
+`pdgp.gp.operators.torque_gram`, SciPy's Gaussian log-density on dense Q_XX + Σ, finite
+differences, and LMIs checked on M̂ from `pdgp.gp.operators.posterior_inertia`."""
 
 import functools
 
@@ -14,11 +14,11 @@ import scipy.linalg
 import scipy.stats
 
 import pdgp  # noqa: F401  (float64)
-from pdgp import gp, operators, sparse
 from pdgp.constraints import solve_sdp
 from pdgp.constraints.sparse import SPARSE_OBJECTIVE, exact_form, sparse_problem_from_posterior
 from pdgp.errors import PdgpError
 from pdgp.evaluation import inertia_accuracy
+from pdgp.gp import exact as gp, operators, sparse
 from pdgp.kernels import LIPKernel, RBFKernel
 
 from twolink import TwoLinkArm, make_dataset

@@ -31,8 +31,8 @@ def sparse(data):
 
 def _dense_w(model, data):
     """w = (K_ZZ + K_ZX Σ⁻¹ K_XZ)⁻¹ K_ZX Σ⁻¹ y with the whole K_XZ formed (no streaming); K_ZZ
-    carries the model's relative jitter (pdgp.sparse.SPARSE_JITTER on every diagonal entry)."""
-    from pdgp import sparse as sp
+    carries the model's relative jitter (pdgp.gp.sparse.SPARSE_JITTER on every diagonal entry)."""
+    from pdgp.gp import sparse as sp
 
     n = model.n_joints
     theta = model.params_[:-n]
@@ -49,8 +49,8 @@ def _dense_w(model, data):
 
 
 def test_sparse_with_all_samples_inducing_equals_the_exact_fit(data):
-    from pdgp import gp
-    from pdgp.posterior import Posterior
+    from pdgp.gp import exact as gp
+    from pdgp.gp.posterior import Posterior
 
     train, test = data
     sp0 = GPInverseDynamics("lip", n_steps=2, sparse=True, sparse_steps=0, progress=False).fit(train, subset="all")
@@ -63,7 +63,7 @@ def test_sparse_with_all_samples_inducing_equals_the_exact_fit(data):
     tau_e, tau_s = exact.predict(test.q, test.qd, test.qdd), sp0.predict(test.q, test.qd, test.qdd)
     np.testing.assert_allclose(tau_s, tau_e, rtol=0, atol=1e-6 * np.abs(tau_e).max())
     M_e = exact.inertia(test.q)
-    # (the model's K_ZZ jitter, pdgp.sparse.SPARSE_JITTER, moves M̂ slightly)
+    # (the model's K_ZZ jitter, pdgp.gp.sparse.SPARSE_JITTER, moves M̂ slightly)
     np.testing.assert_allclose(sp0.inertia(test.q), M_e, rtol=0, atol=1e-4 * np.abs(M_e).max())
     # sparse_steps=0 keeps the hyper-parameters of the exact fit on the subset
     ref = GPInverseDynamics("lip", n_steps=0, progress=False)

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 import pdgp  # noqa: F401
-from pdgp import operators as ops
 from pdgp.errors import PdgpError
+from pdgp.gp import operators as ops
+from pdgp.gp.subset import informative_subset, select_informative
 from pdgp.kernels import LIPKernel, RBFKernel, lip as lip_module
-from pdgp.subset import informative_subset, select_informative
 
 from twolink import make_dataset
 

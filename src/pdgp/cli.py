@@ -666,7 +666,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "per-joint viscous + smooth-Coulomb term beside its networks")
     p.add_argument("--sparse", action="store_true",
                    help="inducing-point model: the --subset samples are the inducing set, every training sample "
-                        "is in the likelihood (pdgp.sparse, docs/sparse.md)")
+                        "is in the likelihood (pdgp.gp.sparse, docs/sparse.md)")
     p.add_argument("--sparse-steps", type=_nonnegative_int, default=None,
                    help="with --sparse: L-BFGS steps on the variational bound after the exact fit on the inducing "
                         f"set (default {names.DEFAULT_SPARSE_STEPS}; 0 keeps the exact fit's hyper-parameters)")

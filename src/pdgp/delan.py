@@ -53,8 +53,8 @@ import numpy as np
 
 from pdgp import delan_net as net, names
 from pdgp.errors import PdgpError
+from pdgp.gp.posterior import as_states, same_rows
 from pdgp.model_io import DELAN_FORMAT_NAME, read_archive
-from pdgp.posterior import as_states, same_rows
 
 FORMAT_NAME = DELAN_FORMAT_NAME
 #: the version :func:`save_delan` writes

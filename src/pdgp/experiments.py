@@ -328,11 +328,11 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
     from pdgp.control import ControlConfig
     from pdgp.data.dataset import load_dataset, write_json_atomically
     from pdgp.evaluation import evaluate, holdout_noise_std
+    from pdgp.gp.subset import select_informative
     from pdgp.model import GPInverseDynamics
     from pdgp.physics.robot import load_robot
     from pdgp.physics.trajectories import simulate_datasets
     from pdgp.report import write_report
-    from pdgp.subset import select_informative
 
     robot = load_robot(config.robot, friction=config.robot_friction)  # an unknown name fails before anything is written
     if config.kernel not in ENERGY_KERNELS:

@@ -470,7 +470,7 @@ class GreyBoxInverseDynamics:
         """Fit to a :class:`~pdgp.data.dataset.Dataset` (targets ``tau``).
 
         ``subset``: an int m (m evenly spaced samples if m < len(dataset), else all), "all", or an
-        index array (e.g. :func:`pdgp.subset.select_informative`). Returns self."""
+        index array (e.g. :func:`pdgp.gp.subset.select_informative`). Returns self."""
         opts = self._validated()
         rb = self._rigid_body()
         n = rb.n_joints

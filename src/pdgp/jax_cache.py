@@ -2,7 +2,7 @@
 
 Compiling a LIP model's NLL + gradient takes tens of seconds on a small machine, as long as
 dozens of its evaluations. The compiled programs of a fit take the data as arguments
-(:mod:`pdgp.objective`), so a later fit of the same kernel and subset size — in any process —
+(:mod:`pdgp.gp.objective`), so a later fit of the same kernel and subset size — in any process —
 finds its programs in the cache instead of compiling them again.
 
 The CLI calls :func:`enable` (importing :mod:`pdgp` does not: a library does not write into its

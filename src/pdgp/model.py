@@ -25,7 +25,7 @@ Three registered kernels (:mod:`pdgp.kernels.registry`):
 
 Multi-output layout: joint-major, y[j*m + a] = τ_j of training sample a; α the same (P = n·m).
 
-Training (``fit``): choose the informative subset (:mod:`pdgp.subset`) if ``subset`` is an int
+Training (``fit``): choose the informative subset (:mod:`pdgp.gp.subset`) if ``subset`` is an int
 smaller than the dataset, then minimise the negative log marginal likelihood on it
 (``optimizer="lbfgs"``, full batch, default ``n_steps=200`` iterations — on a 250-sample subset this
 beat Adam mini-batches in accuracy per second; ``optimizer="adam"`` gives the authors' recipe,
@@ -36,7 +36,7 @@ terms the optimisation switched off are restarted and the optimisation continued
 
 File format (``save`` / :func:`load_gp_model`): see :mod:`pdgp.model_io`; :func:`pdgp.load_model`
 (:mod:`pdgp.loader`) reads every model kind. The fitted GP itself is an
-immutable :class:`pdgp.posterior.Posterior` (``posterior_``); the estimator forwards every
+immutable :class:`pdgp.gp.posterior.Posterior` (``posterior_``); the estimator forwards every
 prediction to it. Any :class:`pdgp.kernels.Kernel` object (e.g. ``RBFEnergyKernel(n)``, your own
 :class:`~pdgp.kernels.EnergyKernel` subclass, or ``LIPKernel(n) + term``, see
 :class:`~pdgp.kernels.SumKernel`) can stand in for a kernel name.
@@ -54,13 +54,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pdgp import _xla, gp, names, objective
+from pdgp import _xla, names
 from pdgp.errors import PdgpError
+from pdgp.gp import exact as gp, objective
+from pdgp.gp.posterior import Posterior
 from pdgp.kernels import registry
 from pdgp.kernels.base import Kernel, SumKernel, make_kernel
 from pdgp.kernels.lip_init import LIP_REVIVE_ROUNDS
 from pdgp.model_io import checksum, decode_gp_archive, join_header_arrays, read_archive, save_model
-from pdgp.posterior import Posterior
 
 
 def _check_dataset(dataset):
@@ -129,7 +130,7 @@ class GPInverseDynamics:
     seed : seed of every random draw (Adam batches); the subset choice is deterministic
     progress : show a tqdm progress bar during training
     subset_kernel : registered kernel name driving the informative subset ("lip" by default,
-        see :func:`pdgp.subset.select_informative`)
+        see :func:`pdgp.gp.subset.select_informative`)
     noise_std : None (default: learn one noise std per joint by marginal likelihood), "shared"
         (learn one noise std for all joints), or a known
         torque-noise standard deviation in N·m — a positive number or one per joint — which is
@@ -146,7 +147,7 @@ class GPInverseDynamics:
         The floor bounds the condition near m·n / NOISE_FLOOR_RATIO² ≈ 1e11 and costs nothing in
         accuracy on the Panda (test nMSE unchanged to 3 digits with σ ≥ 1e-3 N·m).
     sparse : False (default: the exact GP on the subset) or True: an inducing-point model
-        (:mod:`pdgp.sparse`, docs/sparse.md) whose inducing set Z is the ``subset`` samples and
+        (:mod:`pdgp.gp.sparse`, docs/sparse.md) whose inducing set Z is the ``subset`` samples and
         whose likelihood has EVERY training sample: w = (K_ZZ + K_ZX Σ⁻¹ K_XZ)⁻¹ K_ZX Σ⁻¹ y, and
         the posterior is ``Posterior(kernel, θ, Z, w, log σ)``, so predict / dynamics / maps /
         energies / friction are the exact model's with (Z, w) for (X, α). Hyper-parameters: the
@@ -167,7 +168,7 @@ class GPInverseDynamics:
 
     Settings are stored as given (``get_params()``), validated in ``__init__`` and again in
     ``fit``. Fitted attributes (trailing underscore): ``posterior_`` (the immutable fitted GP,
-    :class:`pdgp.posterior.Posterior`), ``kernel_`` (the kernel object), ``X_train_``, ``y_train_``, ``params_``,
+    :class:`pdgp.gp.posterior.Posterior`), ``kernel_`` (the kernel object), ``X_train_``, ``y_train_``, ``params_``,
     ``alpha_``, ``alpha_unconstrained_``, ``subset_index_``, ``nll_trace_``, ``constraints_``,
     ``fit_info_``, ``q_lower_``, ``q_upper_``, ``constraint_cache_`` (a dict that
     :func:`pdgp.constraints.constrain` fills with what depends only on K and the noise -- the
@@ -354,7 +355,7 @@ class GPInverseDynamics:
             if subset < 1:
                 raise PdgpError(f"subset must be a positive integer, got {subset}")
             if subset < N:
-                from pdgp.subset import select_informative
+                from pdgp.gp.subset import select_informative
 
                 return select_informative(X_all, int(subset), kernel=self.subset_kernel, tau=tau)
             return np.arange(N)
@@ -461,11 +462,11 @@ class GPInverseDynamics:
 
     def _sparse_train(self, kern, expand, free, X_all, Y_all, Z, n_free_noise, floor):
         """Continue from the exact fit's free parameters by ``sparse_steps`` L-BFGS steps on the
-        VFE bound over every sample (:func:`pdgp.sparse.vfe_bound`; the noise settings act
+        VFE bound over every sample (:func:`pdgp.gp.sparse.vfe_bound`; the noise settings act
         through ``expand``, as in the exact fit). The last ``n_free_noise`` free entries (learned
-        log σ under the floor) start at :func:`pdgp.sparse.noise_start`, off the floor's flat
+        log σ under the floor) start at :func:`pdgp.gp.sparse.noise_start`, off the floor's flat
         part. Returns (free parameters, info dict)."""
-        from pdgp import sparse as sp
+        from pdgp.gp import sparse as sp
 
         n = kern.n_joints
         free = np.asarray(free, dtype=np.float64).copy()
@@ -477,7 +478,7 @@ class GPInverseDynamics:
             full = expand(p)
             return sp.vfe_bound(kern, full[:-n], jnp.exp(2.0 * full[-n:]), Xa, Ya, Zj)
 
-        # plain jax.jit, as pdgp.sparse.train_vfe: on an ill-conditioned K_ZZ the loop emitters of
+        # plain jax.jit, as pdgp.gp.sparse.train_vfe: on an ill-conditioned K_ZZ the loop emitters of
         # pdgp._xla were seen to turn the bound into NaN where XLA's defaults give a finite value
         vg = jax.jit(jax.value_and_grad(bound))
         start = float(vg(jnp.asarray(free))[0])
@@ -503,7 +504,7 @@ class GPInverseDynamics:
         = RᵀR, b = Rᵀr, ρ² = yᵀΣ⁻¹y − bᵀH⁻¹b, the unconstrained w, and :func:`pdgp.constraints.sparse.exact_form`'s (K, ỹ, d) (lazily)."""
         cache = self._cache
         if "sparse" not in cache:
-            from pdgp import sparse as sp
+            from pdgp.gp import sparse as sp
 
             n = self.n_joints
             theta = jnp.asarray(self.params_[:-n])
@@ -656,7 +657,7 @@ class GPInverseDynamics:
         return self.posterior_.potential_energy(q)
 
     def extra_torque(self, q, qd, names=None) -> np.ndarray:
-        """The additive torque terms' part of τ̂ (see :meth:`pdgp.posterior.Posterior.extra_torque`)."""
+        """The additive torque terms' part of τ̂ (see :meth:`pdgp.gp.posterior.Posterior.extra_torque`)."""
         self._require_fit()
         return self.posterior_.extra_torque(q, qd, names)
 
@@ -702,7 +703,7 @@ class _NoiseSetting:
 
     The parameters keep log σ_j as the last n entries. The optimiser sees only the free ones;
     :meth:`expand` maps them back to the full vector (fixed σ appended, or one shared σ repeated
-    per joint); a learned σ is floored, log σ = ½ log(floor² + exp(2p)) (pdgp.objective, where the
+    per joint); a learned σ is floored, log σ = ½ log(floor² + exp(2p)) (pdgp.gp.objective, where the
     compiled NLL takes the data and the noise as arguments)."""
 
     def __init__(self, kind: str, floor: float, fixed_arg: np.ndarray, n: int):

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pdgp.kernels.registry import ENERGY_KERNELS, KERNELS  # noqa: F401  (re-exported)
 
-#: hyper-parameter optimisers of :class:`pdgp.model.GPInverseDynamics` (pdgp.gp.train's methods)
+#: hyper-parameter optimisers of :class:`pdgp.model.GPInverseDynamics` (pdgp.gp.exact.train's methods)
 OPTIMIZERS = ("lbfgs", "adam")
 #: the default optimiser, and its default step count per optimiser (L-BFGS iterations, Adam epochs)
 DEFAULT_OPTIMIZER = "lbfgs"

@@ -1,6 +1,6 @@
 """The constrained ERM of a sparse (inducing-point) model as a `Problem` the SDP solves unchanged.
 
-The sparse objective over the inducing coefficients w (P,) (see :mod:`pdgp.sparse`) is
+The sparse objective over the inducing coefficients w (P,) (see :mod:`pdgp.gp.sparse`) is
 
     J_s(w) = (y − K_XZ w)ᵀ Σ⁻¹ (y − K_XZ w) + wᵀ K_ZZ w = wᵀ H w − 2 bᵀw + c = ‖R w − r‖² + ρ²,
     H = K_ZZ + K_ZX Σ⁻¹ K_XZ = RᵀR,  b = K_ZX Σ⁻¹ y = Rᵀr,  c = yᵀ Σ⁻¹ y = ‖r‖² + ρ²,
@@ -89,7 +89,7 @@ def exact_form(root, root_rhs, residual):
 
 def sparse_problem(root, root_rhs, residual, maps, margin: float = DEFAULT_MARGIN, w_star=None) -> Problem:
     """The sparse constrained problem as a `Problem` (module docstring), from the square root of
-    :class:`pdgp.sparse.SparsePosterior` (``stats.R``, ``stats.r``, ``stats.rho2``): ``maps``
+    :class:`pdgp.gp.sparse.SparsePosterior` (``stats.R``, ``stats.r``, ``stats.rho2``): ``maps``
     (N_c, n, n, P) the M̂ maps on Z, ``w_star`` the unconstrained w (default H⁺b). Solve with
     `solve_sdp` / `solve_adaptive`; ``problem.with_maps`` keeps the form and its whitening."""
     K, y_tilde, d, w_default = exact_form(root, root_rhs, residual)
@@ -98,7 +98,7 @@ def sparse_problem(root, root_rhs, residual, maps, margin: float = DEFAULT_MARGI
 
 
 def sparse_problem_from_posterior(post, maps, margin: float = DEFAULT_MARGIN) -> Problem:
-    """:func:`sparse_problem` of a :class:`pdgp.sparse.SparsePosterior` (its w as w*)."""
+    """:func:`sparse_problem` of a :class:`pdgp.gp.sparse.SparsePosterior` (its w as w*)."""
     st = post.stats
     return sparse_problem(np.asarray(st.R), np.asarray(st.r), float(st.rho2), maps, margin,
                           w_star=np.asarray(post.w))

@@ -1,7 +1,7 @@
 """Kernels: the torque-kernel protocol (:mod:`pdgp.kernels.base`) and its implementations.
 
 Energy kernels (``LIPKernel``, ``ChainLIPKernel``, ``RBFEnergyKernel``, or your own
-:class:`EnergyKernel` subclass) are priors on the Lagrangian L = T − V; :mod:`pdgp.operators`
+:class:`EnergyKernel` subclass) are priors on the Lagrangian L = T − V; :mod:`pdgp.gp.operators`
 turns them into torque kernels and physical quantities. ``RBFKernel`` is the paper's per-joint
 torque baseline. ``SumKernel`` adds torque-only terms (e.g. friction) to any kernel. Names are
 registered in :mod:`pdgp.kernels.registry`. Attributes are imported on first use, so importing

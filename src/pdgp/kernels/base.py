@@ -14,7 +14,7 @@ inspection (τ̂ is affine in q̈): M̂ column j = τ̂(q, 0, e_j) − τ̂(q, 0
 :class:`EnergyKernel` — a scalar kernel k_L on pairs (q, q̇), (q', q̇') that is a prior on the
 Lagrangian L = T − V; a subclass defines ``n_params`` and ``lagrangian(θ, q1, qd1, q2, qd2)``
 (or ``kinetic`` and ``potential``, for the energy split T̂, V̂). Everything else follows through
-:mod:`pdgp.operators`: the torque kernel K_jl = G_j G'_l k_L, and the read-outs through the
+:mod:`pdgp.gp.operators`: the torque kernel K_jl = G_j G'_l k_L, and the read-outs through the
 posterior Lagrangian L̂(q, q̇) = Σ_b Cov(L(q, q̇), τ(x_b)) α_b:
 
     M̂(q) = ∂²L̂/∂q̇²(q, 0) (symmetric),  ĝ(q) = −∂L̂/∂q(q, 0),  ĉ(q, q̇) = (G L̂)(q, q̇, 0) − ĝ(q)
@@ -22,7 +22,7 @@ posterior Lagrangian L̂(q, q̇) = Σ_b Cov(L(q, q̇), τ(x_b)) α_b:
 (with ``kinetic`` / ``potential``: M̂ = ∂²T̂/∂q̇², ĝ = ∇V̂, ĉ = G T̂ at q̈ = 0). Kernels that know
 their structure override with closed forms: :class:`~pdgp.kernels.LIPKernel` provides
 ``torque_block``, ``kinetic_cov``, ``potential_cov``, ``inertia_cov``, ``dynamics_constants``
-and ``posterior_dynamics``, which :mod:`pdgp.operators` and the defaults here use when present.
+and ``posterior_dynamics``, which :mod:`pdgp.gp.operators` and the defaults here use when present.
 
 :class:`TorqueTerm` and :class:`SumKernel` — an additive torque-only prior f(x) independent of the
 Lagrangian one, τ = G L + f: its Gram adds to the torque Gram, its hyper-parameters are learned
@@ -38,8 +38,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pdgp import _xla, gp, operators
+from pdgp import _xla
 from pdgp.errors import PdgpError
+from pdgp.gp import exact as gp, operators
 from pdgp.kernels import registry
 from pdgp.kernels.point_features import features
 
@@ -107,16 +108,16 @@ class Kernel:
 
     def cross_gram(self, theta, X1, X2):
         """K(X1, X2) (n·N1, n·N2), joint-major, no noise, in one piece: the training × inducing
-        blocks of the sparse model (:mod:`pdgp.sparse`, which chunks X1). Default :meth:`gram`."""
+        blocks of the sparse model (:mod:`pdgp.gp.sparse`, which chunks X1). Default :meth:`gram`."""
         return self.gram(theta, X1, X2)
 
     def inducing_gram(self, theta, Z):
         """K(Z, Z) (P, P) of the sparse model's inducing set, exactly symmetric; default :meth:`gram`
-        (:func:`pdgp.operators.torque_gram`'s training Gram is exactly symmetric by construction)."""
+        (:func:`pdgp.gp.operators.torque_gram`'s training Gram is exactly symmetric by construction)."""
         return self.gram(theta, Z)
 
     def torque_blocks(self, theta):
-        """(diag, cross) for the informative-subset selection (:mod:`pdgp.subset`): diag(X) the
+        """(diag, cross) for the informative-subset selection (:mod:`pdgp.gp.subset`): diag(X) the
         prior blocks K(x_a, x_a) (N, n, n), cross(X, x) the blocks K(x_b, x) (N, n, n). Default:
         single-point Grams of :meth:`gram`."""
         n = self.n_joints
@@ -242,7 +243,7 @@ class EnergyKernel(Kernel):
         return jax.vmap(lambda x: jnp.diagonal(block(x, x)))(Xs)
 
     def torque_blocks(self, theta):
-        """One pair at a time through :func:`pdgp.operators.pair_block_fn` (autodiff of the energy)."""
+        """One pair at a time through :func:`pdgp.gp.operators.pair_block_fn` (autodiff of the energy)."""
         block = operators.pair_block_fn(self, theta)
 
         def cross(X, x):

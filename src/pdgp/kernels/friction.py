@@ -50,8 +50,9 @@ from typing import ClassVar, NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from pdgp import _xla, gp
+from pdgp import _xla
 from pdgp.errors import PdgpError
+from pdgp.gp import exact as gp
 from pdgp.kernels.base import TorqueTerm
 from pdgp.kernels.lip_init import LIP_INIT_SAMPLES
 
@@ -249,7 +250,7 @@ class FrictionKernel(TorqueTerm):
 
     def maps(self, params, Xs, X):
         """Linear maps of the friction read-out: f̂(Xs[r]) = A[r] @ α, A (Q, n, P) (as
-        :func:`pdgp.operators.torque_maps`, joint-major in P)."""
+        :func:`pdgp.gp.operators.torque_maps`, joint-major in P)."""
         K = self.gram(params, Xs, X)
         n, Q = self.n_joints, jnp.asarray(Xs).shape[0]
         return jnp.transpose(K.reshape(n, Q, -1), (1, 0, 2))

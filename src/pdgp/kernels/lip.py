@@ -19,7 +19,7 @@ shared/reference/README.md:
 Two ways to evaluate the same mathematics live here:
 
 * ``kinetic`` / ``potential`` / ``lagrangian``: the scalar energy kernels on ONE pair of points.
-  :mod:`pdgp.operators` differentiates them with JAX to get every physical quantity; that
+  :mod:`pdgp.gp.operators` differentiates them with JAX to get every physical quantity; that
   generic route is what any new energy kernel gets for free, and it is the reference the tests
   check the fast route against.
 * ``torque_block`` / ``kinetic_cov`` / ``potential_cov`` / ``inertia_cov``: the same operators
@@ -38,8 +38,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pdgp import operators
 from pdgp.errors import PdgpError
+from pdgp.gp import operators
 from pdgp.kernels.base import EnergyKernel
 from pdgp.kernels.lip_init import lip_init_params, lip_revive_dead_terms
 from pdgp.kernels.point_features import Features, features, pair_features
@@ -121,7 +121,7 @@ class LIPKernel(EnergyKernel):
     Methods are pure functions of (θ, one pair of points) and can be ``vmap``-ped and ``jit``-ed.
     The closed forms below (``torque_block``, ``kinetic_cov``, ``potential_cov``,
     ``inertia_cov``, ``dynamics_constants``, ``posterior_dynamics``) replace the autodiff route
-    of :class:`~pdgp.kernels.base.EnergyKernel` wherever :mod:`pdgp.operators` finds them.
+    of :class:`~pdgp.kernels.base.EnergyKernel` wherever :mod:`pdgp.gp.operators` finds them.
     """
 
     n_joints: int
@@ -727,7 +727,7 @@ class ChainLIPKernel(LIPKernel):
 
     def posterior_dynamics(self, theta, q, qd, pre):
         """(M̂(q), ĉ(q, q̇), ĝ(q)) for one state: M̂ from :meth:`posterior_inertia`, ĝ = ∇V̂ and
-        ĉ = G T̂ at q̈ = 0 (:func:`pdgp.operators.lagrange`) on the posterior energies
+        ĉ = G T̂ at q̈ = 0 (:func:`pdgp.gp.operators.lagrange`) on the posterior energies
         T̂ = Σ Cov(T, τ_b) α_b and V̂ likewise, taken from the closed forms :meth:`kinetic_cov` and
         :meth:`potential_cov`: one reverse and one forward pass over O(n² m) arrays, where a
         torque block against the training set would be O(n³ m)."""

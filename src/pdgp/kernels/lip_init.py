@@ -12,7 +12,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pdgp import _xla, gp, operators
+from pdgp import _xla
+from pdgp.gp import exact as gp, operators
 
 #: initial noise variance of joint j as a fraction of the training torque variance var(τ_j)
 LIP_NOISE_INIT_FRACTION = 1e-2

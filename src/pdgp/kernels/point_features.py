@@ -1,6 +1,6 @@
 """Per-point features of inputs X = [q, q̇, q̈]: the arrays the closed-form kernel formulas consume.
 
-The lowest piece of the kernel machinery: :mod:`pdgp.operators` (the generic Lagrange-operator
+The lowest piece of the kernel machinery: :mod:`pdgp.gp.operators` (the generic Lagrange-operator
 machinery) and the kernels (:mod:`pdgp.kernels.base`, :mod:`pdgp.kernels.lip`) both read it, so it
 imports nothing of pdgp.
 """

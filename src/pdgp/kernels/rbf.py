@@ -11,7 +11,7 @@ Two uses:
 * :class:`RBFKernel` — the single-output baseline of the paper (eq. 9): one independent GP per
   joint on the raw 3n inputs, each with its own lengthscales, signal variance and noise.
 * :class:`RBFEnergyKernel` — an RBF prior on the Lagrangian L(q, q̇) (no structure), a scalar
-  energy kernel of one pair: :mod:`pdgp.operators` turns it into a multi-output torque kernel and
+  energy kernel of one pair: :mod:`pdgp.gp.operators` turns it into a multi-output torque kernel and
   gives it M̂, ĉ, ĝ and energies for free. It is there to show that the operator route is
   kernel-agnostic (and is used by the tests); it is not the paper's baseline.
 """
@@ -136,7 +136,7 @@ class RBFKernel(Kernel):
 
     def nll(self, theta, log_noise, X, Y):
         """Σ_j of each joint's own GP marginal likelihood (independent GPs)."""
-        from pdgp import gp
+        from pdgp.gp import exact as gp
 
         Ks = jax.vmap(lambda j: self.gram_joint(theta, j, X, X))(jnp.arange(self.n_joints))
         return jnp.sum(jax.vmap(gp.nll)(Ks, Y.T, jnp.exp(2.0 * log_noise)))

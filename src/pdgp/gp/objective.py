@@ -50,7 +50,7 @@ def expand(kind: str, has_floor: bool, n: int, p, floor, fixed_log_noise, xp=jnp
 
 def nll(kernel, kind: str, has_floor: bool, p, X, Y, floor, fixed_log_noise):
     """Negative log marginal likelihood of torques Y (m, n) at X (m, 3n) at free parameters p
-    (traceable: :func:`pdgp.gp.nll` on the kernel's Gram; Adam's mini-batches use it)."""
+    (traceable: :func:`pdgp.gp.exact.nll` on the kernel's Gram; Adam's mini-batches use it)."""
     n = kernel.n_joints
     full = expand(kind, has_floor, n, p, floor, fixed_log_noise)
     return kernel.nll(full[:-n], full[-n:], X, Y)
@@ -62,7 +62,7 @@ def nll(kernel, kind: str, has_floor: bool, p, X, Y, floor, fixed_log_noise):
 #   A = K + diag(σ²) + jitter, L = chol(A), α = A⁻¹y, NLL (LAPACK dpotrf on the host)
 #   W = ½ (A⁻¹ − ααᵀ) with A⁻¹ from L (LAPACK dpotri)  = ∂NLL/∂K, ∂NLL/∂σ² = diag W
 #   ∂NLL/∂θ = vjp(gram)(W)                                (compiled)
-# and the chain rule through `expand`. The same formulas as pdgp.gp.nll's custom VJP, but no host
+# and the chain rule through `expand`. The same formulas as pdgp.gp.exact.nll's custom VJP, but no host
 # callback inside a compiled program: JAX's persistent cache does not store programs with host
 # callbacks, and the NLL + gradient is the one that takes longest to compile.
 
@@ -91,11 +91,11 @@ def _expand_pullback(kind, has_floor, n, p, floor, fixed_log_noise, g_full):
 
 def _host_nll(K, y, noise, grad: bool):
     """(NLL, W = ∂NLL/∂K or None) of A = K + diag(noise) + jitter by LAPACK; (nan, None) when A
-    does not factor. The jitter is :data:`pdgp.gp.NLL_JITTER` × mean diagonal, as in pdgp.gp.nll
+    does not factor. The jitter is :data:`pdgp.gp.exact.NLL_JITTER` × mean diagonal, as in pdgp.gp.exact.nll
     (a constant for the gradient)."""
     import scipy.linalg
 
-    from pdgp.gp import NLL_JITTER
+    from pdgp.gp.exact import NLL_JITTER
 
     A = np.array(K, dtype=np.float64)  # C order; A symmetric, so A.T (Fortran order) is A for LAPACK
     P = A.shape[0]
@@ -129,7 +129,7 @@ def value_and_grad(kernel, kind: str, has_floor: bool, p, X, Y, floor, fixed_log
     """(NLL, ∂NLL/∂p (numpy)) of :func:`nll`: the same value and gradient as
     ``jax.value_and_grad(nll, argnums=3)`` (to rounding), from programs compiled once per
     (kernel, noise setting, shapes) that JAX's persistent cache can store (see the comment
-    above). A factorisation that fails gives (nan, nan gradient), as pdgp.gp.nll does."""
+    above). A factorisation that fails gives (nan, nan gradient), as pdgp.gp.exact.nll does."""
     n = kernel.n_joints
     full = _expand(kind, has_floor, n, p, floor, fixed_log_noise)
     theta, log_sd = full[:-n], np.asarray(full[-n:])

@@ -23,8 +23,9 @@ import functools
 import jax.numpy as jnp
 import numpy as np
 
-from pdgp import _xla, gp
+from pdgp import _xla
 from pdgp.errors import PdgpError
+from pdgp.gp import exact as gp
 
 
 # --------------------------------------------------------------------------- input validation

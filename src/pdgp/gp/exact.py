@@ -1,7 +1,7 @@
 """Exact Gaussian-process regression in JAX, float64: factorisation, posterior, NLL, training.
 
 Everything here works on an assembled Gram matrix K (P × P) and a stacked target y (P,) in the
-joint-major layout of :mod:`pdgp.operators` (y[j*m + a] = τ_j of sample a), with a per-output noise
+joint-major layout of :mod:`pdgp.gp.operators` (y[j*m + a] = τ_j of sample a), with a per-output noise
 variance vector (σ² repeated for a multi-output kernel, σ_j² per joint block for independent GPs).
 
 * :func:`cholesky` — Cholesky of K + diag(noise) with escalating jitter; raises

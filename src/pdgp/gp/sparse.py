@@ -1,7 +1,7 @@
 """Inducing-point (sparse) GP regression of torques: every training sample in the likelihood,
 predictions linear in a coefficient vector on an inducing set Z. Pure functions on arrays.
 
-Notation (joint-major everywhere, as :mod:`pdgp.operators`): training inputs X (N, 3n) with
+Notation (joint-major everywhere, as :mod:`pdgp.gp.operators`): training inputs X (N, 3n) with
 torques Y (N, n); inducing inputs Z (M, 3n), P = n·M; per-joint noise variances σ_j² (n,), so
 Σ = diag(σ_j² repeated over the N samples of joint j); K_XZ = Cov(τ(X), τ(Z)) (n·N, P);
 Q_XX = K_XZ K_ZZ⁻¹ K_ZX.
@@ -10,8 +10,8 @@ Posterior mean (SoR / DTC / VFE share it):
 
     w = (K_ZZ + K_ZX Σ⁻¹ K_XZ)⁻¹ K_ZX Σ⁻¹ y,     τ̂(x) = K_xZ w,
 
-so M̂, ĉ, ĝ, T̂, V̂ and every linear map of the exact model (:func:`pdgp.operators.torque_maps`,
-:func:`~pdgp.operators.inertia_maps`, :func:`~pdgp.operators.posterior_dynamics`, ...) apply
+so M̂, ĉ, ĝ, T̂, V̂ and every linear map of the exact model (:func:`pdgp.gp.operators.torque_maps`,
+:func:`~pdgp.gp.operators.inertia_maps`, :func:`~pdgp.gp.operators.posterior_dynamics`, ...) apply
 unchanged with (Z, w) in place of the training (X, α).
 
 Collapsed variational bound (Titsias 2009), here as the quantity to *minimise*:
@@ -59,8 +59,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pdgp import gp
 from pdgp.errors import PdgpError
+from pdgp.gp import exact as gp
 
 #: relative jitter on every diagonal entry of K_ZZ (K_ZZ + jitter·diag K_ZZ) before its Cholesky
 #: factorisation: the one jitter of every sparse bound, posterior and model
@@ -271,10 +271,10 @@ def noise_start(free_log_sd, noise_floor: float) -> np.ndarray:
 def train_vfe(kernel, params0, X, Y, Z, *, max_steps: int = 100, noise_floor: float = 0.0,
               chunk: int | None = None, jitter: float = SPARSE_JITTER, progress: bool = False,
               tol: float = 1e-7) -> gp.TrainResult:
-    """Hyper-parameters by minimising :func:`vfe_loss` with full-batch L-BFGS (:func:`pdgp.gp.train`,
+    """Hyper-parameters by minimising :func:`vfe_loss` with full-batch L-BFGS (:func:`pdgp.gp.exact.train`,
     its stopping rules and NaN handling). ``params0``: the starting model parameter vector (last n
     entries log σ_j; e.g. ``pdgp.kernels.lip_init.lip_init_params`` on the inducing samples, or an exact
-    fit's ``params_``). Returns the :class:`~pdgp.gp.TrainResult`; its ``params`` hold the free
+    fit's ``params_``). Returns the :class:`~pdgp.gp.exact.TrainResult`; its ``params`` hold the free
     log σ (apply the floor as :func:`vfe_loss` does: ``noise_variances(kernel, params, noise_floor)``).
     With ``noise_floor`` > 0 the free log σ entries start at :func:`noise_start` (lifted off the
     floor's flat part, where their gradient vanishes)."""
