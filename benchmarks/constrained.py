@@ -54,7 +54,7 @@ SOLVER_ORDER = ("sdp", "ipopt-minors", "ipopt-eig")
 
 
 def _real_model(path):
-    from pdgp.loader import load_model
+    from pdgp.models.loader import load_model
 
     model = load_model(path)
     n = model.n_joints

@@ -4,11 +4,11 @@
 
 On the default Panda data (``--data``, simulated if missing: 5 000 training samples, one
 trajectory). Validation loss (both models, the same samples, the same unit): DeLaN's held-out
-share of the training set (pdgp.delan.DeLaN.validation_index_), the loss mean_samples Σ_j w_j
+share of the training set (pdgp.models.delan.estimator.DeLaN.validation_index_), the loss mean_samples Σ_j w_j
 (τ̂_j − τ_j)² with DeLaN's weights w_j = 1 / (n var τ_j), i.e. the mean over joints of the nMSE as
-a fraction (0.05 = 5 %). DeLaN (pdgp.delan defaults, ``--epochs`` its budget) trains on the rest;
+a fraction (0.05 = 5 %). DeLaN (pdgp.models.delan.estimator defaults, ``--epochs`` its budget) trains on the rest;
 its time to a target is the wall clock at the end of the first epoch whose validation loss is ≤
-it (compilation included, in the first epoch), for each of ``--targets``. LIP (pdgp.model.GPInverseDynamics
+it (compilation included, in the first epoch), for each of ``--targets``. LIP (pdgp.models.gp_estimator.GPInverseDynamics
 defaults: the 250 most informative of the same rest, ``--lip-steps`` L-BFGS iterations, by default
 the protocol's 100) reaches
 a target in its whole fit time if its validation loss is ≤ the target, else not. Each training is

@@ -66,7 +66,7 @@ def worker(args) -> dict:
 
     from pdgp.data.dataset import load_dataset
     from pdgp.evaluation import evaluate
-    from pdgp.model import GPInverseDynamics
+    from pdgp.models.gp_estimator import GPInverseDynamics
 
     data = load_dataset(Path(args.data) / "train.npz")
     opts = {} if args.steps is None else {"n_steps": args.steps}

@@ -37,8 +37,8 @@ from bench_report import finish  # noqa: E402
 import pdgp  # noqa: E402,F401  (enables float64 before JAX is used)
 from pdgp.data.dataset import load_dataset  # noqa: E402
 from pdgp.evaluation import evaluate as evaluate_model  # noqa: E402
-from pdgp.greybox import GreyBoxInverseDynamics  # noqa: E402
-from pdgp.greybox_lip import constrain_greybox  # noqa: E402
+from pdgp.models.greybox.estimator import GreyBoxInverseDynamics  # noqa: E402
+from pdgp.models.greybox.lip_residual import constrain_greybox  # noqa: E402
 from pdgp.physics.rigid_body import RigidBodyModel, perturb_urdf  # noqa: E402
 from pdgp.physics.robot import load_robot  # noqa: E402
 

@@ -50,8 +50,8 @@ def main(argv=None) -> int:
     from pdgp.data.dataset import load_dataset
     from pdgp.gp import sparse
     from pdgp.kernels.point_features import features
-    from pdgp.loader import load_model
-    from pdgp.model import GPInverseDynamics
+    from pdgp.models.gp_estimator import GPInverseDynamics
+    from pdgp.models.loader import load_model
     from pdgp.physics.robot import load_robot
 
     data = Path(args.data)

@@ -49,8 +49,6 @@ MODULES = {
     "pdgp.kernels.registry": 0,  # the kernel names, read by names.py and the CLI without importing JAX
     "pdgp.docs": 7,
     # not moved yet
-    "pdgp.model_io": 4, "pdgp.model": 4, "pdgp.greybox_cones": 4, "pdgp.greybox_lip": 4, "pdgp.greybox": 4,
-    "pdgp.delan_net": 4, "pdgp.delan": 4, "pdgp.loader": 4,
     "pdgp.evaluation": 5, "pdgp.control": 5, "pdgp.report": 5, "pdgp.experiments": 5,
     "pdgp.cli": 6,
 }
@@ -166,7 +164,7 @@ GRAPH = import_graph()
 def test_the_graph_sees_the_imports_it_must():
     """The parser finds known edges: module level, inside a function, relative and `from pdgp.x import m`."""
     assert "pdgp.errors" in GRAPH["pdgp.gp.exact"]  # module level
-    assert "pdgp.model" in GRAPH["pdgp.cli"]  # inside a function (cli imports its commands lazily)
+    assert "pdgp.models.gp_estimator" in GRAPH["pdgp.cli"]  # inside a function (cli imports its commands lazily)
     assert "pdgp.constraints.api" in GRAPH["pdgp.constraints"]  # relative, from a package's __init__
     assert "pdgp.gp.operators" in GRAPH["pdgp.kernels.base"]  # `from pdgp.gp import operators`
     assert len(GRAPH) == len(modules()) > 40

@@ -179,7 +179,7 @@ def _cases(d: Path):
 @pytest.fixture(scope="module")
 def fuzz_dir(files):
     """A small real model, and one whose header claims a newer format version."""
-    from pdgp.model import GPInverseDynamics
+    from pdgp.models.gp_estimator import GPInverseDynamics
 
     model = GPInverseDynamics(kernel="lip", n_steps=0, progress=False).fit(_dataset(n=20), subset="all")
     model.save(files / "model.npz")
@@ -233,7 +233,7 @@ def test_real_process_stderr_is_one_line(fuzz_dir):
 
 def test_fit_takes_the_robots_margin(files, tmp_path):
     """`pdgp fit --robot R` constrains with R's inertia_margin; an explicit --margin wins."""
-    from pdgp.loader import load_model
+    from pdgp.models.loader import load_model
 
     data = str(files / "good.npz")
     for extra, expected in ((["--robot", "panda-pybullet"], 0.01), (["--robot", "panda-pybullet", "--margin", "0.002"], 0.002)):
@@ -246,7 +246,7 @@ def test_fit_takes_the_robots_margin(files, tmp_path):
 def test_constrain_on_a_saved_model_is_the_one_step_fit(files, tmp_path, capsys):
     """`pdgp fit` then `pdgp constrain` gives the model `pdgp fit --constraints` gives: the saved
     model round-trips bit for bit, so the solve sees the same problem; no refit happens."""
-    from pdgp.loader import load_model
+    from pdgp.models.loader import load_model
 
     data = str(files / "good.npz")
     fit = ["fit", "--data", data, "--steps", "1", "--subset", "20", "--seed", "4"]
@@ -269,7 +269,7 @@ def test_constrain_on_a_saved_model_is_the_one_step_fit(files, tmp_path, capsys)
 
 def test_fit_adaptive_reports_its_probe(files, tmp_path, capsys):
     """`pdgp fit --constraints adaptive` passes its budget on and says whether the probe passed."""
-    from pdgp.loader import load_model
+    from pdgp.models.loader import load_model
 
     out = tmp_path / "adaptive.npz"
     args = ["fit", "--data", str(files / "good.npz"), "--steps", "1", "--subset", "20", "--constraints", "adaptive",
@@ -283,7 +283,7 @@ def test_fit_adaptive_reports_its_probe(files, tmp_path, capsys):
 
 def test_fit_takes_the_optimizer(files, tmp_path):
     """`pdgp fit --optimizer adam --steps K` trains with Adam for K epochs (the default is L-BFGS)."""
-    from pdgp.loader import load_model
+    from pdgp.models.loader import load_model
 
     data = str(files / "good.npz")
     for extra, optimizer in (([], "lbfgs"), (["--optimizer", "adam"], "adam")):
@@ -300,7 +300,7 @@ def test_fit_holdout_noise_refits_with_the_residual_std(files, tmp_path, capsys)
     that `holdout_noise_std` gives for a plain fit (the residual std outside the subset)."""
     from pdgp.data.dataset import load_dataset
     from pdgp.evaluation import holdout_noise_std
-    from pdgp.loader import load_model
+    from pdgp.models.loader import load_model
 
     data = str(files / "good.npz")
     common = ["fit", "--data", data, "--steps", "2", "--subset", "20"]
@@ -319,7 +319,7 @@ def test_fit_holdout_noise_refits_with_the_residual_std(files, tmp_path, capsys)
 def test_fit_places_constraints_within_the_robot_limits(files, tmp_path, capsys):
     """`--constraint-box limits --robot panda` draws the random constraint points over the Panda's
     joint limits (beyond the training range), and `verify` then probes that box."""
-    from pdgp.loader import load_model
+    from pdgp.models.loader import load_model
     from pdgp.physics.robot import load_robot
 
     out = tmp_path / "limits.npz"

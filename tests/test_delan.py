@@ -1,4 +1,4 @@
-"""Deep Lagrangian Networks (pdgp.delan, issue 37) on the analytic two-link arm: positive definite
+"""Deep Lagrangian Networks (pdgp.models.delan.estimator, issue 37) on the analytic two-link arm: positive definite
 M̂, accuracy, energy balance of ĉ, the Euler–Lagrange route against M̂q̈ + ĉ + ĝ, file round trip,
 determinism, bad input. Small networks and few epochs, and few distinct shapes: compilation, not
 arithmetic, is most of the cost (every fit has N_DATA samples, every read-out N_STATES states, so
@@ -13,9 +13,9 @@ import pytest
 import pdgp
 from pdgp.cli import main
 from pdgp.data.dataset import Dataset, save_dataset
-from pdgp.delan import DeLaN
 from pdgp.errors import PdgpError
 from pdgp.evaluation import energy_balance, nmse_percent
+from pdgp.models.delan.estimator import DeLaN
 
 from twolink import TwoLinkArm, make_dataset, sample_states
 
@@ -123,7 +123,7 @@ def test_same_seed_same_numbers_other_seed_other_numbers():
 
 
 def test_validation_split_block_holds_out_the_end_of_each_trajectory_random_anywhere():
-    from pdgp.delan import validation_split
+    from pdgp.models.delan.estimator import validation_split
 
     traj = np.repeat([0, 1, 2], [10, 20, 5])
     val, tr = validation_split("block", 0.1, traj, np.random.default_rng(0))
@@ -162,7 +162,7 @@ def test_friction_term_adds_to_the_torque_only(fitted, states, tmp_path):
     """The friction term beside trained networks (the fixture's, friction coefficients set by hand:
     no second training, whose compilation would double this file's cost)."""
     from pdgp.control import model_friction
-    from pdgp.delan_net import init_params
+    from pdgp.models.delan.net import init_params
 
     model = DeLaN(friction="viscous-coulomb", **SMALL)
     for name in ("scales_", "loss_weights_", "q_lower_", "q_upper_", "train_loss_", "val_loss_", "validation_index_",

@@ -152,7 +152,7 @@ def data_file(tmp_path):
 
 
 def test_cli_fit_friction_reaches_the_estimator(monkeypatch, data_file, tmp_path):
-    import pdgp.model as model
+    import pdgp.models.gp_estimator as model
 
     seen = []
 
@@ -169,7 +169,7 @@ def test_cli_fit_friction_reaches_the_estimator(monkeypatch, data_file, tmp_path
 
 
 def test_cli_fit_friction_with_rigid_body_turns_the_features_on(monkeypatch, data_file, tmp_path):
-    import pdgp.greybox as greybox
+    import pdgp.models.greybox.estimator as greybox
 
     seen = []
 

@@ -1,4 +1,4 @@
-"""The grey-box model (pdgp.greybox): against the simulator's own M, c, g (PyBullet, an engine
+"""The grey-box model (pdgp.models.greybox.estimator): against the simulator's own M, c, g (PyBullet, an engine
 independent of the Pinocchio regressor the model is built on), the evidence against a dense
 Gaussian density, the pseudo-inertia LMIs at the constrained estimate and the repair of an
 inconsistent prior, friction, persistence, and the read-out surface pdgp.control and
@@ -13,13 +13,13 @@ from pdgp.control import ControlConfig, model_friction, run_feedback_linearisati
 from pdgp.data.dataset import Dataset
 from pdgp.errors import PdgpError
 from pdgp.evaluation import evaluate
-from pdgp.greybox import (
+from pdgp.models.greybox.cones import scaled_pseudo_inertia
+from pdgp.models.greybox.estimator import (
     GreyBoxInverseDynamics,
     load_greybox,
     log_evidence,
     parameter_scales,
 )
-from pdgp.greybox_cones import scaled_pseudo_inertia
 from pdgp.physics.rigid_body import perturb_urdf, pseudo_inertia
 from pdgp.physics.robot import robot_urdf_path
 

@@ -1,4 +1,4 @@
-"""The grey-box model with an LIP residual and its joint constrained solve (pdgp.greybox_lip), on
+"""The grey-box model with an LIP residual and its joint constrained solve (pdgp.models.greybox.lip_residual), on
 the two-link arm: a URDF written from tests/twolink.py's parameters, checked against its analytic
 M, c, g (first principles, independent of Pinocchio); the constrained solution's pseudo-inertias
 and M̂(q_r) by eigen-decomposition of the model's own read-outs (CRBA + the LIP posterior, not the
@@ -10,11 +10,11 @@ import zipfile
 import numpy as np
 import pytest
 
-from pdgp import greybox_lip
 from pdgp.errors import PdgpError
-from pdgp.greybox import GreyBoxInverseDynamics, load_greybox
-from pdgp.greybox_cones import link_scales, scaled_pseudo_inertia
-from pdgp.greybox_lip import constrain_greybox, inertia_basis
+from pdgp.models.greybox import lip_residual as greybox_lip
+from pdgp.models.greybox.cones import link_scales, scaled_pseudo_inertia
+from pdgp.models.greybox.estimator import GreyBoxInverseDynamics, load_greybox
+from pdgp.models.greybox.lip_residual import constrain_greybox, inertia_basis
 from pdgp.physics.rigid_body import pseudo_inertia
 
 from twolink import TwoLinkArm, make_dataset, sample_states

@@ -74,8 +74,9 @@ def test_defect4_importing_the_cli_and_parsing_load_neither_jax_nor_pybullet():
 
 def test_defect4_every_name_has_one_source():
     import pdgp.cli as cli
-    from pdgp import constraints, experiments, model, names
+    from pdgp import constraints, experiments, names
     from pdgp.kernels import registry
+    from pdgp.models import gp_estimator as model
     from pdgp.physics import robot
 
     assert cli.ROBOT_NAMES is names.ROBOTS is robot.ROBOTS

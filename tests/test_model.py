@@ -135,7 +135,7 @@ def test_with_alpha_and_save_load_round_trip(lip, rbf, data, tmp_path):
         np.testing.assert_array_equal(back.inertia(q), model.inertia(q))
         with np.load(path, allow_pickle=False) as z:
             header = json.loads(z["header"].tobytes().decode())
-        assert header["format_version"] == pdgp.model_io.FORMAT_VERSION and header["kernel"] == model.kernel
+        assert header["format_version"] == pdgp.models.model_io.FORMAT_VERSION and header["kernel"] == model.kernel
         assert header["package_version"] == pdgp.__version__ and len(header["data_sha256"]) == 64
 
 
@@ -372,7 +372,7 @@ def test_fit_record_arrays_live_in_the_npz_and_a_version_3_file_still_loads(lip,
     """Format 4 (issue 38): the header keeps each fit phase's totals; the per-evaluation seconds and
     the constraint points are NPZ arrays. A version-3 file (them inline in the header) loads alike."""
     from pdgp.constraints import constrain
-    from pdgp.model_io import EVAL_SECONDS_ARRAY, Q_POINTS_ARRAY
+    from pdgp.models.model_io import EVAL_SECONDS_ARRAY, Q_POINTS_ARRAY
 
     model, _ = constrain(lip, points="random:6", seed=0)
     phases = model.fit_info_["phases"]

@@ -9,7 +9,7 @@ from pdgp.data.dataset import validate_arrays
 from pdgp.errors import PdgpError
 from pdgp.gp.operators import torque_gram
 from pdgp.kernels.lip import LIPKernel
-from pdgp.model import GPInverseDynamics
+from pdgp.models.gp_estimator import GPInverseDynamics
 
 from twolink import make_dataset
 

@@ -281,7 +281,7 @@ def test_cli_passes_the_optimizer_and_its_steps_to_the_protocol(captured_protoco
 
 
 def test_known_noise_and_optimizer_reach_the_fits(known_subsets, captured_protocol, monkeypatch, tmp_path):
-    import pdgp.model as model
+    import pdgp.models.gp_estimator as model
 
     seen = captured_protocol
     assert main(["reproduce", "--quick", "--out", str(tmp_path)]) == 0
@@ -332,7 +332,7 @@ def test_holdout_noise_refits_the_lip_model_with_the_data_s_noise(known_subsets,
     validate_results(results)
     sigma = results["data"]["noise_std_holdout"]
     assert len(sigma) == 7 and all(np.isfinite(s) and s > 0.0 for s in sigma)
-    from pdgp.loader import load_model
+    from pdgp.models.loader import load_model
 
     lip = load_model(out / "models" / "lip.npz")
     assert lip.fit_info_["noise_fixed"]
@@ -391,7 +391,7 @@ def greybox_run(tmp_path_factory):
 
 def test_rigid_body_run_evaluates_and_flies_the_greybox_model(greybox_run):
     from pdgp.data.dataset import load_dataset
-    from pdgp.greybox import load_greybox
+    from pdgp.models.greybox.estimator import load_greybox
     from pdgp.physics.rigid_body import perturb_urdf
     from pdgp.physics.robot import robot_urdf_path
 
@@ -439,8 +439,8 @@ def test_without_physics_the_run_has_no_greybox(runs):
 
 def test_greybox_fit_gets_the_subset_the_friction_and_a_given_prior(known_subsets, monkeypatch, tmp_path):
     import pdgp.gp.subset as subset
-    import pdgp.greybox as greybox
-    import pdgp.model as model
+    import pdgp.models.gp_estimator as model
+    import pdgp.models.greybox.estimator as greybox
     from pdgp.physics.robot import robot_urdf_path
 
     seen = {}

@@ -25,7 +25,7 @@ def lip_residual_run(tmp_path_factory):
 
 
 def test_lip_residual_run_has_the_greybox_and_its_joint_constrained_model(lip_residual_run):
-    from pdgp.greybox import load_greybox
+    from pdgp.models.greybox.estimator import load_greybox
 
     out, _ = lip_residual_run
     on_disk = json.loads((out / "results.json").read_text())

@@ -7,11 +7,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from pdgp import GPInverseDynamics, load_model, model_io
+from pdgp import GPInverseDynamics, load_model
 from pdgp.cli import main
 from pdgp.data.dataset import save_dataset
 from pdgp.errors import PdgpError
 from pdgp.evaluation import evaluate, inertia_accuracy
+from pdgp.models import model_io
 from pdgp.names import DEFAULT_SPARSE_STEPS as SPARSE_STEPS
 
 from twolink import TwoLinkArm, make_dataset

@@ -31,9 +31,9 @@ _LAZY = {
     "ExcitationConfig": "pdgp.physics.trajectories",
     "sample_excitation": "pdgp.physics.trajectories",
     "simulate_datasets": "pdgp.physics.trajectories",
-    "GPInverseDynamics": "pdgp.model",
-    "load_model": "pdgp.loader",
-    "DeLaN": "pdgp.delan",
+    "GPInverseDynamics": "pdgp.models.gp_estimator",
+    "load_model": "pdgp.models.loader",
+    "DeLaN": "pdgp.models.delan.estimator",
 }
 
 __all__ = ["PdgpError", *_LAZY, "__version__"]

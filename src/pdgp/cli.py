@@ -233,10 +233,10 @@ def _box_of_choice(choice, robot, flag: str):
 
 
 def _fit_greybox(args) -> int:
-    """`pdgp fit --physics rigid-body`: pdgp.greybox.GreyBoxInverseDynamics, prior --urdf or --robot."""
+    """`pdgp fit --physics rigid-body`: pdgp.models.greybox.estimator.GreyBoxInverseDynamics, prior --urdf or --robot."""
     from pdgp.data.dataset import load_dataset
     from pdgp.errors import PdgpError
-    from pdgp.greybox import GreyBoxInverseDynamics
+    from pdgp.models.greybox.estimator import GreyBoxInverseDynamics
 
     if args.constraints != "none" and args.residual != "lip":
         raise PdgpError(f"--physics rigid-body --residual {args.residual} needs no --constraints: its M̂ is positive "
@@ -263,7 +263,7 @@ def _fit_greybox(args) -> int:
                                    friction_features=args.friction != "none", seed=args.seed, residual=args.residual,
                                    **opts).fit(data, subset=args.subset)
     if args.constraints != "none":
-        from pdgp.greybox_lip import constrain_greybox
+        from pdgp.models.greybox.lip_residual import constrain_greybox
 
         margin = args.margin if args.margin is not None else _robot_margin(args.robot)
         copts = {} if margin is None else {"margin": margin}
@@ -293,10 +293,10 @@ def _fit_greybox(args) -> int:
 
 
 def _fit_delan(args) -> int:
-    """`pdgp fit --model delan`: pdgp.delan.DeLaN on every training sample (--steps: the epoch budget)."""
+    """`pdgp fit --model delan`: pdgp.models.delan.estimator.DeLaN on every training sample (--steps: the epoch budget)."""
     from pdgp.data.dataset import load_dataset
-    from pdgp.delan import DeLaN
     from pdgp.errors import PdgpError
+    from pdgp.models.delan.estimator import DeLaN
 
     for flag, unused in (("--physics rigid-body", args.physics != "none"), ("--subset", args.subset is not None),
                          ("--constraints", args.constraints != "none"), ("--sparse", args.sparse),
@@ -324,7 +324,7 @@ def _fit_delan(args) -> int:
 def cmd_fit(args) -> int:  # noqa: C901  (issue 38: split pending)
     from pdgp.data.dataset import load_dataset
     from pdgp.errors import PdgpError
-    from pdgp.model import GPInverseDynamics
+    from pdgp.models.gp_estimator import GPInverseDynamics
 
     if args.model == names.DELAN_MODEL:
         return _fit_delan(args)
@@ -407,8 +407,8 @@ def cmd_constrain(args) -> int:
     """`pdgp constrain`: the constrained solve on a saved GP model, its hyper-parameters and subset
     kept (no refit); the same model as `pdgp fit` with the same --constraints."""
     from pdgp.errors import PdgpError
-    from pdgp.loader import load_model
-    from pdgp.model import GPInverseDynamics
+    from pdgp.models.gp_estimator import GPInverseDynamics
+    from pdgp.models.loader import load_model
 
     _check_output_file(args.out, "--out")
     if args.constraints == "none":
@@ -430,7 +430,7 @@ def cmd_evaluate(args) -> int:
     from pdgp.data.dataset import load_dataset, write_json_atomically
     from pdgp.errors import PdgpError
     from pdgp.evaluation import evaluate
-    from pdgp.loader import load_model
+    from pdgp.models.loader import load_model
 
     _check_output_file(args.json, "--json")
     model = load_model(args.model)
@@ -460,7 +460,7 @@ def cmd_evaluate(args) -> int:
 
 def cmd_verify(args) -> int:
     from pdgp.constraints import verify_model
-    from pdgp.loader import load_model
+    from pdgp.models.loader import load_model
 
     box = _box_of_choice(args.box, args.robot, "--box")
     model = load_model(args.model)
@@ -486,7 +486,7 @@ def cmd_control(args) -> int:
     if args.model == "true":
         model = None
     else:
-        from pdgp.loader import load_model
+        from pdgp.models.loader import load_model
 
         model = load_model(args.model)
     dynamics, friction, residual = controller_terms(model, robot)
@@ -539,7 +539,7 @@ FRICTION_HELP = ("simulate the robot with the joint friction of its JSON (pdgp r
 
 
 MODEL_HELP = (f"the model: a GP kernel ({', '.join(names.KERNELS)}) or {names.DELAN_MODEL} (Deep Lagrangian Networks, "
-              "pdgp.delan: a network for the Cholesky factor of M̂, positive definite by construction, and one for the "
+              "pdgp.models.delan.estimator: a network for the Cholesky factor of M̂, positive definite by construction, and one for the "
               "potential energy, trained by Adam on every sample; docs/delan.md)")
 
 
@@ -649,14 +649,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the robot the data come from (" + ROBOT_CHOICES + "); sets the default --margin, "
                         "the limits of --constraint-box limits and, with --physics rigid-body, the prior")
     p.add_argument("--physics", choices=["none", "rigid-body"], default="none",
-                   help="rigid-body: the grey-box model (pdgp.greybox) — physically consistent inertial "
+                   help="rigid-body: the grey-box model (pdgp.models.greybox.estimator) — physically consistent inertial "
                         "parameters from --urdf (or --robot's URDF) + a GP residual without kinetic part; "
                         "--subset m takes m evenly spaced samples")
     p.add_argument("--urdf", default=None, help="with --physics rigid-body: the prior's URDF (may be deliberately wrong)")
     p.add_argument("--residual", choices=list(names.GREYBOX_RESIDUALS), default=names.DEFAULT_GREYBOX_RESIDUAL,
                    help="with --physics rigid-body: the residual GP — rbf (on [q, q̇], no kinetic part), lip (pdgp's "
                         "LIP GP; M̂ = M(q; π̂) + M̂_LIP, made ⪰ margin·I at --constraints points by one joint convex "
-                        "solve with the pseudo-inertia LMIs, pdgp.greybox_lip) or none")
+                        "solve with the pseudo-inertia LMIs, pdgp.models.greybox.lip_residual) or none")
     p.add_argument("--friction", nargs="?", choices=list(names.FRICTION_TERMS), const="viscous-coulomb",
                    default=names.DEFAULT_FRICTION_TERM,
                    help="joint friction term (bare flag: viscous-coulomb; default none): the GP models add a "

@@ -95,7 +95,7 @@ RESULTS_NOTES = {
     "constraints.*.solver": "`sdp`, `ipopt-minors` or `ipopt-eig`",
     "constraints.*.message": "the solver's account of the outcome",
     "greybox": "present only with `physics` `rigid-body` (`--physics rigid-body`): the grey-box model "
-               "(`pdgp.greybox.GreyBoxInverseDynamics`, fitted on the LIP subset, friction features exactly with "
+               "(`pdgp.models.greybox.estimator.GreyBoxInverseDynamics`, fitted on the LIP subset, friction features exactly with "
                "`robot_friction`), whose evaluation is `models.greybox` and whose tracking is `control.greybox`",
     "greybox.prior_urdf": "the prior's URDF: `prior.urdf` (in the output folder: the robot's URDF perturbed with "
                           "the run's seed) or the `prior_urdf` given",
@@ -118,7 +118,7 @@ RESULTS_NOTES = {
     "greybox.fit.solver_status": "Clarabel's status of the physically consistent estimate",
     "greybox.fit.prior_width": "the relative prior width w of the inertial parameters",
     "greybox.fit.log_evidence": "the log marginal likelihood of the parametric part",
-    "delan": "present only with `delan` (the default; `pdgp.delan.DeLaN`, trained on every training sample, the "
+    "delan": "present only with `delan` (the default; `pdgp.models.delan.estimator.DeLaN`, trained on every training sample, the "
              "LIP models' friction term): its evaluation is `models.delan`, its tracking `control.delan` and its "
              "training time `timings.fit_delan`",
     "delan.fit": "the model's `fit_info_` without its timings; also `batch_size`, `batches_per_epoch`, "

@@ -30,13 +30,13 @@ from pdgp.names import (
 )
 
 #: physics priors of `pdgp reproduce --physics`: "none" (the GP models alone) or "rigid-body" (also
-#: the grey-box model, pdgp.greybox.GreyBoxInverseDynamics, named GREYBOX_NAME)
+#: the grey-box model, pdgp.models.greybox.estimator.GreyBoxInverseDynamics, named GREYBOX_NAME)
 PHYSICS = ("none", "rigid-body")
 GREYBOX_NAME = "greybox"
 #: with greybox_residual "lip": the grey box jointly constrained at adaptive points
-#: (pdgp.greybox_lip.constrain_greybox), the row beside the unconstrained GREYBOX_NAME
+#: (pdgp.models.greybox.lip_residual.constrain_greybox), the row beside the unconstrained GREYBOX_NAME
 GREYBOX_CONSTRAINED_NAME = "greybox-c-adaptive"
-#: the Deep Lagrangian Network's row (pdgp.delan.DeLaN; ReproduceConfig.delan)
+#: the Deep Lagrangian Network's row (pdgp.models.delan.estimator.DeLaN; ReproduceConfig.delan)
 DELAN_NAME = "delan"
 #: DeLaN's epoch budget in quick mode: a smoke run of the row (seconds), not a trained network
 QUICK_DELAN_EPOCHS = 10
@@ -104,7 +104,7 @@ class ReproduceConfig:
     # refit the LIP-family model with its noise std held at the residual std on the training samples
     # outside the subset (pdgp.evaluation.holdout_noise_std of the first fit): a noise from the data
     holdout_noise: bool = False
-    # "rigid-body": also fit the grey-box model (pdgp.greybox: the robot's kinematics, its inertial
+    # "rigid-body": also fit the grey-box model (pdgp.models.greybox.estimator: the robot's kinematics, its inertial
     # parameters and, with robot_friction, its joint friction estimated physically consistent, plus
     # a q̈-free residual GP) on the LIP subset; evaluated and flown as "greybox", M̂ ≻ 0 by construction
     physics: str = "none"
@@ -123,7 +123,7 @@ class ReproduceConfig:
     # (None: GPInverseDynamics's default, pdgp.names.DEFAULT_SPARSE_STEPS)
     sparse: bool = False
     sparse_steps: int | None = None
-    # Deep Lagrangian Networks (pdgp.delan.DeLaN, its defaults, the LIP models' friction term) beside
+    # Deep Lagrangian Networks (pdgp.models.delan.estimator.DeLaN, its defaults, the LIP models' friction term) beside
     # the GPs, trained on EVERY training sample (the GPs use their subset); evaluated and flown as
     # "delan". delan_epochs: its epoch budget (None: DeLaN's default, early stopping on a held-out share)
     delan: bool = True
@@ -218,7 +218,7 @@ RESULTS_SCHEMA = {
                    "probe_min_eig": float, "probe_nonpositive": int},
         "fit": {"n_samples": int, "solver_status": str, "prior_width": float, "log_evidence": float},
     }),
-    # only with delan (pdgp.delan.DeLaN: trained on every training sample; its training time is timings.fit_delan)
+    # only with delan (pdgp.models.delan.estimator.DeLaN: trained on every training sample; its training time is timings.fit_delan)
     "delan": OptionalSection({
         "fit": {"n_dataset": int, "n_train": int, "n_validation": int, "epochs": int, "best_epoch": int,
                 "val_loss_best": float, "n_parameters": int},
@@ -329,7 +329,7 @@ def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print
     from pdgp.data.dataset import load_dataset, write_json_atomically
     from pdgp.evaluation import evaluate, holdout_noise_std
     from pdgp.gp.subset import select_informative
-    from pdgp.model import GPInverseDynamics
+    from pdgp.models.gp_estimator import GPInverseDynamics
     from pdgp.physics.robot import load_robot
     from pdgp.physics.trajectories import simulate_datasets
     from pdgp.report import write_report
@@ -528,7 +528,7 @@ def _fit_greybox(config: ReproduceConfig, robot, prior_rb, train, subset_index, 
     written to out/PRIOR_URDF_NAME. Fitted on the LIP subset `subset_index`, with friction features
     exactly when the data are frictional, the noise held at the simulated one with known_noise.
     Its `verify` probes config.adaptive_probe configurations in `box` (None: the training range)."""
-    from pdgp.greybox import GreyBoxInverseDynamics
+    from pdgp.models.greybox.estimator import GreyBoxInverseDynamics
     from pdgp.physics.rigid_body import RigidBodyModel, perturb_urdf
 
     if prior_rb is None:
@@ -561,10 +561,10 @@ def _fit_greybox(config: ReproduceConfig, robot, prior_rb, train, subset_index, 
 
 def _constrain_greybox(config: ReproduceConfig, model, box, log):
     """The joint constrained solve of the LIP-residual grey box at adaptive points in `box`
-    (pdgp.greybox_lip.constrain_greybox, margin config.margin, the run's probe and rounds, its
+    (pdgp.models.greybox.lip_residual.constrain_greybox, margin config.margin, the run's probe and rounds, its
     placement bounded by config.solver_time_limit when set): (the model, or None when the solve
     did not succeed, and its results.json constraints entry)."""
-    from pdgp.greybox_lip import constrain_greybox
+    from pdgp.models.greybox.lip_residual import constrain_greybox
 
     adaptive = {"max_rounds": config.adaptive_rounds, "probe": config.adaptive_probe}
     if config.solver_time_limit is not None:
@@ -596,11 +596,11 @@ def _constraint_entry(name: str, model_c, result, log) -> dict:
 
 
 def _fit_delan(config: ReproduceConfig, train, box, log):
-    """The DeLaN of a run (pdgp.delan.DeLaN: its defaults, the seed, the LIP models' friction term,
+    """The DeLaN of a run (pdgp.models.delan.estimator.DeLaN: its defaults, the seed, the LIP models' friction term,
     config.delan_epochs) on EVERY training sample, and its results.json section: the fit record
     (its wall-clock times left to results.json's timings), the settings and `verify` on config.adaptive_probe configurations
     in `box` (None: the training range)."""
-    from pdgp.delan import DeLaN
+    from pdgp.models.delan.estimator import DeLaN
 
     opts = {} if config.delan_epochs is None else {"max_epochs": config.delan_epochs}
     model = DeLaN(friction=lip_friction_term(config), seed=config.seed, **opts)
@@ -619,7 +619,7 @@ def _control_job(job, progress: bool = False):
     """One model's control experiment; a module-level function so a spawned worker can run it."""
     from pdgp.control import controller_terms, run_feedback_linearisation, summarise
     from pdgp.data.dataset import load_dataset
-    from pdgp.loader import load_model
+    from pdgp.models.loader import load_model
     from pdgp.physics.robot import load_robot
 
     name, model_path, data_path, seconds, ccfg, robot_name, robot_friction = job

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pdgp.kernels.registry import ENERGY_KERNELS, KERNELS  # noqa: F401  (re-exported)
 
-#: hyper-parameter optimisers of :class:`pdgp.model.GPInverseDynamics` (pdgp.gp.exact.train's methods)
+#: hyper-parameter optimisers of :class:`pdgp.models.gp_estimator.GPInverseDynamics` (pdgp.gp.exact.train's methods)
 OPTIMIZERS = ("lbfgs", "adam")
 #: the default optimiser, and its default step count per optimiser (L-BFGS iterations, Adam epochs)
 DEFAULT_OPTIMIZER = "lbfgs"
@@ -50,15 +50,15 @@ REPRODUCE_FRICTION_TERMS = ("auto",) + FRICTION_TERMS
 #: the registered torque term behind each friction choice but "none" (pdgp.kernels.registry)
 FRICTION_TERM_NAMES = {"viscous-coulomb": "friction"}
 
-#: the residual GP of the grey-box model (pdgp.greybox.GreyBoxInverseDynamics(residual=...), `pdgp fit
+#: the residual GP of the grey-box model (pdgp.models.greybox.estimator.GreyBoxInverseDynamics(residual=...), `pdgp fit
 #: --physics rigid-body --residual`): "rbf" (per-joint GP on [q, q̇], no kinetic part: M̂ = M(q; π̂)),
-#: "lip" (pdgp's LIP GP, with a kinetic part: M̂ = M(q; π̂) + M̂_LIP(q; α), pdgp.greybox_lip), "none"
+#: "lip" (pdgp's LIP GP, with a kinetic part: M̂ = M(q; π̂) + M̂_LIP(q; α), pdgp.models.greybox.lip_residual), "none"
 GREYBOX_RESIDUALS = ("rbf", "lip", "none")
 DEFAULT_GREYBOX_RESIDUAL = "rbf"
 
-#: the neural model kind beside the GP kernels (pdgp.delan.DeLaN, `pdgp fit --model delan`)
+#: the neural model kind beside the GP kernels (pdgp.models.delan.estimator.DeLaN, `pdgp fit --model delan`)
 DELAN_MODEL = "delan"
-#: DeLaN's defaults (pdgp.delan.DeLaN; the reference implementation's values but the epoch
+#: DeLaN's defaults (pdgp.models.delan.estimator.DeLaN; the reference implementation's values but the epoch
 #: budget, the diagonal shift and the loss weighting, see its docstring and docs/delan.md)
 DELAN_HIDDEN = (64, 64)
 DELAN_ACTIVATION = "softplus"

@@ -100,7 +100,7 @@ def _fmt(x, digits=3) -> str:
 _RESIDUAL_WORDS = {
     "rbf": "a residual GP on (q, q̇) without kinetic part.",
     "lip": "an LIP residual GP, whose M̂ has a kinetic part (`greybox-c-adaptive`: θ and α re-estimated jointly "
-           "with M̂ ⪰ εI at adaptive points, pdgp.greybox_lip.constrain_greybox).",
+           "with M̂ ⪰ εI at adaptive points, pdgp.models.greybox.lip_residual.constrain_greybox).",
     "none": "no residual GP.",
 }
 
@@ -131,7 +131,7 @@ def _greybox_paragraph(gb: dict) -> str:
 def _delan_paragraph(dl: dict, seconds) -> str:
     """What the DeLaN row is: its data, its training and its verified positive definiteness."""
     f, v, st = dl["fit"], dl["verify"], dl.get("settings", {})
-    return (f"**Deep Lagrangian Networks** (`delan`, pdgp.delan): networks {st.get('hidden')} ({st.get('activation')}) "
+    return (f"**Deep Lagrangian Networks** (`delan`, pdgp.models.delan.estimator): networks {st.get('hidden')} ({st.get('activation')}) "
             f"for the Cholesky factor of M̂ and the potential energy"
             + (", with the viscous + smooth-Coulomb friction term" if st.get("friction", "none") != "none" else "")
             + f"; trained on all {f['n_train']} training samples but {f['n_validation']} held out (the GPs use their "

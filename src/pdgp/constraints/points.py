@@ -412,7 +412,7 @@ def verify_model(model, probe: int = names.DEFAULT_PROBE, seed: int = 0, chunk: 
     The box is ``box`` (lower, upper) when given, else the one the model's constraints were
     placed in (``constraints_["box"]``), else its training range. Uses ``model.inertia(q)``
     (Q, n, n). Returns a JSON-serialisable dict; a model whose class declares
-    ``inertia_pd_by_construction = True`` (pdgp.delan.DeLaN) gets that key in it too.
+    ``inertia_pd_by_construction = True`` (pdgp.models.delan.estimator.DeLaN) gets that key in it too.
     """
     if not isinstance(probe, (int, np.integer)) or probe <= 0:
         raise PdgpError(f"probe: expected a positive integer, got {probe!r}")
@@ -436,7 +436,7 @@ def verify_model(model, probe: int = names.DEFAULT_PROBE, seed: int = 0, chunk: 
         "margin": margin,
         "constrained": bool(info),
     }
-    if getattr(model, "inertia_pd_by_construction", None) is True:  # e.g. pdgp.delan.DeLaN: M̂ ⪰ εI at every q
+    if getattr(model, "inertia_pd_by_construction", None) is True:  # e.g. pdgp.models.delan.estimator.DeLaN: M̂ ⪰ εI at every q
         report["inertia_pd_by_construction"] = True
     q_points = info.get("q_points")
     if q_points:

@@ -102,7 +102,7 @@ class ConstraintResult:
     def variables(self) -> np.ndarray:
         """The solve's variable vector, on which adaptive placement evaluates M̂ (its maps' last
         axis): ``alpha`` here; z = [θ, α] for the grey box's joint solve
-        (:class:`pdgp.greybox_lip.JointSolveResult`)."""
+        (:class:`pdgp.models.greybox.lip_residual.JointSolveResult`)."""
         return self.alpha
 
     def to_dict(self) -> dict[str, Any]:

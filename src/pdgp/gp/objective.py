@@ -1,4 +1,4 @@
-"""The marginal-likelihood objective of :meth:`pdgp.model.GPInverseDynamics.fit`, compiled once
+"""The marginal-likelihood objective of :meth:`pdgp.models.gp_estimator.GPInverseDynamics.fit`, compiled once
 per shape.
 
 The optimiser's free parameters p are [θ, free noise part] and :func:`expand` maps them to the

@@ -47,7 +47,7 @@ e) is differentiated by JAX.
 
 Kernels: any :class:`pdgp.kernels.Kernel`, through its protocol alone (``cross_gram``,
 ``prior_diag``: closed forms for LIP, block-diagonal for RBF, the energy's autodiff or single-point
-Grams otherwise). Parameter vectors follow :mod:`pdgp.model`: [θ, log σ_1..σ_n].
+Grams otherwise). Parameter vectors follow :mod:`pdgp.models.gp_estimator`: [θ, log σ_1..σ_n].
 """
 
 from __future__ import annotations
@@ -249,7 +249,7 @@ def vfe_bound(kernel, theta, noise_var, X, Y, Z, *, chunk: int | None = None, ji
 def vfe_loss(kernel, params, X, Y, Z, *, noise_floor: float = 0.0, chunk: int | None = None,
              jitter: float = SPARSE_JITTER):
     """:func:`vfe_bound` of a model parameter vector (last n entries log σ_j, see
-    :func:`split_params`); a learned variance is floored as in :mod:`pdgp.model`:
+    :func:`split_params`); a learned variance is floored as in :mod:`pdgp.models.gp_estimator`:
     σ_j² = noise_floor² + exp(2 p_j)."""
     theta, var = split_params(kernel, params)
     return vfe_bound(kernel, theta, noise_floor**2 + var, X, Y, Z, chunk=chunk, jitter=jitter)

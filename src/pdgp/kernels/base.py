@@ -1,4 +1,4 @@
-"""The torque-kernel protocol: what :class:`pdgp.model.GPInverseDynamics` needs from a kernel.
+"""The torque-kernel protocol: what :class:`pdgp.models.gp_estimator.GPInverseDynamics` needs from a kernel.
 
 A kernel for an n-joint arm is a prior on the torque τ(x), x = [q, q̇, q̈] ∈ R^{3n}, with a flat
 hyper-parameter vector θ (:attr:`Kernel.n_theta` entries; the noise std per joint is the

@@ -1,7 +1,7 @@
 """The grey-box model with an LIP residual, and its joint constrained solve (issue 26).
 
-With ``residual="lip"`` (:class:`pdgp.greybox.GreyBoxInverseDynamics`) the residual of the
-physically consistent MAP is modelled by pdgp's LIP GP (:class:`pdgp.model.GPInverseDynamics`
+With ``residual="lip"`` (:class:`pdgp.models.greybox.estimator.GreyBoxInverseDynamics`) the residual of the
+physically consistent MAP is modelled by pdgp's LIP GP (:class:`pdgp.models.gp_estimator.GPInverseDynamics`
 with kernel "lip", hyper-parameters by its own marginal likelihood, fitted on r = τ − A θ̂). The
 LIP GP *has* a kinetic part, so
 
@@ -12,7 +12,7 @@ every read-out linear in (θ = [π, φ], α). M̂ is no longer positive definite
 **joint constrained solve** (:func:`constrain_greybox`) restores it at constraint points q_r:
 
     min_{θ, α}  J(θ, α) = (y − Aθ − Kα)ᵀ D⁻¹ (y − Aθ − Kα) + (θ − θ₀)ᵀ S⁻¹ (θ − θ₀) + αᵀ K α
-    s.t.        D_i J_i(π_i) D_i ⪰ margin_J · I   (every link's pseudo-inertia, as pdgp.greybox),
+    s.t.        D_i J_i(π_i) D_i ⪰ margin_J · I   (every link's pseudo-inertia, as pdgp.models.greybox.estimator),
                 φ ≥ 0,
                 B(q_r) π + L(q_r) α ⪰ ε I        (r = 1..N_c; M̂(q_r) ⪰ εI),
 
@@ -53,7 +53,13 @@ from pdgp.constraints.points import AdaptiveOptions, constraint_box, solve_adapt
 from pdgp.constraints.problem import DEFAULT_MARGIN, make_problem, whiten
 from pdgp.constraints.result import ConstraintResult
 from pdgp.errors import PdgpError
-from pdgp.greybox_cones import clarabel_status, link_scales, parameter_cones, scaled_pseudo_inertia, solve_whitened
+from pdgp.models.greybox.cones import (
+    clarabel_status,
+    link_scales,
+    parameter_cones,
+    scaled_pseudo_inertia,
+    solve_whitened,
+)
 from pdgp.physics.friction import friction_regressor
 from pdgp.physics.rigid_body import pseudo_inertia
 

@@ -45,12 +45,12 @@ GP on what it misses that has no kinetic part (issue 26, items 2-3).
   construction when every J_i(π̂) ≻ 0 (M = Σ_i J_iᵀ ℐ_i J_i with each spatial inertia ℐ_i ≻ 0
   and the joint axes independent). `verify()` states it.
 
-* **Residual "lip"** (:mod:`pdgp.greybox_lip`): pdgp's LIP GP (``GPInverseDynamics("lip")``, its
+* **Residual "lip"** (:mod:`pdgp.models.greybox.lip_residual`): pdgp's LIP GP (``GPInverseDynamics("lip")``, its
   own marginal likelihood, ``residual_steps`` L-BFGS steps) on the residual of the constrained
   estimate. It has a kinetic part: M̂(q) = M(q; π̂) + M̂_LIP(q; α), ĉ = c(q, q̇; π̂) + ĉ_LIP,
   ĝ = g(q; π̂) + ĝ_LIP, all linear in (π̂, α), and M̂ is **not** positive definite by construction.
   ``constraints`` ("train" | "random:N" | "adaptive") or
-  :func:`pdgp.greybox_lip.constrain_greybox` re-estimate (π, φ, α) *jointly* in one convex
+  :func:`pdgp.models.greybox.lip_residual.constrain_greybox` re-estimate (π, φ, α) *jointly* in one convex
   problem, min J s.t. J_i(π) ⪰ εI, φ ≥ 0, M̂(q_r) ⪰ εI at the constraint points, with Clarabel's
   status (verified) as certificate; `verify()` then reports λ_min(M̂) over a probe, and which
   guarantee holds (``inertia_pd_guarantee``).
@@ -72,7 +72,7 @@ File format (`save` / :func:`load_greybox`): one NPZ, no pickle; a uint8 array `
 UTF-8 JSON with ``format`` = :data:`FORMAT_NAME`, ``format_version``, ``n_joints``,
 ``joint_names``, ``gravity``, ``settings``, ``fit``, ``data_sha256`` (SHA-256 of the float arrays);
 the URDF's text is stored (array ``urdf``) so a file is self-contained. Version 2 adds, for
-residual "lip", the LIP model's own file (array ``residual_lip``, :func:`pdgp.model_io.save_model`
+residual "lip", the LIP model's own file (array ``residual_lip``, :func:`pdgp.models.model_io.save_model`
 bytes, SHA-256 in ``residual_lip_sha256``), the training torques ``tau_train`` (the joint solve's
 targets) and ``constraints``; version-1 files load unchanged.
 """
@@ -94,14 +94,14 @@ from threadpoolctl import threadpool_limits
 
 from pdgp import names
 from pdgp.errors import PdgpError
-from pdgp.greybox_cones import (
+from pdgp.models.greybox.cones import (
     clarabel_status,
     link_scales,
     parameter_cones,
     scaled_pseudo_inertia,
     solve_whitened,
 )
-from pdgp.model_io import GREYBOX_FORMAT_NAME, join_header_arrays, read_archive, split_header_arrays
+from pdgp.models.model_io import GREYBOX_FORMAT_NAME, join_header_arrays, read_archive, split_header_arrays
 from pdgp.physics.friction import friction_regressor
 from pdgp.physics.rigid_body import (
     N_LINK_PARAMETERS,
@@ -113,7 +113,7 @@ from pdgp.physics.rigid_body import (
 FORMAT_NAME = GREYBOX_FORMAT_NAME
 #: 2: residual "lip" (the embedded LIP model and the training torques); 3: the constraint points
 #: (and any per-evaluation seconds of the fit) are NPZ arrays, not header lists
-#: (pdgp.model_io.split_header_arrays); version-1 and -2 files still load
+#: (pdgp.models.model_io.split_header_arrays); version-1 and -2 files still load
 FORMAT_VERSION = 3
 READABLE_VERSIONS = (1, 2, 3)
 #: D_i J_i(π̂) D_i ⪰ PSEUDO_INERTIA_MARGIN · I (scaled_pseudo_inertia; the true Panda's smallest λ is about 2e-5)
@@ -328,7 +328,7 @@ def _fit_lip_residual(q, qd, qdd, R, steps: int, seed: int, progress: bool = Fal
     """pdgp's LIP GP (GPInverseDynamics("lip"), every given sample, `steps` L-BFGS steps of its own
     marginal likelihood, its default noise settings) fitted to the residual torques R (m, n)."""
     from pdgp.data.dataset import Dataset
-    from pdgp.model import GPInverseDynamics
+    from pdgp.models.gp_estimator import GPInverseDynamics
 
     m = q.shape[0]
     ds = Dataset(q=q, qd=qd, qdd=qdd, tau=R, tau_true=R, t=np.arange(m, dtype=np.float64),
@@ -361,11 +361,11 @@ class GreyBoxInverseDynamics:
         :data:`COULOMB_VELOCITY_GRID`, default; or a number > 0).
     noise_std : torque noise std, N·m (None: per joint by marginal likelihood; or a number / one per joint).
     residual : "rbf" (per-joint GP on [q, q̇], default), "lip" (pdgp's LIP GP, with a kinetic part;
-        :mod:`pdgp.greybox_lip`) or "none" (:data:`pdgp.names.GREYBOX_RESIDUALS`).
+        :mod:`pdgp.models.greybox.lip_residual`) or "none" (:data:`pdgp.names.GREYBOX_RESIDUALS`).
     residual_steps : L-BFGS iterations of the residual GP's hyper-parameters (default 100).
     constraints : residual "lip" only: None (default: the two-stage fit, M̂ unconstrained) or
         "train" | "random:N" | "adaptive": after the fit, the joint constrained solve
-        (:func:`pdgp.greybox_lip.constrain_greybox`) with these points and ``constraint_margin``.
+        (:func:`pdgp.models.greybox.lip_residual.constrain_greybox`) with these points and ``constraint_margin``.
     constraint_margin : ε of M̂(q_r) ⪰ εI (default :data:`pdgp.constraints.problem.DEFAULT_MARGIN`).
     pseudo_inertia_margin : ε of D_i J_i D_i ⪰ ε I (:func:`scaled_pseudo_inertia`), default :data:`PSEUDO_INERTIA_MARGIN`.
     seed : seed of every random draw (`verify`'s probe); the fit itself draws nothing.
@@ -584,7 +584,7 @@ class GreyBoxInverseDynamics:
                                                                   self.lip_.hyperparameters.items()}}
             if self.constraints is not None:
                 from pdgp.constraints.problem import DEFAULT_MARGIN
-                from pdgp.greybox_lip import constrain_greybox
+                from pdgp.models.greybox.lip_residual import constrain_greybox
 
                 margin_m = DEFAULT_MARGIN if self.constraint_margin is None else float(self.constraint_margin)
                 bar.set_description(f"grey box: constrained solve ({self.constraints})")
@@ -598,7 +598,7 @@ class GreyBoxInverseDynamics:
 
     def _with_solution(self, theta, alpha, constraints_info: dict):
         """A NEW fitted model (residual "lip") with θ = [π, φ] and LIP coefficients α, recording
-        ``constraints_info`` (what :func:`pdgp.greybox_lip.constrain_greybox` solved)."""
+        ``constraints_info`` (what :func:`pdgp.models.greybox.lip_residual.constrain_greybox` solved)."""
         self._require_fit()
         n = self.n_joints
         theta = np.asarray(theta, dtype=np.float64)
@@ -892,7 +892,7 @@ class GreyBoxInverseDynamics:
         arrays = self._float_arrays()
         extra = {}
         if self._lip is not None:
-            from pdgp.model_io import save_model
+            from pdgp.models.model_io import save_model
 
             arrays["tau_train"] = np.ascontiguousarray(self.tau_train_, dtype=np.float64)
             with tempfile.TemporaryDirectory() as tmp:
@@ -948,7 +948,7 @@ def load_greybox(path) -> GreyBoxInverseDynamics:
         model._rb = rb
         model._urdf_bytes = raw["urdf"].astype(np.uint8).tobytes()
         if lip:
-            from pdgp.model import load_gp_model
+            from pdgp.models.gp_estimator import load_gp_model
 
             lip_bytes = raw["residual_lip"].astype(np.uint8).tobytes()
             if hashlib.sha256(lip_bytes).hexdigest() != header.get("residual_lip_sha256"):

@@ -2,8 +2,8 @@
 of older formats.
 
 This module is the file format alone: it imports no model class. The GP estimator builds itself
-from :func:`decode_gp_archive` (:func:`pdgp.model.load_gp_model`), the grey box and DeLaN read
-through :func:`read_archive`, and :func:`pdgp.loader.load_model` hands a file to its kind's reader.
+from :func:`decode_gp_archive` (:func:`pdgp.models.gp_estimator.load_gp_model`), the grey box and DeLaN read
+through :func:`read_archive`, and :func:`pdgp.models.loader.load_model` hands a file to its kind's reader.
 
 File format, version :data:`FORMAT_VERSION`: one NPZ archive, no pickled objects (read with
 ``allow_pickle=False``). Arrays:
@@ -59,9 +59,9 @@ import numpy as np
 from pdgp.errors import PdgpError
 
 FORMAT_NAME = "pdgp-model"
-#: the file format of pdgp.greybox's models, which load_model hands to pdgp.greybox.load_greybox
+#: the file format of pdgp.models.greybox.estimator's models, which load_model hands to pdgp.models.greybox.estimator.load_greybox
 GREYBOX_FORMAT_NAME = "pdgp-greybox"
-#: the file format of pdgp.delan's models, which load_model hands to pdgp.delan.load_delan
+#: the file format of pdgp.models.delan.estimator's models, which load_model hands to pdgp.models.delan.estimator.load_delan
 DELAN_FORMAT_NAME = "pdgp-delan"
 #: current version of the model file format written by :func:`save_model` (4: the fit's
 #: per-evaluation seconds and the constraint points are NPZ arrays, :func:`split_header_arrays`)
@@ -148,7 +148,7 @@ def join_header_arrays(fit: dict, constraints: dict, raw: dict) -> tuple[dict, d
 
 
 def save_model(model, path) -> None:
-    """Write a fitted :class:`~pdgp.model.GPInverseDynamics` to ``path`` (see module docstring)."""
+    """Write a fitted :class:`~pdgp.models.gp_estimator.GPInverseDynamics` to ``path`` (see module docstring)."""
     from pdgp import __version__
 
     settings = {k: _json_setting(v) for k, v in model.get_params().items() if k not in _UNSAVED_SETTINGS}
@@ -215,7 +215,7 @@ def decode_gp_archive(path: Path, header: dict, raw: dict) -> dict:
     not those of the ``friction`` setting), "settings", "arrays" (every :data:`_ARRAYS` entry; the
     params of version 1 still with one shared noise), "likelihood" ((X, Y) of a sparse model or
     None), "energy_v1"}. One PdgpError names the first problem. The estimator builds itself from it
-    (:func:`pdgp.model.load_gp_model`)."""
+    (:func:`pdgp.models.gp_estimator.load_gp_model`)."""
     from pdgp import names
     from pdgp.kernels import registry
     from pdgp.kernels.base import SumKernel, make_kernel

@@ -1,11 +1,11 @@
 """Deep Lagrangian Networks as a pdgp model kind: :class:`DeLaN` and its file format.
 
     model = DeLaN().fit(dataset)                 # every training sample, mini-batches, Adam
-    tau = model.predict(q, qd, qdd)              # Euler–Lagrange by autodiff (pdgp.delan_net.torque)
+    tau = model.predict(q, qd, qdd)              # Euler–Lagrange by autodiff (pdgp.models.delan.net.torque)
     M, c, g = model.dynamics(q, qd)              # M̂ ⪰ εI at every q, by construction
     model.save("delan.npz"); same = pdgp.load_model("delan.npz")
 
-The model (Lutter, Ritter, Peters, ICLR 2019; the maths in :mod:`pdgp.delan_net`): a network for
+The model (Lutter, Ritter, Peters, ICLR 2019; the maths in :mod:`pdgp.models.delan.net`): a network for
 the Cholesky factor L(q) of the inertia matrix, H(q) = D L Lᵀ D + εI, and a network for the
 potential energy V(q) (the paper's variant with a potential, not g(q) directly: ĝ = ∂V/∂q is then
 a conservative force), τ̂ = H q̈ + Ḣ q̇ − ½ ∂(q̇ᵀHq̇)/∂q + ∂V/∂q (+ the GP models' per-joint
@@ -51,10 +51,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pdgp import delan_net as net, names
+from pdgp import names
 from pdgp.errors import PdgpError
 from pdgp.gp.posterior import as_states, same_rows
-from pdgp.model_io import DELAN_FORMAT_NAME, read_archive
+from pdgp.models.delan import net
+from pdgp.models.model_io import DELAN_FORMAT_NAME, read_archive
 
 FORMAT_NAME = DELAN_FORMAT_NAME
 #: the version :func:`save_delan` writes
@@ -366,7 +367,7 @@ class DeLaN:
         return x[0] if single else x
 
     def predict(self, q, qd, qdd) -> np.ndarray:
-        """τ̂ (Q, n) (or (n,)) by the Euler–Lagrange equation, friction included (pdgp.delan_net.torque)."""
+        """τ̂ (Q, n) (or (n,)) by the Euler–Lagrange equation, friction included (pdgp.models.delan.net.torque)."""
         (q, qd, qdd), single = self._states(q=q, qd=qd, qdd=qdd)
         return self._out(self._call(net.batched_torque, q, qd, qdd), single)
 

@@ -1,8 +1,8 @@
 """The grey box's physically consistent parameter set as conic constraints, and its Clarabel solve.
 
 Shared by the two solves of the grey box: the consistent MAP of the parametric part
-(:func:`pdgp.greybox.consistent_map`) and the joint solve of the LIP residual
-(:func:`pdgp.greybox_lip.solve_joint`). Both constrain θ = [π (10 L), φ (n_f)] written as
+(:func:`pdgp.models.greybox.estimator.consistent_map`) and the joint solve of the LIP residual
+(:func:`pdgp.models.greybox.lip_residual.solve_joint`). Both constrain θ = [π (10 L), φ (n_f)] written as
 θ = θ_ref + s∘x in scaled variables x:
 
 * every link's pseudo-inertia in its own mass and length units, D_i J_i(π_i) D_i ⪰ margin·I

@@ -34,8 +34,8 @@ terms the optimisation switched off are restarted and the optimisation continued
 :data:`LIP_REVIVE_ROUNDS` rounds, each with the same step budget; see
 :func:`pdgp.kernels.lip_init.lip_revive_dead_terms`); ``fit_info_["revived_terms"]`` lists (term, NLL before, NLL after).
 
-File format (``save`` / :func:`load_gp_model`): see :mod:`pdgp.model_io`; :func:`pdgp.load_model`
-(:mod:`pdgp.loader`) reads every model kind. The fitted GP itself is an
+File format (``save`` / :func:`load_gp_model`): see :mod:`pdgp.models.model_io`; :func:`pdgp.load_model`
+(:mod:`pdgp.models.loader`) reads every model kind. The fitted GP itself is an
 immutable :class:`pdgp.gp.posterior.Posterior` (``posterior_``); the estimator forwards every
 prediction to it. Any :class:`pdgp.kernels.Kernel` object (e.g. ``RBFEnergyKernel(n)``, your own
 :class:`~pdgp.kernels.EnergyKernel` subclass, or ``LIPKernel(n) + term``, see
@@ -61,7 +61,7 @@ from pdgp.gp.posterior import Posterior
 from pdgp.kernels import registry
 from pdgp.kernels.base import Kernel, SumKernel, make_kernel
 from pdgp.kernels.lip_init import LIP_REVIVE_ROUNDS
-from pdgp.model_io import checksum, decode_gp_archive, join_header_arrays, read_archive, save_model
+from pdgp.models.model_io import checksum, decode_gp_archive, join_header_arrays, read_archive, save_model
 
 
 def _check_dataset(dataset):
@@ -692,7 +692,7 @@ class GPInverseDynamics:
 
     # ------------------------------------------------------------------ persistence
     def save(self, path) -> None:
-        """Write the fitted model to ``path`` (see :mod:`pdgp.model_io`)."""
+        """Write the fitted model to ``path`` (see :mod:`pdgp.models.model_io`)."""
         self._require_fit()
         save_model(self, path)
 
@@ -769,13 +769,13 @@ class _Objective:
 
 def load_gp_model(path) -> GPInverseDynamics:
     """Read a GP model written by :meth:`GPInverseDynamics.save` (any of its format versions, see
-    :mod:`pdgp.model_io`); predictions are bit-identical. :func:`pdgp.load_model` reads every kind."""
+    :mod:`pdgp.models.model_io`); predictions are bit-identical. :func:`pdgp.load_model` reads every kind."""
     path = Path(path)
     return gp_model_from_archive(path, *read_archive(path))
 
 
 def gp_model_from_archive(path: Path, header: dict, raw: dict) -> GPInverseDynamics:
-    """The estimator of a GP model file already read by :func:`pdgp.model_io.read_archive`."""
+    """The estimator of a GP model file already read by :func:`pdgp.models.model_io.read_archive`."""
     contents = decode_gp_archive(path, header, raw)
     arrays, settings, n = contents["arrays"], contents["settings"], header["n_joints"]
     known = set(GPInverseDynamics._param_names()) - {"kernel", "progress"}
