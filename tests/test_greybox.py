@@ -14,12 +14,8 @@ from pdgp.data.dataset import Dataset
 from pdgp.errors import PdgpError
 from pdgp.evaluation import evaluate
 from pdgp.models.greybox.cones import scaled_pseudo_inertia
-from pdgp.models.greybox.estimator import (
-    GreyBoxInverseDynamics,
-    load_greybox,
-    log_evidence,
-    parameter_scales,
-)
+from pdgp.models.greybox.estimator import GreyBoxInverseDynamics, load_greybox
+from pdgp.models.greybox.parametric import log_evidence, parameter_scales
 from pdgp.physics.rigid_body import perturb_urdf, pseudo_inertia
 from pdgp.physics.robot import robot_urdf_path
 

@@ -1,7 +1,7 @@
 """The grey box's physically consistent parameter set as conic constraints, and its Clarabel solve.
 
 Shared by the two solves of the grey box: the consistent MAP of the parametric part
-(:func:`pdgp.models.greybox.estimator.consistent_map`) and the joint solve of the LIP residual
+(:func:`pdgp.models.greybox.parametric.consistent_map`) and the joint solve of the LIP residual
 (:func:`pdgp.models.greybox.lip_residual.solve_joint`). Both constrain θ = [π (10 L), φ (n_f)] written as
 θ = θ_ref + s∘x in scaled variables x:
 
