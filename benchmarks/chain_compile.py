@@ -6,7 +6,7 @@
 For each kernel, a model fitted on ``--m`` evenly spaced training samples with 0 L-BFGS steps
 (the cost of a program does not depend on θ or α), then every compiled program that
 ``pdgp evaluate`` runs on ``--states`` test states: ``predict``, ``inertia`` and ``dynamics``
-(what ``coriolis`` calls), the energies, and the whole :func:`pdgp.evaluation.evaluate`; and the
+(what ``coriolis`` calls), the energies, and the whole :func:`pdgp.experiments.evaluation.evaluate`; and the
 NLL + gradient at N = 250 that fitting runs (the Gram benchmark's problem, benchmarks/gp.py).
 Each program is timed cold after ``jax.clear_caches()`` (tracing + compiling + one run) and then
 warm (median of 3 calls); compile = cold − warm. Medians over ``--repeats`` rounds; the ratios
@@ -64,7 +64,7 @@ def main(argv=None) -> int:
 
     import pdgp
     from pdgp import _xla
-    from pdgp.evaluation import evaluate
+    from pdgp.experiments.evaluation import evaluate
     from pdgp.gp import exact as gp, operators
     from pdgp.kernels.base import make_kernel
 

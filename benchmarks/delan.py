@@ -47,7 +47,7 @@ def _fmt_s(x):
 
 
 def main(argv=None) -> int:  # noqa: C901  (issue 38: split pending)
-    from pdgp.experiments import ReproduceConfig
+    from pdgp.experiments.protocol import ReproduceConfig
     from pdgp.names import DEFAULT_SUBSET, DELAN_MAX_EPOCHS
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -67,7 +67,7 @@ def main(argv=None) -> int:  # noqa: C901  (issue 38: split pending)
     import jax
 
     import pdgp
-    from pdgp.evaluation import nmse_percent
+    from pdgp.experiments.evaluation import nmse_percent
 
     from gp import _load_train
 

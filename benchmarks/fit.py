@@ -65,7 +65,7 @@ def worker(args) -> dict:
         jax_cache.enable()
 
     from pdgp.data.dataset import load_dataset
-    from pdgp.evaluation import evaluate
+    from pdgp.experiments.evaluation import evaluate
     from pdgp.models.gp_estimator import GPInverseDynamics
 
     data = load_dataset(Path(args.data) / "train.npz")

@@ -10,7 +10,7 @@ masses ±30 %, centres of mass moved, hand removed) — an error inside the span
 regressor — and with ``--kinematic-error M`` also the origin of the fourth joint moved by M metres
 along x: a kinematic error, outside that span, which no inertial parameter can absorb.
 
-Per model (pdgp.evaluation.evaluate): test nMSE per joint (median over the test trajectories,
+Per model (pdgp.experiments.evaluation.evaluate): test nMSE per joint (median over the test trajectories,
 against the noise-free torque),
 λ_min(M̂) on every test sample (minimum, fraction ≤ 0), the fit's wall time, the LIP residual's
 learned signal scales against the rigid-body torque's; for the constrained model its solve time,
@@ -36,7 +36,7 @@ from bench_report import finish  # noqa: E402
 
 import pdgp  # noqa: E402,F401  (enables float64 before JAX is used)
 from pdgp.data.dataset import load_dataset  # noqa: E402
-from pdgp.evaluation import evaluate as evaluate_model  # noqa: E402
+from pdgp.experiments.evaluation import evaluate as evaluate_model  # noqa: E402
 from pdgp.models.greybox.estimator import GreyBoxInverseDynamics  # noqa: E402
 from pdgp.models.greybox.lip_residual import constrain_greybox  # noqa: E402
 from pdgp.physics.rigid_body import RigidBodyModel, perturb_urdf  # noqa: E402
@@ -58,7 +58,7 @@ def move_joint_origin(urdf_text: str, joint: str, dx: float) -> str:
 
 def evaluate(model, test) -> dict:
     """nMSE per joint (median over trajectories) and λ_min(M̂) on every test sample, by
-    pdgp.evaluation.evaluate (the `pdgp evaluate` numbers), plus whether τ̂ is finite."""
+    pdgp.experiments.evaluation.evaluate (the `pdgp evaluate` numbers), plus whether τ̂ is finite."""
     ev = evaluate_model(model, test)
     return {"nmse": ev["nmse_percent"], "finite": bool(np.all(np.isfinite(ev["nmse_percent"]))),
             "min_eig": ev["min_eig"]["min"], "fraction_nonpositive": ev["min_eig"]["fraction_nonpositive"]}

@@ -6,7 +6,7 @@ DATA_DIR holds ``pdgp simulate``'s train.npz and test.npz (default robot, seed).
 written to the JSON as it finishes (a long run can be read while it goes on):
 
 1. exact: ``GPInverseDynamics("lip").fit(train)`` (250 informative samples, defaults), or the model
-   file ``--exact-model``; its median test nMSE per joint (``pdgp.evaluation.evaluate``) and the
+   file ``--exact-model``; its median test nMSE per joint (``pdgp.experiments.evaluation.evaluate``) and the
    inertia accuracy (eigenvalues of M⁻¹M̂, true M from the simulator's robot);
 2. sor: the sparse posterior on every training sample, inducing set = the exact model's subset,
    hyper-parameters borrowed from the exact fit (no training);
@@ -25,7 +25,7 @@ import numpy as np
 
 
 def _metrics(predict, inertia, test, robot):
-    from pdgp.evaluation import inertia_accuracy, nmse_percent
+    from pdgp.experiments.evaluation import inertia_accuracy, nmse_percent
 
     tau_hat = np.asarray(predict(test.q, test.qd, test.qdd))
     per_traj = np.array([nmse_percent(test.tau_true[test.traj == k], tau_hat[test.traj == k]) for k in np.unique(test.traj)])

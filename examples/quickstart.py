@@ -19,7 +19,7 @@ import numpy as np
 
 import pdgp
 from pdgp.constraints import constrain, verify_model
-from pdgp.evaluation import evaluate
+from pdgp.experiments.evaluation import evaluate
 
 
 def main(argv=None) -> int:

@@ -97,7 +97,7 @@ def pytest_collection_modifyitems(config, items):
 @pytest.fixture
 def captured_protocol(monkeypatch):
     """`pdgp reproduce` with the protocol replaced by a stub: the dict gets the config it was given."""
-    import pdgp.experiments as experiments
+    import pdgp.experiments.protocol as experiments
 
     seen = {}
 

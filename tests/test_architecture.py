@@ -49,7 +49,6 @@ MODULES = {
     "pdgp.kernels.registry": 0,  # the kernel names, read by names.py and the CLI without importing JAX
     "pdgp.docs": 7,
     # not moved yet
-    "pdgp.evaluation": 5, "pdgp.control": 5, "pdgp.report": 5, "pdgp.experiments": 5,
     "pdgp.cli": 6,
 }
 LAYER_NAMES = ("base", "physics and data", "GP machinery and kernels", "constraints", "models", "pipeline",
@@ -198,8 +197,9 @@ def test_only_the_docs_import_the_cli():
 
 
 def test_nothing_below_the_pipeline_imports_experiments():
-    importers = sorted(m for m, deps in GRAPH.items() if "pdgp.experiments" in deps)
-    assert set(importers) <= {"pdgp.cli", "pdgp.docs"}, f"pdgp.experiments is imported by {importers}"
+    importers = sorted(m for m, deps in GRAPH.items() if "pdgp.experiments.protocol" in deps)
+    assert all(m == "pdgp.docs" or m == "pdgp.cli" or m.startswith("pdgp.cli.") for m in importers), (
+        f"pdgp.experiments.protocol is imported by {importers}")
 
 
 def test_the_checks_catch_a_cycle_and_an_upward_import():

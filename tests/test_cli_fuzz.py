@@ -299,7 +299,7 @@ def test_fit_holdout_noise_refits_with_the_residual_std(files, tmp_path, capsys)
     """`pdgp fit --noise-std holdout`: the written model holds, on the same subset, the noise std
     that `holdout_noise_std` gives for a plain fit (the residual std outside the subset)."""
     from pdgp.data.dataset import load_dataset
-    from pdgp.evaluation import holdout_noise_std
+    from pdgp.experiments.evaluation import holdout_noise_std
     from pdgp.models.loader import load_model
 
     data = str(files / "good.npz")

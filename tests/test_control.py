@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 import pdgp
-from pdgp.control import ControlConfig, run_feedback_linearisation, summarise, true_dynamics
 from pdgp.errors import PdgpError
+from pdgp.experiments.control import ControlConfig, run_feedback_linearisation, summarise, true_dynamics
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ import pdgp
 from pdgp.cli import main
 from pdgp.data.dataset import Dataset, save_dataset
 from pdgp.errors import PdgpError
-from pdgp.evaluation import energy_balance, nmse_percent
+from pdgp.experiments.evaluation import energy_balance, nmse_percent
 from pdgp.models.delan.estimator import DeLaN
 
 from twolink import TwoLinkArm, make_dataset, sample_states
@@ -66,7 +66,7 @@ def test_torque_error_on_unseen_states_is_small(fitted, arm, states):
 
 def test_coriolis_conserves_the_models_kinetic_energy(fitted, states):
     q, qd, _ = states
-    # pdgp.evaluation.energy_balance: |q̇ᵀĉ − ½ q̇ᵀṀq̇| relative, Ṁ by a central difference of
+    # pdgp.experiments.evaluation.energy_balance: |q̇ᵀĉ − ½ q̇ᵀṀq̇| relative, Ṁ by a central difference of
     # step 1e-5 (error ~1e-9 relative); measured max 7e-10 (2e-9 after 600 epochs). An ĉ without
     # the −½∂(q̇ᵀHq̇)/∂q term gives ~1
     assert energy_balance(fitted, q, qd)["max"] < 1e-7
@@ -161,7 +161,7 @@ def test_bad_settings_raise_a_clear_error(settings, match):
 def test_friction_term_adds_to_the_torque_only(fitted, states, tmp_path):
     """The friction term beside trained networks (the fixture's, friction coefficients set by hand:
     no second training, whose compilation would double this file's cost)."""
-    from pdgp.control import model_friction
+    from pdgp.experiments.control import model_friction
     from pdgp.models.delan.net import init_params
 
     model = DeLaN(friction="viscous-coulomb", **SMALL)
@@ -190,7 +190,7 @@ def test_friction_term_adds_to_the_torque_only(fitted, states, tmp_path):
 
 
 def test_no_friction_term_no_friction_read_out(fitted, states):
-    from pdgp.control import model_friction
+    from pdgp.experiments.control import model_friction
 
     assert not fitted.has_friction and model_friction(fitted) is None
     with pytest.raises(PdgpError, match="no friction term"):

@@ -8,7 +8,7 @@ import pytest
 
 from pdgp import docs
 from pdgp.errors import PdgpError
-from pdgp.experiments import RESULTS_SCHEMA, ReproduceConfig
+from pdgp.experiments.protocol import RESULTS_SCHEMA, ReproduceConfig
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 REGENERATE = "stale: regenerate with `make docs` (python -m pdgp.docs) and commit the result"
@@ -39,7 +39,7 @@ def test_schema_page_names_every_key_a_run_writes():
     notes describe appears on the page as `key`."""
     from dataclasses import fields
 
-    from pdgp.control import ControlConfig
+    from pdgp.experiments.control import ControlConfig
 
     page = docs.schema_markdown()
     names = {path.rpartition(".")[2] for path, _ in docs.schema_paths(RESULTS_SCHEMA)} - {"*"}

@@ -8,8 +8,14 @@ import numpy as np
 import pytest
 
 import pdgp
-from pdgp.control import ControlConfig, model_friction, run_feedback_linearisation, true_dynamics, true_friction
 from pdgp.errors import PdgpError
+from pdgp.experiments.control import (
+    ControlConfig,
+    model_friction,
+    run_feedback_linearisation,
+    true_dynamics,
+    true_friction,
+)
 from pdgp.physics.friction import (
     GazFriction,
     ViscousCoulombFriction,
@@ -189,9 +195,10 @@ def test_cli_friction_flags(tmp_path, capsys):
 
 
 def test_reproduce_wires_friction_into_simulation_control_and_report(tmp_path, monkeypatch):
-    from pdgp import cli, experiments
+    from pdgp import cli
+    from pdgp.experiments import protocol as experiments
+    from pdgp.experiments.report import markdown_report
     from pdgp.physics.trajectories import ExcitationConfig, simulate_datasets
-    from pdgp.report import markdown_report
 
     seen = {}
     monkeypatch.setattr(experiments, "reproduce", lambda config, out, **_: seen.update(config=config) or
@@ -230,6 +237,6 @@ def test_reproduce_wires_friction_into_simulation_control_and_report(tmp_path, m
 
 
 def ReproduceConfigLike(**overrides):
-    from pdgp.experiments import ReproduceConfig
+    from pdgp.experiments.protocol import ReproduceConfig
 
     return ReproduceConfig.quick_mode(**overrides).to_dict()

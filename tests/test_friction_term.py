@@ -123,7 +123,7 @@ def test_friction_none_is_the_plain_model():
     np.testing.assert_array_equal(plain.alpha_, none.alpha_)
     with pytest.raises(PdgpError, match="friction"):
         plain.friction(ds.qd)
-    from pdgp.control import model_friction
+    from pdgp.experiments.control import model_friction
 
     assert model_friction(plain) is None
 
@@ -194,8 +194,8 @@ def test_cli_bad_friction_value_exits_2_with_one_line(data_file, tmp_path, capfd
 
 
 def test_cli_reproduce_friction_term_reaches_the_config(monkeypatch, tmp_path):
-    import pdgp.experiments as experiments
-    from pdgp.experiments import ReproduceConfig, lip_friction_term
+    import pdgp.experiments.protocol as experiments
+    from pdgp.experiments.protocol import ReproduceConfig, lip_friction_term
 
     seen = {}
     real = experiments.reproduce
@@ -216,7 +216,7 @@ def test_cli_reproduce_friction_term_reaches_the_config(monkeypatch, tmp_path):
 
 
 def test_report_says_which_friction_term_the_lip_models_have():
-    from pdgp.report import markdown_report
+    from pdgp.experiments.report import markdown_report
 
     base = {"config": {"robot": "panda", "robot_friction": True, "friction_term": "none", "kernel": "lip"},
             "control_config": {}, "versions": {}, "timings": {"total": 0.0}, "data": {}, "models": {},

@@ -1,18 +1,18 @@
 """The grey-box model (pdgp.models.greybox.estimator): against the simulator's own M, c, g (PyBullet, an engine
 independent of the Pinocchio regressor the model is built on), the evidence against a dense
 Gaussian density, the pseudo-inertia LMIs at the constrained estimate and the repair of an
-inconsistent prior, friction, persistence, and the read-out surface pdgp.control and
-pdgp.evaluation use."""
+inconsistent prior, friction, persistence, and the read-out surface pdgp.experiments.control and
+pdgp.experiments.evaluation use."""
 
 import numpy as np
 import pytest
 import scipy.stats
 
 import pdgp
-from pdgp.control import ControlConfig, model_friction, run_feedback_linearisation
 from pdgp.data.dataset import Dataset
 from pdgp.errors import PdgpError
-from pdgp.evaluation import evaluate
+from pdgp.experiments.control import ControlConfig, model_friction, run_feedback_linearisation
+from pdgp.experiments.evaluation import evaluate
 from pdgp.models.greybox.cones import scaled_pseudo_inertia
 from pdgp.models.greybox.estimator import GreyBoxInverseDynamics, load_greybox
 from pdgp.models.greybox.parametric import log_evidence, parameter_scales
@@ -182,7 +182,7 @@ def test_save_load_round_trip_and_the_model_surface(robot, wrong_urdf, tmp_path)
     np.testing.assert_array_equal(gb.gravity(test.q[0]), g)
     np.testing.assert_array_equal(gb.inertia(test.q[0]), M)
     np.testing.assert_array_equal(gb.coriolis(test.q[0], test.qd[0]), c)
-    # pdgp.evaluation and pdgp.control take it unchanged
+    # pdgp.experiments.evaluation and pdgp.experiments.control take it unchanged
     result = evaluate(gb, test)
     assert result["min_eig"]["fraction_nonpositive"] == 0.0 and len(result["nmse_percent"]) == 7
     from pdgp.constraints import verify_model

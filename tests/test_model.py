@@ -57,7 +57,7 @@ def test_lip_is_essentially_exact_on_two_link_arm(kernel, request, data):
 def test_energy_balance_separates_lagrangian_from_black_box_models(lip, lip_chain, rbf, data):
     """q̇ᵀĉ = ½ q̇ᵀṀq̇ holds for the Lagrangian models (up to the central difference) and for the
     arm itself, and not for the RBF model, whose ĉ and M̂ are read off a black box."""
-    from pdgp.evaluation import energy_balance, evaluate
+    from pdgp.experiments.evaluation import energy_balance, evaluate
 
     test = data[1]
 
@@ -336,7 +336,7 @@ def test_dead_kinetic_term_is_detected_and_revived(lip):
 
 
 def test_holdout_noise_std_recovers_the_noise_of_the_unused_samples(lip, data):
-    from pdgp.evaluation import holdout_noise_std
+    from pdgp.experiments.evaluation import holdout_noise_std
 
     noisy = make_dataset(300, seed=3, noise=0.05)
     model = GPInverseDynamics("lip", n_steps=15, progress=False).fit(noisy, subset=60)

@@ -9,7 +9,7 @@ import pytest
 
 from pdgp.cli import main
 from pdgp.errors import PdgpError
-from pdgp.experiments import ReproduceConfig, reproduce, validate_results
+from pdgp.experiments.protocol import ReproduceConfig, reproduce, validate_results
 
 TINY = dict(
     n_test=3, n_control=2, control_seconds=2.0, subset=30, train_steps=3,
@@ -140,7 +140,7 @@ def test_reproduce_refuses_a_file_as_output(tmp_path, capfd):
 
 
 def test_report_says_whether_the_adaptive_probe_passed(runs):
-    from pdgp.report import markdown_report
+    from pdgp.experiments.report import markdown_report
 
     _, results, _, _ = runs
     r = json.loads(json.dumps(results))
@@ -178,7 +178,7 @@ def test_readme_documents_every_results_key(runs):
     schema and a real run have."""
     from pathlib import Path
 
-    from pdgp.experiments import RESULTS_SCHEMA
+    from pdgp.experiments.protocol import RESULTS_SCHEMA
 
     section = (Path(__file__).resolve().parents[1] / "docs" / "results-schema.md").read_text()
 
@@ -221,7 +221,7 @@ def test_cli_passes_robot_and_margin_to_the_protocol(captured_protocol, monkeypa
 
 
 def test_models_are_named_after_the_lip_family_kernel():
-    from pdgp.experiments import ENERGY_KERNELS, constrained_name, control_model_names
+    from pdgp.experiments.protocol import ENERGY_KERNELS, constrained_name, control_model_names
     from pdgp.kernels.registry import ENERGY_KERNELS as LIP_KERNELS
 
     assert ENERGY_KERNELS == LIP_KERNELS
@@ -249,20 +249,20 @@ def test_a_bad_control_bandwidth_fails_before_anything_is_written(tmp_path):
 
 def test_protocol_defaults_are_the_libraries():
     """ReproduceConfig spells library values out (it imports the pipeline lazily); they agree."""
-    from pdgp.control import DEFAULT_BANDWIDTH, ControlConfig
+    from pdgp.experiments.control import DEFAULT_BANDWIDTH, ControlConfig
     from pdgp.names import DEFAULT_ADAPTIVE_ROUNDS as DEFAULT_MAX_ROUNDS
 
     assert ReproduceConfig().adaptive_rounds == DEFAULT_MAX_ROUNDS
     assert ReproduceConfig().control_omega == DEFAULT_BANDWIDTH
     assert ControlConfig.from_bandwidth(ReproduceConfig().control_omega) == ControlConfig()
-    from pdgp.experiments import OPTIMIZERS
+    from pdgp.experiments.protocol import OPTIMIZERS
     from pdgp.names import OPTIMIZERS as library_optimizers
 
     assert OPTIMIZERS == library_optimizers
 
 
 def test_cli_passes_the_optimizer_and_its_steps_to_the_protocol(captured_protocol, monkeypatch, tmp_path):
-    from pdgp.experiments import ADAM_EPOCHS
+    from pdgp.experiments.protocol import ADAM_EPOCHS
 
     seen = captured_protocol
     assert main(["reproduce", "--out", str(tmp_path)]) == 0

@@ -7,7 +7,7 @@ import pybullet
 import pytest
 
 import pdgp
-from pdgp.control import run_feedback_linearisation, true_dynamics
+from pdgp.experiments.control import run_feedback_linearisation, true_dynamics
 
 from test_control import TRUE_MODEL_ERROR_BOUND, _reference
 

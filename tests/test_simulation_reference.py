@@ -38,8 +38,8 @@ import numpy as np
 import pytest
 
 import pdgp
-from pdgp.control import ControlConfig, run_feedback_linearisation, true_dynamics
 from pdgp.data.dataset import load_dataset
+from pdgp.experiments.control import ControlConfig, run_feedback_linearisation, true_dynamics
 from pdgp.physics import trajectories
 from pdgp.physics.trajectories import ExcitationConfig, SumOfSines, simulate_datasets
 

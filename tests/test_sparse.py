@@ -17,7 +17,7 @@ import pdgp  # noqa: F401  (float64)
 from pdgp.constraints import solve_sdp
 from pdgp.constraints.sparse import SPARSE_OBJECTIVE, exact_form, sparse_problem_from_posterior
 from pdgp.errors import PdgpError
-from pdgp.evaluation import inertia_accuracy
+from pdgp.experiments.evaluation import inertia_accuracy
 from pdgp.gp import exact as gp, operators, sparse
 from pdgp.kernels import LIPKernel, RBFKernel
 

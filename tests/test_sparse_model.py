@@ -11,7 +11,7 @@ from pdgp import GPInverseDynamics, load_model
 from pdgp.cli import main
 from pdgp.data.dataset import save_dataset
 from pdgp.errors import PdgpError
-from pdgp.evaluation import evaluate, inertia_accuracy
+from pdgp.experiments.evaluation import evaluate, inertia_accuracy
 from pdgp.models import model_io
 from pdgp.names import DEFAULT_SPARSE_STEPS as SPARSE_STEPS
 

@@ -243,7 +243,7 @@ def test_energy_balance_is_sound_at_rest(pipeline):
     """On a trajectory with stops (a third of its samples at rest), a model whose ĉ is exactly
     conservative balances to ≤ 1e-6: the true arm, and the grey box fitted without a residual and
     without friction (ĉ = Pinocchio's Coriolis term of π̂). The rest samples are counted, left out."""
-    from pdgp.evaluation import ENERGY_BALANCE_MIN_SPEED, energy_balance
+    from pdgp.experiments.evaluation import ENERGY_BALANCE_MIN_SPEED, energy_balance
     from pdgp.models.greybox.estimator import GreyBoxInverseDynamics
 
     robot_arg, d = pipeline

@@ -224,7 +224,7 @@ BOX_HELP = ("train: the training range of each joint; limits: the joint limits o
 def _box_of_choice(choice, robot, flag: str):
     """None (the model's training range) or the (lower, upper) joint limits of the named robot."""
     from pdgp.errors import PdgpError
-    from pdgp.experiments import constraint_box_of
+    from pdgp.experiments.protocol import constraint_box_of
     from pdgp.physics.robot import load_robot
 
     if choice == "limits" and robot is None:
@@ -360,7 +360,7 @@ def cmd_fit(args) -> int:  # noqa: C901  (issue 38: split pending)
     model = GPInverseDynamics(kernel=args.model, optimizer=args.optimizer, seed=args.seed,
                               friction=args.friction, **opts).fit(data, subset=args.subset)
     if holdout:
-        from pdgp.evaluation import holdout_noise_std
+        from pdgp.experiments.evaluation import holdout_noise_std
 
         noise = holdout_noise_std(model, data)
         print("noise std held at the residual std outside the subset [N·m]: " + " ".join(f"{s:.3g}" for s in noise))
@@ -429,7 +429,7 @@ def cmd_constrain(args) -> int:
 def cmd_evaluate(args) -> int:
     from pdgp.data.dataset import load_dataset, write_json_atomically
     from pdgp.errors import PdgpError
-    from pdgp.evaluation import evaluate
+    from pdgp.experiments.evaluation import evaluate
     from pdgp.models.loader import load_model
 
     _check_output_file(args.json, "--json")
@@ -476,8 +476,8 @@ def cmd_verify(args) -> int:
 
 
 def cmd_control(args) -> int:
-    from pdgp.control import ControlConfig, controller_terms, run_feedback_linearisation, summarise
     from pdgp.data.dataset import load_dataset, write_json_atomically
+    from pdgp.experiments.control import ControlConfig, controller_terms, run_feedback_linearisation, summarise
     from pdgp.physics.robot import load_robot
 
     _check_output_file(args.json, "--json")
@@ -504,7 +504,7 @@ def cmd_control(args) -> int:
 
 
 def cmd_reproduce(args) -> int:
-    from pdgp.experiments import ReproduceConfig, reproduce
+    from pdgp.experiments.protocol import ReproduceConfig, reproduce
 
     make = ReproduceConfig.quick_mode if args.quick else ReproduceConfig.full
     # unset options keep ReproduceConfig's (or quick mode's) values
@@ -716,7 +716,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None)
     p.set_defaults(func=cmd_control)
 
-    from pdgp.experiments import ADAM_EPOCHS, ReproduceConfig
+    from pdgp.experiments.protocol import ADAM_EPOCHS, ReproduceConfig
 
     QUICK = ReproduceConfig.quick_mode()  # the help's quick-mode values, read from the protocol itself
     p = sub.add_parser("reproduce", help="the paper's experiments end to end, with a report")
@@ -756,7 +756,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"hyper-parameter optimisation steps per round: L-BFGS iterations (default "
                         f"{ReproduceConfig().train_steps}; {QUICK.train_steps} with --quick) or Adam epochs "
                         f"(default {ADAM_EPOCHS})")
-    from pdgp.experiments import PHYSICS
+    from pdgp.experiments.protocol import PHYSICS
 
     p.add_argument("--physics", choices=list(PHYSICS), default=None,
                    help="none (default of the full protocol) or rigid-body (default with --quick): also fit the grey-box model (the robot's kinematics, physically consistent "
@@ -766,7 +766,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --physics rigid-body: the grey-box prior's URDF (default: the robot's URDF perturbed "
                         "with the run's seed: masses × U[0.7, 1.3], centres of mass moved, hand removed, written to "
                         "OUT/prior.urdf)")
-    from pdgp.experiments import GREYBOX_CONSTRAINED_NAME
+    from pdgp.experiments.protocol import GREYBOX_CONSTRAINED_NAME
 
     p.add_argument("--residual", choices=list(names.GREYBOX_RESIDUALS), default=names.DEFAULT_GREYBOX_RESIDUAL,
                    help=f"with --physics rigid-body: the grey box's residual GP (default "
@@ -779,7 +779,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sparse-steps", type=_nonnegative_int, default=None,
                    help="with --sparse: L-BFGS steps on the variational bound after the exact fit on the inducing "
                         "set (default: the estimator's)")
-    from pdgp.experiments import QUICK_DELAN_EPOCHS
+    from pdgp.experiments.protocol import QUICK_DELAN_EPOCHS
 
     p.add_argument("--delan-epochs", type=_positive_int, default=None,
                    help=f"epoch budget of the {names.DELAN_MODEL} row (Deep Lagrangian Networks on every training "

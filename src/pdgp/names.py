@@ -93,7 +93,7 @@ NOISE_FLOOR_RATIO = 1e-4
 #: VFE-bound L-BFGS steps of a sparse fit (0 keeps the exact fit's hyper-parameters; why 10:
 #: docs/sparse.md, "Steps on the bound")
 DEFAULT_SPARSE_STEPS = 10
-#: ω in rad/s of the controller's default gains K_P = ω², K_D = 2ω (pdgp.control)
+#: ω in rad/s of the controller's default gains K_P = ω², K_D = 2ω (pdgp.experiments.control)
 DEFAULT_BANDWIDTH = 10.0
 
 #: the constraint-point specs (`--constraints`, pdgp.constraints.constrain(points=...), the grey

@@ -378,7 +378,7 @@ class DeLaN:
 
     def dynamics(self, q, qd):
         """(M̂ (Q, n, n), ĉ (Q, n), ĝ (Q, n)); a single state (n,) gives unbatched shapes. Friction
-        is not in ĉ: the controller adds ``friction(qd)`` (pdgp.control.model_friction)."""
+        is not in ĉ: the controller adds ``friction(qd)`` (pdgp.experiments.control.model_friction)."""
         (q, qd), single = self._states(q=q, qd=qd)
         M, c, g = self._call(net.batched_dynamics, q, qd)
         return self._out(M, single), self._out(c, single), self._out(g, single)

@@ -55,7 +55,7 @@ GP on what it misses that has no kinetic part (issue 26, items 2-3).
   status (verified) as certificate; `verify()` then reports λ_min(M̂) over a probe, and which
   guarantee holds (``inertia_pd_guarantee``).
 
-Read-outs (the GPInverseDynamics surface, so pdgp.control and pdgp.evaluation work unchanged):
+Read-outs (the GPInverseDynamics surface, so pdgp.experiments.control and pdgp.experiments.evaluation work unchanged):
 
     M̂(q) = M(q; π̂)
     ĝ(q) = g(q; π̂) + r(q, 0)

@@ -84,7 +84,7 @@ class GreyBoxInverseDynamics(GreyBoxReadOuts, GreyBoxFile):
         prior mean π₀.
     joint_names, gravity_constant : for a URDF path (default: every revolute joint; 9.81 m/s²; named so as not to hide the `gravity(q)` read-out).
     friction_features : include the viscous + Coulomb features Φ(q̇) φ (default False; the
-        method `friction(qd)` is the fitted f̂, which pdgp.control adds as feed-forward).
+        method `friction(qd)` is the fitted f̂, which pdgp.experiments.control adds as feed-forward).
     prior_width : relative prior width w of π ("ml": marginal likelihood, default; or a number > 0).
     friction_prior_width : w_f ("ml" or a number > 0; used with friction).
     coulomb_velocity : v_s of tanh(q̇/v_s) in rad/s ("ml": the evidence's best of

@@ -108,7 +108,7 @@ class GreyBoxReadOuts:
     def residual_torque(self, q, qd) -> np.ndarray:
         """r̂(q, q̇) − r̂(q, 0): the RBF residual's velocity-dependent part, no Coriolis force (on a
         log without friction features it absorbs joint friction). τ̂ = M̂q̈ + ĉ + ĝ + f̂ + this; the
-        controller feeds it forward as it does `friction` (`pdgp.control.model_residual`). Zeros
+        controller feeds it forward as it does `friction` (`pdgp.experiments.control.model_residual`). Zeros
         for residual "none" and "lip"."""
         (q, qd), single = self._states(q=q, qd=qd)
         return self._out(self._residual(q, qd) - self._residual(q, np.zeros_like(q)), single)

@@ -163,7 +163,7 @@ def markdown_report(results: dict) -> str:  # noqa: C901  (issue 38: split pendi
                                 else "."))), ""]
     models = results["models"]
     n = len(next(iter(models.values()))["nmse_percent"]) if models else 0
-    # eigenvalues of M⁻¹M̂ (pdgp.evaluation.inertia_accuracy), where the run knew the true M
+    # eigenvalues of M⁻¹M̂ (pdgp.experiments.evaluation.inertia_accuracy), where the run knew the true M
     accuracy = any("inertia_accuracy" in m for m in models.values())
     lines += ["## Generalisation (test trajectories, noise-free targets)", "",
               "Median over trajectories of the per-joint nMSE [%]:", "",

@@ -102,7 +102,7 @@ class ReproduceConfig:
     # learning it by marginal likelihood
     known_noise: bool = False
     # refit the LIP-family model with its noise std held at the residual std on the training samples
-    # outside the subset (pdgp.evaluation.holdout_noise_std of the first fit): a noise from the data
+    # outside the subset (pdgp.experiments.evaluation.holdout_noise_std of the first fit): a noise from the data
     holdout_noise: bool = False
     # "rigid-body": also fit the grey-box model (pdgp.models.greybox.estimator: the robot's kinematics, its inertial
     # parameters and, with robot_friction, its joint friction estimated physically consistent, plus
@@ -145,7 +145,7 @@ class ReproduceConfig:
     # constraint-generation rounds per SDP solve (None: the solver's default); unlike a wall-clock
     # limit, a round cap stops at the same point on any machine, so results stay reproducible
     solver_max_rounds: int | None = None
-    # feedback-linearisation gains K_P = ω², K_D = 2ω (pdgp.control.ControlConfig.from_bandwidth)
+    # feedback-linearisation gains K_P = ω², K_D = 2ω (pdgp.experiments.control.ControlConfig.from_bandwidth)
     control_omega: float = DEFAULT_BANDWIDTH
     # None: "true", the unconstrained LIP-family model and every constrained one
     control_models: tuple | None = None
@@ -325,14 +325,14 @@ def _trim_control(dataset, seconds: float, rate: float = 100.0):
 def reproduce(config: ReproduceConfig, out_dir, progress: bool = True, log=print) -> dict:  # noqa: C901  (issue 38: split pending)
     """Run the whole protocol; write results.json, report.md and the figures into out_dir."""
     from pdgp.constraints import constrain
-    from pdgp.control import ControlConfig
     from pdgp.data.dataset import load_dataset, write_json_atomically
-    from pdgp.evaluation import evaluate, holdout_noise_std
+    from pdgp.experiments.control import ControlConfig
+    from pdgp.experiments.evaluation import evaluate, holdout_noise_std
+    from pdgp.experiments.report import write_report
     from pdgp.gp.subset import select_informative
     from pdgp.models.gp_estimator import GPInverseDynamics
     from pdgp.physics.robot import load_robot
     from pdgp.physics.trajectories import simulate_datasets
-    from pdgp.report import write_report
 
     robot = load_robot(config.robot, friction=config.robot_friction)  # an unknown name fails before anything is written
     if config.kernel not in ENERGY_KERNELS:
@@ -617,8 +617,8 @@ def _fit_delan(config: ReproduceConfig, train, box, log):
 
 def _control_job(job, progress: bool = False):
     """One model's control experiment; a module-level function so a spawned worker can run it."""
-    from pdgp.control import controller_terms, run_feedback_linearisation, summarise
     from pdgp.data.dataset import load_dataset
+    from pdgp.experiments.control import controller_terms, run_feedback_linearisation, summarise
     from pdgp.models.loader import load_model
     from pdgp.physics.robot import load_robot
 
