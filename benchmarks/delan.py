@@ -47,7 +47,7 @@ def _fmt_s(x):
 
 
 def main(argv=None) -> int:  # noqa: C901  (issue 38: split pending)
-    from pdgp.experiments.protocol import ReproduceConfig
+    from pdgp.experiments.config import ReproduceConfig
     from pdgp.names import DEFAULT_SUBSET, DELAN_MAX_EPOCHS
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -8,7 +8,7 @@ import pytest
 
 from pdgp import docs
 from pdgp.errors import PdgpError
-from pdgp.experiments.protocol import RESULTS_SCHEMA, ReproduceConfig
+from pdgp.experiments.config import RESULTS_SCHEMA, ReproduceConfig
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 REGENERATE = "stale: regenerate with `make docs` (python -m pdgp.docs) and commit the result"

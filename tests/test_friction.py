@@ -237,6 +237,6 @@ def test_reproduce_wires_friction_into_simulation_control_and_report(tmp_path, m
 
 
 def ReproduceConfigLike(**overrides):
-    from pdgp.experiments.protocol import ReproduceConfig
+    from pdgp.experiments.config import ReproduceConfig
 
     return ReproduceConfig.quick_mode(**overrides).to_dict()

@@ -195,7 +195,7 @@ def test_cli_bad_friction_value_exits_2_with_one_line(data_file, tmp_path, capfd
 
 def test_cli_reproduce_friction_term_reaches_the_config(monkeypatch, tmp_path):
     import pdgp.experiments.protocol as experiments
-    from pdgp.experiments.protocol import ReproduceConfig, lip_friction_term
+    from pdgp.experiments.config import ReproduceConfig, lip_friction_term
 
     seen = {}
     real = experiments.reproduce

@@ -75,7 +75,7 @@ def test_defect4_importing_the_cli_and_parsing_load_neither_jax_nor_pybullet():
 def test_defect4_every_name_has_one_source():
     import pdgp.cli as cli
     from pdgp import constraints, names
-    from pdgp.experiments import protocol as experiments
+    from pdgp.experiments import config as experiments
     from pdgp.kernels import registry
     from pdgp.models import gp_estimator as model
     from pdgp.physics import robot

@@ -9,7 +9,8 @@ import pytest
 
 from pdgp.cli import main
 from pdgp.errors import PdgpError
-from pdgp.experiments.protocol import ReproduceConfig, reproduce, validate_results
+from pdgp.experiments.config import ReproduceConfig, validate_results
+from pdgp.experiments.protocol import reproduce
 
 TINY = dict(
     n_test=3, n_control=2, control_seconds=2.0, subset=30, train_steps=3,
@@ -178,7 +179,7 @@ def test_readme_documents_every_results_key(runs):
     schema and a real run have."""
     from pathlib import Path
 
-    from pdgp.experiments.protocol import RESULTS_SCHEMA
+    from pdgp.experiments.config import RESULTS_SCHEMA
 
     section = (Path(__file__).resolve().parents[1] / "docs" / "results-schema.md").read_text()
 
@@ -221,7 +222,8 @@ def test_cli_passes_robot_and_margin_to_the_protocol(captured_protocol, monkeypa
 
 
 def test_models_are_named_after_the_lip_family_kernel():
-    from pdgp.experiments.protocol import ENERGY_KERNELS, constrained_name, control_model_names
+    from pdgp.experiments.config import constrained_name, control_model_names
+    from pdgp.experiments.protocol import ENERGY_KERNELS
     from pdgp.kernels.registry import ENERGY_KERNELS as LIP_KERNELS
 
     assert ENERGY_KERNELS == LIP_KERNELS
@@ -262,7 +264,7 @@ def test_protocol_defaults_are_the_libraries():
 
 
 def test_cli_passes_the_optimizer_and_its_steps_to_the_protocol(captured_protocol, monkeypatch, tmp_path):
-    from pdgp.experiments.protocol import ADAM_EPOCHS
+    from pdgp.experiments.config import ADAM_EPOCHS
 
     seen = captured_protocol
     assert main(["reproduce", "--out", str(tmp_path)]) == 0

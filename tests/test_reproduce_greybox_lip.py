@@ -8,13 +8,8 @@ import pytest
 
 from pdgp.cli import main
 from pdgp.errors import PdgpError
-from pdgp.experiments.protocol import (
-    GREYBOX_CONSTRAINED_NAME,
-    ReproduceConfig,
-    control_model_names,
-    reproduce,
-    validate_results,
-)
+from pdgp.experiments.config import GREYBOX_CONSTRAINED_NAME, ReproduceConfig, control_model_names, validate_results
+from pdgp.experiments.protocol import reproduce
 
 TINY_LIP = dict(
     n_test=1, n_control=1, control_seconds=2.0, subset=30, train_steps=3, constraint_sets=(),

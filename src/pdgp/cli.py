@@ -224,7 +224,7 @@ BOX_HELP = ("train: the training range of each joint; limits: the joint limits o
 def _box_of_choice(choice, robot, flag: str):
     """None (the model's training range) or the (lower, upper) joint limits of the named robot."""
     from pdgp.errors import PdgpError
-    from pdgp.experiments.protocol import constraint_box_of
+    from pdgp.experiments.config import constraint_box_of
     from pdgp.physics.robot import load_robot
 
     if choice == "limits" and robot is None:
@@ -504,7 +504,8 @@ def cmd_control(args) -> int:
 
 
 def cmd_reproduce(args) -> int:
-    from pdgp.experiments.protocol import ReproduceConfig, reproduce
+    from pdgp.experiments.config import ReproduceConfig
+    from pdgp.experiments.protocol import reproduce
 
     make = ReproduceConfig.quick_mode if args.quick else ReproduceConfig.full
     # unset options keep ReproduceConfig's (or quick mode's) values
@@ -716,7 +717,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None)
     p.set_defaults(func=cmd_control)
 
-    from pdgp.experiments.protocol import ADAM_EPOCHS, ReproduceConfig
+    from pdgp.experiments.config import ADAM_EPOCHS, ReproduceConfig
 
     QUICK = ReproduceConfig.quick_mode()  # the help's quick-mode values, read from the protocol itself
     p = sub.add_parser("reproduce", help="the paper's experiments end to end, with a report")
@@ -756,7 +757,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"hyper-parameter optimisation steps per round: L-BFGS iterations (default "
                         f"{ReproduceConfig().train_steps}; {QUICK.train_steps} with --quick) or Adam epochs "
                         f"(default {ADAM_EPOCHS})")
-    from pdgp.experiments.protocol import PHYSICS
+    from pdgp.experiments.config import PHYSICS
 
     p.add_argument("--physics", choices=list(PHYSICS), default=None,
                    help="none (default of the full protocol) or rigid-body (default with --quick): also fit the grey-box model (the robot's kinematics, physically consistent "
@@ -766,7 +767,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --physics rigid-body: the grey-box prior's URDF (default: the robot's URDF perturbed "
                         "with the run's seed: masses × U[0.7, 1.3], centres of mass moved, hand removed, written to "
                         "OUT/prior.urdf)")
-    from pdgp.experiments.protocol import GREYBOX_CONSTRAINED_NAME
+    from pdgp.experiments.config import GREYBOX_CONSTRAINED_NAME
 
     p.add_argument("--residual", choices=list(names.GREYBOX_RESIDUALS), default=names.DEFAULT_GREYBOX_RESIDUAL,
                    help=f"with --physics rigid-body: the grey box's residual GP (default "
@@ -779,7 +780,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sparse-steps", type=_nonnegative_int, default=None,
                    help="with --sparse: L-BFGS steps on the variational bound after the exact fit on the inducing "
                         "set (default: the estimator's)")
-    from pdgp.experiments.protocol import QUICK_DELAN_EPOCHS
+    from pdgp.experiments.config import QUICK_DELAN_EPOCHS
 
     p.add_argument("--delan-epochs", type=_positive_int, default=None,
                    help=f"epoch budget of the {names.DELAN_MODEL} row (Deep Lagrangian Networks on every training "
