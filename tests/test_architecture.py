@@ -7,24 +7,27 @@ still makes the module depend on the other one). Only ``if TYPE_CHECKING:`` bloc
 itself imports only :mod:`pdgp.errors` (its public names are loaded on first use).
 
 The layers, bottom to top (a module may import its own layer and any layer below it, never one
-above; within a layer the cycle check alone applies):
+above; within a layer the cycle check alone applies). A module's layer is its folder's
+(:data:`FOLDERS`); the top-level modules and the one exception are named in :data:`MODULES`:
 
-0. **base**: ``pdgp`` (the package), ``errors``, ``names``, ``kernels.registry``, ``_xla``, ``jax_cache``
-1. **physics and data**: ``data``, ``urdf``, ``friction``, ``robot``, ``rigid_body``, ``sim``,
-   ``sensor_log``, ``trajectories``
-2. **GP machinery and kernels**: ``gp``, ``objective``, ``posterior``, ``operators``, ``kernels.*``,
-   ``subset``, ``sparse``
-3. **constraints**: ``constraints.*``
-4. **models**: ``model_io`` (the file format), ``model`` (the GP estimator), ``greybox_cones``,
-   ``greybox_lip``, ``greybox``, ``delan_net``, ``delan``, ``loader`` (``pdgp.load_model``)
-5. **pipeline**: ``evaluation``, ``control``, ``report``, ``experiments``
-6. **cli**: ``cli``
+0. **base**: ``pdgp`` (the package), ``errors``, ``names``, ``_xla``, ``jax_cache``, and
+   ``kernels.registry`` (the kernel names, read without importing JAX)
+1. **physics and data**: ``physics/`` (robot, urdf, rigid_body, friction, sim, trajectories,
+   sensor_log), ``data/`` (dataset, log_import)
+2. **GP machinery and kernels**: ``gp/`` (exact, objective, posterior, operators, subset, sparse),
+   ``kernels/``
+3. **constraints**: ``constraints/``
+4. **models**: ``models/`` (gp_estimator, gp_training, model_io, loader, ``greybox/``, ``delan/``)
+5. **pipeline**: ``experiments/`` (config, protocol, evaluation, control, report)
+6. **cli**: ``cli/``
 7. **docs**: ``docs`` (the generated pages: it renders the CLI's own parser into docs/cli.md, so it
    sits above the CLI)
 
-Nothing but ``pdgp.docs`` imports ``pdgp.cli``, and nothing below the pipeline imports
-``pdgp.experiments``: both follow from the layers and are checked on their own too. A new module must be given a layer here (the test fails on one it does
-not know), which is the point: its place in the architecture is decided once, in one table.
+Nothing outside ``pdgp.cli`` but ``pdgp.docs`` imports the CLI, and nothing below the CLI imports
+``pdgp.experiments.protocol``: both follow from the layers and are checked on their own too. A new
+top-level module must be given a layer in MODULES, a new folder one in FOLDERS (the test fails on a
+module it does not know), which is the point: its place in the architecture is decided once, in
+one table.
 """
 
 from __future__ import annotations
@@ -48,8 +51,6 @@ MODULES = {
     "pdgp": 0, "pdgp.errors": 0, "pdgp.names": 0, "pdgp._xla": 0, "pdgp.jax_cache": 0,
     "pdgp.kernels.registry": 0,  # the kernel names, read by names.py and the CLI without importing JAX
     "pdgp.docs": 7,
-    # not moved yet
-    "pdgp.cli": 6,
 }
 LAYER_NAMES = ("base", "physics and data", "GP machinery and kernels", "constraints", "models", "pipeline",
                "cli", "docs")
@@ -163,7 +164,7 @@ GRAPH = import_graph()
 def test_the_graph_sees_the_imports_it_must():
     """The parser finds known edges: module level, inside a function, relative and `from pdgp.x import m`."""
     assert "pdgp.errors" in GRAPH["pdgp.gp.exact"]  # module level
-    assert "pdgp.models.gp_estimator" in GRAPH["pdgp.cli"]  # inside a function (cli imports its commands lazily)
+    assert "pdgp.models.gp_estimator" in GRAPH["pdgp.cli.fit_commands"]  # inside a function (commands import lazily)
     assert "pdgp.constraints.api" in GRAPH["pdgp.constraints"]  # relative, from a package's __init__
     assert "pdgp.gp.operators" in GRAPH["pdgp.kernels.base"]  # `from pdgp.gp import operators`
     assert len(GRAPH) == len(modules()) > 40
@@ -192,8 +193,11 @@ def test_no_upward_import():
 
 
 def test_only_the_docs_import_the_cli():
-    importers = sorted(m for m, deps in GRAPH.items() if "pdgp.cli" in deps)
-    assert importers == ["pdgp.docs"], f"pdgp.cli is imported by {importers}"
+    def in_cli(m):
+        return m == "pdgp.cli" or m.startswith("pdgp.cli.")
+
+    importers = sorted(m for m, deps in GRAPH.items() if not in_cli(m) and any(in_cli(d) for d in deps))
+    assert importers == ["pdgp.docs"], f"the CLI is imported by {importers}"
 
 
 def test_nothing_below_the_pipeline_imports_experiments():

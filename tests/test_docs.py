@@ -56,7 +56,7 @@ def test_every_note_names_a_key_of_the_schema():
 
 
 def test_cli_page_lists_every_option_of_every_subcommand():
-    from pdgp.cli import build_parser
+    from pdgp.cli.parser import build_parser
 
     page = docs.cli_markdown()
     parser = build_parser()

@@ -75,12 +75,13 @@ def test_defect4_importing_the_cli_and_parsing_load_neither_jax_nor_pybullet():
 def test_defect4_every_name_has_one_source():
     import pdgp.cli as cli
     from pdgp import constraints, names
+    from pdgp.cli import args
     from pdgp.experiments import config as experiments
     from pdgp.kernels import registry
     from pdgp.models import gp_estimator as model
     from pdgp.physics import robot
 
-    assert cli.ROBOT_NAMES is names.ROBOTS is robot.ROBOTS
+    assert args.ROBOT_NAMES is names.ROBOTS is robot.ROBOTS
     assert experiments.OPTIMIZERS is names.OPTIMIZERS and experiments.ENERGY_KERNELS is registry.ENERGY_KERNELS
     assert constraints.SOLVERS is names.SOLVERS
     # the estimator's module keeps no second copy of the registry's names (issue 38 retired them)

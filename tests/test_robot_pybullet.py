@@ -52,9 +52,10 @@ def test_true_model_tracks(robot):
 
 def test_cli_lists_every_shipped_robot(capsys):
     from pdgp import cli
+    from pdgp.cli import args
     from pdgp.physics.robot import ROBOTS
 
-    assert cli.ROBOT_NAMES == ROBOTS
+    assert args.ROBOT_NAMES == ROBOTS
     assert cli.main(["robot", "--name", "panda-pybullet", "--json"]) == 0
     assert '"n_movable_joints_in_urdf": 9' in capsys.readouterr().out
     assert cli.main(["control", "--model", "true", "--data", "x.npz", "--robot", "kuka"]) == 2
