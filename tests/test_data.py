@@ -17,7 +17,7 @@ from pdgp.data.dataset import (
 )
 from pdgp.data.log_import import edge_samples, estimate_derivatives, import_csv, min_filter_samples
 from pdgp.errors import PdgpError
-from pdgp.physics.trajectories import sample_excitation
+from pdgp.physics.excitation import sample_excitation
 
 LOWER = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973])
 UPPER = np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973])

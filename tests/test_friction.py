@@ -98,7 +98,8 @@ def test_every_shipped_robot_carries_a_friction_model():
 
 
 def test_dataset_torque_is_rigid_body_plus_gaz_friction(robots):
-    from pdgp.physics.trajectories import ExcitationConfig, build_dataset, sample_excitation
+    from pdgp.physics.excitation import ExcitationConfig, sample_excitation
+    from pdgp.physics.trajectories import build_dataset
 
     plain, frictional = robots
     cfg = ExcitationConfig(n_sines=5, duration=2.0)
@@ -164,7 +165,8 @@ def test_controller_compensates_friction_through_the_hook(robots):
 def test_frictional_simulation_records_its_model(tmp_path):
     import json
 
-    from pdgp.physics.trajectories import ExcitationConfig, simulate_datasets
+    from pdgp.physics.excitation import ExcitationConfig
+    from pdgp.physics.trajectories import simulate_datasets
 
     cfg = ExcitationConfig(n_sines=5, duration=2.0, rate=100.0)
     summary = simulate_datasets(pdgp.load_robot("panda", friction=True), tmp_path, seed=1, n_test=1, n_control=1,
@@ -198,7 +200,8 @@ def test_reproduce_wires_friction_into_simulation_control_and_report(tmp_path, m
     from pdgp import cli
     from pdgp.experiments import protocol as experiments
     from pdgp.experiments.report import markdown_report
-    from pdgp.physics.trajectories import ExcitationConfig, simulate_datasets
+    from pdgp.physics.excitation import ExcitationConfig
+    from pdgp.physics.trajectories import simulate_datasets
 
     seen = {}
     monkeypatch.setattr(experiments, "reproduce", lambda config, out, **_: seen.update(config=config) or

@@ -187,7 +187,7 @@ class _Arm:
 
 
 def test_sensor_log_holds_the_exact_values_at_its_stamps(tmp_path):
-    from pdgp.physics.trajectories import ExcitationConfig, sample_excitation
+    from pdgp.physics.excitation import ExcitationConfig, sample_excitation
 
     config = ExcitationConfig(duration=5.0)
     exc = sample_excitation(np.array([-1.0, -2.0]), np.array([1.0, 0.5]), np.array([1.0, 1.5]),
@@ -220,8 +220,9 @@ def test_simulated_jittered_log_imports_to_the_exact_samples(tmp_path):
     --rate 100` against the exact 100 Hz training samples on their common time grid. Bounds: q̈
     relative rms error < 1 % per joint (measured 0.2-0.4 %), τ rms error < 0.004 N·m against the
     noise-free torque (measured 0.0017; the 1 kHz log's τ noise is 0.01 N·m, as the datasets')."""
+    from pdgp.physics.excitation import ExcitationConfig
     from pdgp.physics.robot import load_robot
-    from pdgp.physics.trajectories import ExcitationConfig, simulate_datasets
+    from pdgp.physics.trajectories import simulate_datasets
 
     simulate_datasets(load_robot("panda"), tmp_path, n_test=1, n_control=1, config=ExcitationConfig(duration=10.0),
                       progress=False, sensor_log=SensorLogConfig())

@@ -41,7 +41,8 @@ import pdgp
 from pdgp.data.dataset import load_dataset
 from pdgp.experiments.control import ControlConfig, run_feedback_linearisation, true_dynamics
 from pdgp.physics import trajectories
-from pdgp.physics.trajectories import ExcitationConfig, SumOfSines, simulate_datasets
+from pdgp.physics.excitation import ExcitationConfig, SumOfSines
+from pdgp.physics.trajectories import simulate_datasets
 
 REFERENCE = Path(__file__).resolve().parent / "data" / "frictionless_simulation.npz"
 ROBOTS = ("panda", "panda-pybullet")

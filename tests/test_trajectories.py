@@ -10,14 +10,8 @@ from hypothesis import given, settings, strategies as st
 
 from pdgp.data.dataset import ARRAYS, load_dataset
 from pdgp.errors import PdgpError
-from pdgp.physics.trajectories import (
-    DEFAULT_OMEGA_F,
-    ExcitationConfig,
-    SumOfSines,
-    build_dataset,
-    sample_excitation,
-    simulate_datasets,
-)
+from pdgp.physics.excitation import DEFAULT_OMEGA_F, ExcitationConfig, SumOfSines, sample_excitation
+from pdgp.physics.trajectories import build_dataset, simulate_datasets
 
 # Franka Emika Panda datasheet limits, hard-coded so these tests need no PyBullet.
 LOWER = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973])
