@@ -16,7 +16,7 @@ _LAZY = {
     "TorqueTerm": "pdgp.kernels.base",
     "SumKernel": "pdgp.kernels.base",
     "LIPKernel": "pdgp.kernels.lip",
-    "ChainLIPKernel": "pdgp.kernels.lip",
+    "ChainLIPKernel": "pdgp.kernels.lip_chain",
     "LIPWeights": "pdgp.kernels.lip",
     "Features": "pdgp.kernels.lip",
     "features": "pdgp.kernels.lip",  # a function: the module is kernels.point_features (no name clash)

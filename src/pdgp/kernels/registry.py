@@ -27,7 +27,7 @@ class Entry(NamedTuple):
 
 _ENTRIES = {
     "lip": Entry("pdgp.kernels.lip", "LIPKernel", True, "the paper's Lagrangian-inspired polynomial kernel"),
-    "lip-chain": Entry("pdgp.kernels.lip", "ChainLIPKernel", True, "LIP with the serial chain's invariance"),
+    "lip-chain": Entry("pdgp.kernels.lip_chain", "ChainLIPKernel", True, "LIP with the serial chain's invariance"),
     "rbf": Entry("pdgp.kernels.rbf", "RBFKernel", False, "the paper's baseline: one ARD RBF GP per joint"),
 }
 
