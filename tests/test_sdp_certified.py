@@ -37,7 +37,7 @@ import pytest
 import pdgp  # noqa: F401  (float64 for JAX)
 from pdgp.constraints import SdpOptions, constrain, solve, solve_sdp
 from pdgp.constraints.problem import make_problem
-from pdgp.constraints.sdp import INFEASIBILITY_RADIUS_FACTOR
+from pdgp.constraints.sdp_certificates import INFEASIBILITY_RADIUS_FACTOR
 
 from sdp_fixtures import CONSTRAINS, INFEASIBLE, OPTIMAL, SOLVES, model_for
 from sdp_reference import REFERENCE_TOL, reference_solve

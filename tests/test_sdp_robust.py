@@ -13,7 +13,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 import pdgp  # noqa: F401  (float64 for JAX)
-from pdgp.constraints import _ipm, random_points, sdp as sdp_module, solve_sdp
+from pdgp.constraints import _ipm, random_points, sdp as sdp_module, sdp_subproblems, solve_sdp
 from pdgp.constraints.result import STATUSES
 from pdgp.constraints.synthetic import make_synthetic
 
@@ -57,7 +57,7 @@ def test_a_failed_cut_qp_falls_back_to_the_last_consistent_cuts(hard, monkeypatc
     keeps the cuts of its last successful iteration and the exact rounds still find the optimum."""
     ref = _reference(hard)
     fake = _failing_on({call})
-    monkeypatch.setattr(sdp_module, "solve_dual_qp", fake)
+    monkeypatch.setattr(sdp_subproblems, "solve_dual_qp", fake)
     res = solve_sdp(hard)
     assert fake.count["n"] > call  # the failing call happened, and the exact rounds ran after it
     assert res.status == "converged", res.message
@@ -69,7 +69,7 @@ def test_a_failed_cut_qp_falls_back_to_the_last_consistent_cuts(hard, monkeypatc
 
 def test_a_failed_first_cut_qp_falls_back_to_the_most_violated_blocks(hard, monkeypatch):
     ref = _reference(hard)
-    monkeypatch.setattr(sdp_module, "solve_dual_qp", _failing_on({1}))
+    monkeypatch.setattr(sdp_subproblems, "solve_dual_qp", _failing_on({1}))
     res = solve_sdp(hard)
     assert res.status == "converged", res.message
     assert res.objective_after == pytest.approx(ref.objective_after, rel=1e-7)
@@ -80,7 +80,7 @@ def test_non_finite_or_raising_cut_qp_is_a_failed_warm_start(hard, monkeypatch, 
     """A "stalled" QP that hands back NaN multipliers must not poison α (eigh of NaN raises), and
     a numerical breakdown inside the warm start's QP ends the warm start, not the solve."""
     ref = _reference(hard)
-    monkeypatch.setattr(sdp_module, "solve_dual_qp", _failing_on({2}, nan=how == "nan", error=how == "error"))
+    monkeypatch.setattr(sdp_subproblems, "solve_dual_qp", _failing_on({2}, nan=how == "nan", error=how == "error"))
     res = solve_sdp(hard)
     assert res.status == "converged", res.message
     assert res.objective_after == pytest.approx(ref.objective_after, rel=1e-7)
@@ -89,9 +89,12 @@ def test_non_finite_or_raising_cut_qp_is_a_failed_warm_start(hard, monkeypatch, 
 def test_every_sub_problem_failing_is_a_failed_status(hard, monkeypatch):
     """IPM and its Clarabel fallback both fail: status "failed" with the returned α and its
     verified violation, not an exception."""
-    monkeypatch.setattr(sdp_module, "solve_dual_qp", _failing_on(set(range(1, 1000))))
-    monkeypatch.setattr(sdp_module, "_clarabel_primal",
-                        lambda *a, **k: {"status": "failed", "iterations": 1, "detail": "clarabel stand-in"})
+    monkeypatch.setattr(sdp_subproblems, "solve_dual_qp", _failing_on(set(range(1, 1000))))
+    def clarabel(*a, **k):
+        return {"status": "failed", "iterations": 1, "detail": "clarabel stand-in"}
+
+    for module in (sdp_module, sdp_subproblems):  # the round's fallback and the polish
+        monkeypatch.setattr(module, "_clarabel_primal", clarabel)
     res = solve_sdp(hard)
     assert res.status == "failed" and not res.succeeded
     assert "round 1" in res.message and "clarabel stand-in" in res.message
@@ -151,13 +154,13 @@ def test_solve_sdp_never_raises_and_returns_a_status(n, n_params, n_points, nois
     `solve_sdp` returns a result whose status is one of STATUSES and whose numbers are verified."""
     sm = make_synthetic(n=n, n_params=n_params, n_features=2 * n_params, noise=noise, offset=offset, seed=seed)
     problem = sm.problem(random_points(n_points, sm.lower, sm.upper, seed), margin)
-    real = sdp_module.solve_dual_qp
+    real = sdp_subproblems.solve_dual_qp
     if fail_call is not None:
-        sdp_module.solve_dual_qp = _failing_on({fail_call})
+        sdp_subproblems.solve_dual_qp = _failing_on({fail_call})
     try:
         res = solve_sdp(problem, warm_start=warm, subspace_dim=subspace, max_rounds=8, time_limit=20.0)
     finally:
-        sdp_module.solve_dual_qp = real
+        sdp_subproblems.solve_dual_qp = real
     assert res.status in STATUSES
     assert res.alpha.shape == problem.alpha_star.shape
     eig = np.linalg.eigvalsh(problem.maps @ res.alpha)[:, 0]

@@ -45,30 +45,26 @@ Farkas), `_warm_start` / `_first_blocks` (the first working set), then per round
 sub-problem → an `Iterate`: multipliers, maps and α kept together) and `_next_working_set` (check
 every block, update the `WorkingSet` of `pdgp.constraints.working_set` or stop), and `_finish`
 (polish, verification, the result). Every stop -- time limit, failing sub-solver, round cap --
-reports the last solved iterate, never a half-updated one.
+reports the last solved iterate, never a half-updated one. The sub-problem solvers and the warm
+start are `pdgp.constraints.sdp_subproblems`, the certificates `pdgp.constraints.sdp_certificates`.
 """
 
 from __future__ import annotations
 
-import contextlib
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 from threadpoolctl import ThreadpoolController
 
-from pdgp.constraints._ipm import solve_dual_qp
 from pdgp.constraints._linalg import (
     apply_maps,
     min_eigs,
-    quadratic_forms,
-    smat,
     svec,
 )
 from pdgp.constraints.options import SdpOptions
 from pdgp.constraints.problem import (
     Problem,
-    block_min_eigs,
     max_violation,
     objective,
     objective_increment,
@@ -76,12 +72,15 @@ from pdgp.constraints.problem import (
     whiten,
 )
 from pdgp.constraints.result import Certificate, ConstraintResult
+from pdgp.constraints.sdp_certificates import (
+    _half_gradient,
+    _infeasible_result,
+    _optimality_certificate,
+    _single_block_farkas,
+)
+from pdgp.constraints.sdp_subproblems import _clarabel_primal, _cut_warm_start, _solve_subproblem
 from pdgp.constraints.working_set import WorkingSet
 from pdgp.errors import PdgpError
-
-#: A Farkas certificate is accepted when it rules out every α with J(α) − J* below this factor
-#: times (1 + |J*|) (noise-whitened units): far beyond any α a user would accept.
-INFEASIBILITY_RADIUS_FACTOR = 1e8
 
 
 def active_count(problem: Problem, alpha: np.ndarray, rtol: float = 1e-6, mats: np.ndarray | None = None) -> int:
@@ -459,255 +458,3 @@ def _finish(run: _Run, ws: WorkingSet, it: Iterate, out: _Outcome) -> Constraint
               "warm_start": opts.warm_start, "cut_iterations": run.cut_iters, "cut_s": run.t_cuts},
         **run.common,
     )
-
-
-def _solve_subproblem(g, bs, h, n, backend, tol, max_iter, deadline=None) -> dict:
-    """Dual sub-problem by the dense IPM (Clarabel on failure) or by Clarabel alone; status
-    "time_limit" once ``deadline`` (perf_counter) has passed."""
-    detail = ""
-    if backend == "ipm":
-        res = solve_dual_qp(g, h, n, tol=tol, max_iter=max_iter, factor=bs, deadline=deadline)
-        if res.status == "converged" or (res.status == "stalled" and _good_enough(g, h, res.lam, n)):
-            return {"status": "ok", "lam": res.lam, "iterations": res.iterations, "solver": "ipm"}
-        if res.status == "time_limit":
-            return {"status": "time_limit", "iterations": res.iterations, "detail": "time limit"}
-        detail = f"ipm {res.status} after {res.iterations} iterations; "
-        it0 = res.iterations
-    else:
-        it0 = 0
-    remaining = None if deadline is None else deadline - time.perf_counter()
-    if remaining is not None and remaining <= 0:
-        return {"status": "time_limit", "iterations": it0, "detail": "time limit"}
-    out = _clarabel_primal(bs, h, n, tol, remaining)
-    out["iterations"] += it0
-    out["detail"] = detail + out.get("detail", "")
-    return out
-
-
-def _good_enough(g, h, lam, n, rtol=1e-7) -> bool:
-    """Accept a stalled IPM when its complementarity gap is small relative to the objective."""
-    t = n * (n + 1) // 2
-    s = h + 0.5 * (g @ lam)
-    gap = float(lam @ s)
-    obj = 0.25 * float(lam @ (g @ lam))
-    lam_ok = np.min(np.linalg.eigvalsh(smat(lam.reshape(-1, t), n))) >= -1e-12 * max(1.0, np.max(np.abs(lam)))
-    s_ok = np.min(np.linalg.eigvalsh(smat(s.reshape(-1, t), n))) >= -1e-12 * max(1.0, np.max(np.abs(h)))
-    return bool(lam_ok and s_ok and abs(gap) <= rtol * max(obj, 1e-300))
-
-
-def _clarabel_primal(bs, h, n, tol, time_limit=None) -> dict:
-    """The sub-problem in primal form with Clarabel: min ‖c‖² s.t. h + Rᵀc ∈ PSD, B_Sᵀ = QR.
-
-    Clarabel's cone duals are the multipliers λ (so u = ½B_Sᵀλ = Qc); on primal infeasibility they
-    are a Farkas ray, which `_infeasible_result` verifies.
-    """
-    import clarabel
-    import scipy.sparse as sp
-
-    t = n * (n + 1) // 2
-    m = h.shape[0]
-    nb = m // t
-    _, r = np.linalg.qr(bs.T)  # r (m', m)
-    h_s = float(np.max(np.abs(h))) or 1.0
-    r_s = float(np.max(np.abs(r))) or 1.0
-    settings = clarabel.DefaultSettings()
-    settings.verbose = False
-    settings.max_iter = 200
-    settings.tol_gap_abs = settings.tol_gap_rel = max(tol, 1e-12)
-    settings.tol_feas = max(tol, 1e-12)
-    if time_limit is not None:
-        settings.time_limit = float(time_limit)
-    # Rescaled unknown c' = c·r_s/h_s keeps every entry O(1): s/h_s = h/h_s + (Rᵀ/r_s) c'.
-    solver = clarabel.DefaultSolver(
-        sp.identity(r.shape[0], format="csc") * 2.0, np.zeros(r.shape[0]),
-        sp.csc_matrix(-r.T / r_s), h / h_s, [clarabel.PSDTriangleConeT(n)] * nb, settings,
-    )
-    sol = solver.solve()
-    status = str(sol.status)
-    z = np.asarray(sol.z)
-    if status in ("Solved", "AlmostSolved"):
-        # ‖c'‖² = (r_s/h_s)²‖c‖² and the constraint is divided by h_s, so λ = z·h_s/r_s².
-        return {"status": "ok", "lam": z * (h_s / r_s**2), "iterations": int(sol.iterations), "solver": "clarabel"}
-    if status in ("PrimalInfeasible", "AlmostPrimalInfeasible"):
-        return {"status": "infeasible", "ray": z, "iterations": int(sol.iterations), "solver": "clarabel",
-                "detail": f"clarabel {status}"}
-    if status == "MaxTime":
-        return {"status": "time_limit", "iterations": int(sol.iterations), "detail": "clarabel time limit"}
-    return {"status": "failed", "iterations": int(sol.iterations), "detail": f"clarabel {status}"}
-
-
-def _half_gradient(problem: Problem) -> np.ndarray:
-    """g* = ½∇J(α*) = H α* − K D⁻¹ y (zero when α* is the exact minimiser)."""
-    k = problem.gram
-    kstar = k @ problem.alpha_star
-    return k @ ((kstar - problem.targets) / problem.noise) + kstar
-
-
-def _optimality_certificate(lam, bs, h, n, inc, base_c, scale, viol, u, offset) -> Certificate:
-    """Duality gap of the returned α against the (PSD-clipped) multipliers, reported scaling.
-
-    ``base_c`` is J at the exact unconstrained minimiser α_c, ``inc`` = J(α) − J(α*) and
-    ``offset`` = J(α*) − J(α_c); the dual objective is J(α_c) + g(Λ)."""
-    t = n * (n + 1) // 2
-    lam_m = smat(lam.reshape(-1, t), n)
-    w, v = np.linalg.eigh(lam_m)
-    dual_res = float(max(0.0, -np.min(w)))
-    lam_c = svec(np.einsum("bij,bj,bkj->bik", v, np.clip(w, 0.0, None), v)).reshape(-1)
-    step = bs.T @ lam_c
-    dual_inc = -0.25 * float(step @ step) - float(h @ lam_c)
-    stat = float(np.linalg.norm(u - 0.5 * step)) / max(float(np.linalg.norm(u)), 1e-300)
-    primal = scale * (base_c + offset + inc)
-    dual = scale * (base_c + dual_inc)
-    return Certificate("optimality", primal, dual, scale * (offset + inc - dual_inc), viol, dual_res, stat)
-
-
-def _single_block_farkas(problem: Problem, w: np.ndarray, m_c: np.ndarray, rows: np.ndarray, base: float):
-    """(block, svec(vvᵀ), description) for the violated block with an eigenvector v of M̂_r(α_c)
-    (eigenvalue λ < ε) that certifies infeasibility alone -- vᵀM̂_r(α)v < ε for every α with
-    J(α) − J* below INFEASIBILITY_RADIUS_FACTOR·(1 + |J*|) -- or None. With Λ = vvᵀ:
-    ⟨Λ, εI − M̂_r(α_c)⟩ = ε − λ > 0 and the residual is ‖Wᵀ(vᵀA_r v)‖ (see `_infeasible_result`
-    for the radius)."""
-    if rows.size == 0 or w.shape[1] == 0:
-        return None
-    lam, vec = np.linalg.eigh(m_c[rows])
-    # Every eigenvector below the margin is a candidate, not only the smallest: the singular
-    # direction need not be the most violated one.
-    b_idx, j_idx = np.nonzero(lam < problem.margin)
-    if b_idx.size == 0:
-        return None
-    owner = b_idx
-    v = vec[b_idx, :, j_idx]  # (c, n)
-    farkas = problem.margin - lam[b_idx, j_idx]
-    blocks = rows[b_idx]
-    quad = quadratic_forms(problem.maps, blocks, v)
-    resid = np.linalg.norm(quad @ w, axis=1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        radius2 = np.where(resid > 0, (farkas / resid) ** 2, np.inf)
-    best = int(np.argmax(radius2))
-    if not radius2[best] >= INFEASIBILITY_RADIUS_FACTOR * (1.0 + abs(base)):
-        return None
-    vb = v[best]
-    block = int(rows[owner[best]])
-    joint = int(np.argmax(np.abs(vb)))
-    direction = (f"M̂ at constraint point {block} is singular along v (largest component: joint "
-                 f"{joint + 1}, |v_{joint + 1}| = {abs(vb[joint]):.3f}) for every alpha within reach: "
-                 f"v^T M̂ v stays below the margin")
-    return block, svec(np.outer(vb, vb)), direction
-
-
-def _infeasible_result(problem, ray, bs, h, rows, iters, rounds, t0, common, sub, note: str = "",
-                       block: int | None = None) -> ConstraintResult:
-    """Verify a Farkas certificate Λ ⪰ 0, B_S*Λ ≈ 0, ⟨Λ, εI − M̂(α*)⟩ > 0 and report infeasible.
-
-    ``block``: the size k of the (subspace-reduced) blocks of ray, bs and h (default n); a ray
-    Λ̃ of the reduced relaxation is Λ = VΛ̃Vᵀ ⪰ 0 for the full problem, with the same numbers."""
-    n = problem.n_joints if block is None else block
-    t = n * (n + 1) // 2
-    lam_m = smat(ray.reshape(-1, t), n)
-    w, v = np.linalg.eigh(lam_m)
-    lam_c = svec(np.einsum("bij,bj,bkj->bik", v, np.clip(w, 0.0, None), v)).reshape(-1)
-    norm = float(np.linalg.norm(lam_c)) or 1.0
-    lam_c = lam_c / norm
-    farkas = -float(h @ lam_c)
-    resid = float(np.linalg.norm(bs.T @ lam_c))
-    # For any u: ⟨Λ, h + B u⟩ ≤ −farkas + resid·‖u‖ < 0 while ‖u‖ < farkas/resid, so no feasible α
-    # has J(α) − J(α*) = ‖u‖² below radius² (noise-whitened units).
-    radius2 = (farkas / resid) ** 2 if resid > 0 else float("inf")
-    base = objective_raw(problem, problem.alpha_star)
-    verified = farkas > 0 and radius2 >= INFEASIBILITY_RADIUS_FACTOR * (1.0 + abs(base))
-    eig0 = block_min_eigs(problem, problem.alpha_star)
-    cert = Certificate("infeasibility", float("nan"), farkas, float("nan"), max_violation(problem, eig0),
-                       float(max(0.0, -np.min(w)) / norm), resid)
-    msg = (f"the LMIs of blocks {rows.tolist()[:10]}{'...' if rows.size > 10 else ''} admit no solution "
-           f"(Farkas certificate: <Lambda, eps I - M(alpha*)> = {farkas:.3e} > 0 with |sum A*(Lambda)| = "
-           f"{resid:.1e}: no alpha with J - J* < {problem.objective_scale * radius2:.1e} is feasible)")
-    status = "infeasible" if verified else "failed"
-    msg = (f"the LMIs of blocks {rows.tolist()[:10]}{'...' if rows.size > 10 else ''} admit no solution "
-           f"(Farkas certificate: <Lambda, eps I - M(alpha*)> = {farkas:.3e} > 0, "
-           f"relative |sum A*(Lambda)| = {resid:.1e})")
-    if not verified:
-        msg = f"{sub['detail']}; the infeasibility certificate did not verify ({msg})"
-    elif note:
-        msg = f"{note}; {msg}"
-    return ConstraintResult(
-        status=status,
-        alpha=problem.alpha_star.copy(),
-        objective_after=common["objective_before"],
-        max_violation=max_violation(problem, eig0),
-        min_eig=common["min_eig_before"],
-        n_active=0,
-        iterations=iters,
-        wall_time_s=time.perf_counter() - t0,
-        message=msg,
-        certificate=cert,
-        info={"rounds": rounds, "active_set_size": int(rows.size), "detected_by": sub.get("detail", "")},
-        **common,
-    )
-
-
-def _cut_warm_start(problem: Problem, w: np.ndarray, alpha_c: np.ndarray, m_c: np.ndarray, *,
-                    max_iter: int = 20, per_round: int = 100, rtol: float = 1e-2, deadline=None,
-                    wide=contextlib.nullcontext):
-    """Blocks likely active at the optimum, from an outer approximation by eigenvector cuts.
-
-    Every eigenvector v of M̂_r(α) gives a valid linear cut vᵀM̂_r(α)v ≥ ε of the r-th LMI (exact,
-    because M̂ is linear in α). Projecting onto a few hundred cuts is a QP over the nonnegative
-    orthant (the 1×1 case of `solve_dual_qp`), cheap next to a sub-problem over whole 7×7 blocks;
-    repeated from each new α with the violated blocks' eigenvectors below ε (cuts whose multiplier
-    vanished are dropped) it approaches the optimum from outside. It only chooses the initial
-    working set: the exact rounds that follow certify the result, so the tolerances here are loose.
-
-    A failed QP (a failing status, non-finite multipliers, a LinAlgError) ends the iterations with the cuts of the last solved
-    one; a first QP that fails leaves no cuts, and the caller falls back to the most violated
-    blocks.
-
-    Returns (block indices with a positive cut multiplier, iterations, the last α).
-    """
-    eps = problem.margin
-    maps = problem.maps
-    rows = np.zeros(0, dtype=np.intp)
-    cuts = np.zeros((0, w.shape[1]))
-    h = np.zeros(0)
-    mu = np.zeros(0)
-    alpha = alpha_c
-    it = 0
-    for it in range(1, max_iter + 1):
-        with wide():
-            mats = apply_maps(maps, alpha)
-        wv, vv = np.linalg.eigh(mats)
-        bad = np.flatnonzero(wv[:, 0] < eps - rtol * eps)
-        if bad.size == 0 or (deadline is not None and time.perf_counter() > deadline):
-            break
-        bad = bad[np.argsort(wv[bad, 0])][:per_round]
-        b_idx, j_idx = np.nonzero(wv[bad] < eps)
-        new_rows = bad[b_idx]
-        vecs = vv[new_rows, :, j_idx]  # (c, n)
-        quad = quadratic_forms(maps, new_rows, vecs)
-        with wide():
-            new_c = quad @ w
-        new_h = np.einsum("ci,cij,cj->c", vecs, m_c[new_rows], vecs) - eps
-        # The next cut set is built aside: if its QP fails, (rows, cuts, h, mu, alpha) stay those of
-        # the last solved QP, in step with each other, and the warm start returns them.
-        if mu.size:
-            keep = mu > 1e-9 * max(float(mu.max()), 1e-300)
-            rows_n, cuts_n, h_n = rows[keep], cuts[keep], h[keep]
-        else:
-            rows_n, cuts_n, h_n = rows, cuts, h
-        rows_n = np.concatenate([rows_n, new_rows])
-        cuts_n = np.concatenate([cuts_n, new_c])
-        h_n = np.concatenate([h_n, new_h])
-        with wide():
-            gram = cuts_n @ cuts_n.T
-        try:
-            res = solve_dual_qp(gram, h_n, 1, tol=1e-10, max_iter=100, deadline=deadline)
-        except (np.linalg.LinAlgError, FloatingPointError):
-            break  # a heuristic: a numerical breakdown ends it like a failed QP
-        if res.status not in ("converged", "stalled") or not np.all(np.isfinite(res.lam)):
-            break
-        rows, cuts, h = rows_n, cuts_n, h_n
-        mu = np.clip(res.lam, 0.0, None)
-        alpha = alpha_c + w @ (0.5 * (cuts.T @ mu))
-    if mu.size == 0:
-        return np.zeros(0, dtype=np.intp), it, alpha
-    keep = mu > 1e-9 * max(float(mu.max()), 1e-300)
-    return np.unique(rows[keep]), it, alpha
