@@ -1,7 +1,7 @@
 """An independent plain-numpy reference of the LIP torque Gram and its NLL + gradient.
 
 Nothing here imports pdgp: the benchmark (``benchmarks/reference.py``) times pdgp against this
-route in the same run, and ``tests/test_reference_impl.py`` checks it against the values in
+route in the same run, and ``tests/gp/test_reference_impl.py`` checks it against the values in
 shared/reference/lip_panda_reference.npz (computed with the kernel's published implementation).
 
 **The kernel is written literally** as in DESIGN.md §2, for one pair of points x = (q, q̇, q̈),

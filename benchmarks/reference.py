@@ -5,7 +5,7 @@
 The reference is ``benchmarks/lip_reference.py``: plain numpy, the kernel written literally from
 its defining formula and the Lagrange operator applied by exact truncated Taylor (jet)
 arithmetic, the NLL gradient by a hand-written reverse pass; it shares no code with pdgp and is
-checked against the published implementation's values (tests/test_reference_impl.py).
+checked against the published implementation's values (tests/gp/test_reference_impl.py).
 
 For each N (evenly spaced samples of the training set, θ = 0, σ = 0.1): the training Gram
 (n·N × n·N) and one NLL + gradient (134 hyper-parameters), pdgp (jit-compiled, compile time

@@ -178,7 +178,7 @@ def test_no_import_cycle():
 
 def test_every_module_has_a_layer():
     unknown = sorted(m for m in GRAPH if layer_of(m) is None)
-    assert not unknown, f"modules without a layer in tests/test_architecture.py LAYERS: {unknown}"
+    assert not unknown, f"modules without a layer in tests/test_architecture.py (FOLDERS or MODULES): {unknown}"
 
 
 def test_no_upward_import():

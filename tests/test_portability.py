@@ -1,6 +1,6 @@
 """The suite's own rules for tests that hold on any machine (issue 35), checked statically.
 
-- Every file under tests/data is read by a test module that also runs the round-off check
+- Every file under tests/reference is read by a test module that also runs the round-off check
   (conftest's ``roundoff`` fixture), so no stored value is compared more tightly than another
   CPU's arithmetic allows.
 - No test compares a digest of floating-point bytes (a SHA-256 of arrays checks one build's bits).
@@ -18,19 +18,19 @@ TESTS = ROOT / "tests"
 
 
 def _sources():
-    return {p: p.read_text(encoding="utf-8") for p in sorted(TESTS.glob("*.py")) if p.name != "test_portability.py"}
+    return {p: p.read_text(encoding="utf-8") for p in sorted(TESTS.rglob("*.py")) if p.name != "test_portability.py"}
 
 
 def test_every_stored_reference_is_read_by_a_round_off_checked_test():
     sources = _sources()
-    stored = sorted(p.name for p in (TESTS / "data").iterdir() if p.is_file())
-    assert stored, "tests/data is empty: drop this test or the folder"
+    stored = sorted(p.name for p in (TESTS / "reference").iterdir() if p.is_file())
+    assert stored, "tests/reference is empty: drop this test or the folder"
     for name in stored:
-        readers = [p.name for p, text in sources.items() if name in text]
-        assert readers, f"tests/data/{name} is read by no test: remove it"
+        readers = [p for p, text in sources.items() if name in text]
+        assert readers, f"tests/reference/{name} is read by no test: remove it"
         for reader in readers:
-            assert re.search(r"def test_\w+\([^)]*\broundoff\b", sources[TESTS / reader]), (
-                f"{reader} reads tests/data/{name} without the roundoff fixture")
+            assert re.search(r"def test_\w+\([^)]*\broundoff\b", sources[reader]), (
+                f"{reader.relative_to(TESTS)} reads tests/reference/{name} without the roundoff fixture")
 
 
 def test_no_test_compares_a_digest_of_floating_point_bytes():

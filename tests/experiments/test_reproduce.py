@@ -181,7 +181,7 @@ def test_readme_documents_every_results_key(runs):
 
     from pdgp.experiments.config import RESULTS_SCHEMA
 
-    section = (Path(__file__).resolve().parents[1] / "docs" / "results-schema.md").read_text()
+    section = (Path(__file__).resolve().parents[2] / "docs" / "results-schema.md").read_text()
 
     def keys(schema):
         for k, v in schema.items():

@@ -1,7 +1,7 @@
 """The frictionless simulator against stored arrays, at tolerances derived from the computation
 (issue 35; this replaced a SHA-256 of the same arrays, which held on one BLAS and PyBullet build only).
 
-`tests/data/frictionless_simulation.npz` holds a short simulation of both Pandas -- the datasets
+`tests/reference/frictionless_simulation.npz` holds a short simulation of both Pandas -- the datasets
 (q, q̇, q̈, τ, τ_true of train / test / control) and the tracking errors of the true model's
 closed loop -- written by the code before friction existed (its SHA-256 matched that code's on the
 machine that wrote it), so the frictionless path must reproduce it. Tolerances, and why:
@@ -23,7 +23,7 @@ machine that wrote it), so the frictionless path must reproduce it. Tolerances, 
 A changed simulator (another integrator, damping, gravity, inertias or noise draw) moves these
 arrays by far more than the tolerances. Regenerate after a deliberate change with
 
-    PYTHONPATH=src:tests python tests/test_simulation_reference.py --write
+    PYTHONPATH=src:tests python tests/physics/test_simulation_reference.py --write
 
 and say in the commit message what changed and why.
 """
@@ -44,7 +44,7 @@ from pdgp.physics import trajectories
 from pdgp.physics.excitation import ExcitationConfig, SumOfSines
 from pdgp.physics.trajectories import simulate_datasets
 
-REFERENCE = Path(__file__).resolve().parent / "data" / "frictionless_simulation.npz"
+REFERENCE = Path(__file__).resolve().parents[1] / "reference" / "frictionless_simulation.npz"
 ROBOTS = ("panda", "panda-pybullet")
 FILES = ("train", "test", "control")
 TRAJECTORY = ("q", "qd", "qdd", "t")
@@ -127,5 +127,5 @@ def _write():
 
 if __name__ == "__main__":
     if sys.argv[1:] != ["--write"]:
-        raise SystemExit("usage: PYTHONPATH=src:tests python tests/test_simulation_reference.py --write")
+        raise SystemExit("usage: PYTHONPATH=src:tests python tests/physics/test_simulation_reference.py --write")
     _write()

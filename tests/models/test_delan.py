@@ -230,7 +230,7 @@ def cli_files(tmp_path_factory, arm, states):
 
 def test_cli_fit_evaluate_verify_take_the_model(cli_files, fitted, capsys):
     """`pdgp fit --model delan`, then `evaluate` and `verify` on the file (`pdgp control` flies a
-    DeLaN in tests/test_reproduce.py: the protocol's control table)."""
+    DeLaN in tests/experiments/test_reproduce.py: the protocol's control table)."""
     d = cli_files
     assert main(["fit", "--data", str(d / "data.npz"), "--model", "delan", "--steps", "2", "--out", str(d / "m.npz")]) == 0
     out = capsys.readouterr().out

@@ -13,7 +13,7 @@ import pytest
 from pdgp.gp import exact as gp, operators
 from pdgp.kernels import LIPKernel
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 REFERENCE = Path("/work/shared/reference/lip_panda_reference.npz")
 
 

@@ -12,7 +12,7 @@ import pdgp  # noqa: F401  (float64)
 from pdgp.gp import operators as ops
 from pdgp.kernels import LIPKernel, features
 
-REF = Path(__file__).resolve().parents[2] / "shared" / "reference" / "lip_panda_reference.npz"
+REF = Path(__file__).resolve().parents[3] / "shared" / "reference" / "lip_panda_reference.npz"
 if not REF.exists():
     REF = Path("/work/shared/reference/lip_panda_reference.npz")
 

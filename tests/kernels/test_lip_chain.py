@@ -39,7 +39,7 @@ def test_kinetic_matches_double_sum(n):
     assert k.n_params == LIPKernel(n).n_params  # same θ layout as LIP
 
 
-@pytest.mark.parametrize("n", [2])  # n = 3, with zero factors and q̇ = 0: tests/test_lip_chain_padded.py
+@pytest.mark.parametrize("n", [2])  # n = 3, with zero factors and q̇ = 0: tests/kernels/test_lip_chain_padded.py
 def test_closed_forms_equal_autodiff(n):
     rng = np.random.default_rng(10 + n)
     k = ChainLIPKernel(n)
@@ -108,7 +108,7 @@ def test_span_contains_two_link_kinetic_energy_and_excludes_q1():
 
 
 # ----------------------------------------------------------------------------- the estimator
-# (its accuracy on the two-link arm is tests/test_model.py's, parametrised over both kernels)
+# (its accuracy on the two-link arm is tests/models/test_model.py's, parametrised over both kernels)
 @pytest.fixture(scope="module")
 def chain_model():
     from twolink import make_dataset

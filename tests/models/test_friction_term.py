@@ -22,7 +22,7 @@ BC = np.array([0.4, 0.25])
 VS = np.array([0.1, 0.15])
 V0 = np.array([0.02, -0.03])
 NOISE = 1e-3
-M_TRAIN, STEPS = 60, 30  # as tests/test_friction_kernel.py
+M_TRAIN, STEPS = 60, 30  # as tests/kernels/test_friction_kernel.py
 
 
 def true_friction(qd):
