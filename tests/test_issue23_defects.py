@@ -76,13 +76,13 @@ def test_defect4_every_name_has_one_source():
     import pdgp.cli as cli
     from pdgp import constraints, names
     from pdgp.cli import args
-    from pdgp.experiments import config as experiments
+    from pdgp.experiments import config, protocol
     from pdgp.kernels import registry
     from pdgp.models import gp_estimator as model
     from pdgp.physics import robot
 
     assert args.ROBOT_NAMES is names.ROBOTS is robot.ROBOTS
-    assert experiments.OPTIMIZERS is names.OPTIMIZERS and experiments.ENERGY_KERNELS is registry.ENERGY_KERNELS
+    assert config.OPTIMIZERS is names.OPTIMIZERS and protocol.ENERGY_KERNELS is registry.ENERGY_KERNELS
     assert constraints.SOLVERS is names.SOLVERS
     # the estimator's module keeps no second copy of the registry's names (issue 38 retired them)
     assert not {"KERNELS", "LIP_KERNELS", "OPTIMIZERS"} & set(vars(model))
