@@ -257,7 +257,7 @@ def test_protocol_defaults_are_the_libraries():
     assert ReproduceConfig().adaptive_rounds == DEFAULT_MAX_ROUNDS
     assert ReproduceConfig().control_omega == DEFAULT_BANDWIDTH
     assert ControlConfig.from_bandwidth(ReproduceConfig().control_omega) == ControlConfig()
-    from pdgp.experiments.protocol import OPTIMIZERS
+    from pdgp.experiments.config import OPTIMIZERS
     from pdgp.names import OPTIMIZERS as library_optimizers
 
     assert OPTIMIZERS == library_optimizers
