@@ -9,10 +9,10 @@ test states: one state (median of 100 calls per round) and 1000 states over ``--
 when the batched call disagrees with the one-state calls (relative 1e-10). (The ahead-of-time
 compiled pdgp.fast_dynamics it compared with was retired in issue 38: 1.01–1.07× at one state.)
 
-Then the feature-space readout of issue 39 (pdgp.trig_readout: M̂, ĉ, ĝ as trigonometric
+Then the feature-space readout of issue 39 (pdgp.gp.trig_readout: M̂, ĉ, ĝ as trigonometric
 polynomials, 5^n coefficients per entry) beside the sample route on random LIP posteriors with
 the same m and ``--readout-joints`` joints (default 2, 3, 4, 5), built even where
-:func:`pdgp.trig_readout.pays` keeps the sample route; the run exits 1 when a readout disagrees
+:func:`pdgp.gp.trig_readout.pays` keeps the sample route; the run exits 1 when a readout disagrees
 with the sample route (relative 1e-10).
 """
 
@@ -66,7 +66,7 @@ def main(argv=None) -> int:
     res["one_state_us"] = 1e6 * float(np.median(one))
     res["batch_1000_ms"] = 1e3 * float(np.median(many))
     res["goals"] = {"one_state_le_100us": res["one_state_us"] <= 100.0, "batch_1000_le_50ms": res["batch_1000_ms"] <= 50.0}
-    from pdgp import trig_readout
+    from pdgp.gp import trig_readout
 
     n = model.n_joints
     res["readout_used"] = model.posterior_.readout() is not None
@@ -92,14 +92,14 @@ def main(argv=None) -> int:
 
 
 def readout_sweep_row(n: int, m: int, repeats: int) -> dict:
-    """The feature-space readout (pdgp.trig_readout, built even where the rule would not use it)
+    """The feature-space readout (pdgp.gp.trig_readout, built even where the rule would not use it)
     beside the sample route on a random n-joint LIP posterior with m training samples: build time,
     one state and 1000 states (medians of ``repeats`` rounds), agreement to 1e-10 relative."""
     import time
 
-    from pdgp import trig_readout
+    from pdgp.gp import trig_readout
+    from pdgp.gp.posterior import Posterior
     from pdgp.kernels.base import make_kernel
-    from pdgp.posterior import Posterior
 
     rng = np.random.default_rng(n)
     kern = make_kernel("lip", n)

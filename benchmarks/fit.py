@@ -14,7 +14,7 @@ Phases (wall seconds; from the model's ``fit_info_``):
 
 * ``outside`` — the process start, imports and the test-set evaluation after the fit (measured
   by the parent: wall − the fit's total);
-* ``subset`` — informative subset selection (:mod:`pdgp.subset`);
+* ``subset`` — informative subset selection (:mod:`pdgp.gp.subset`);
 * ``init`` — the initial hyper-parameters (the LIP scale grid);
 * ``compile`` — the first NLL + gradient evaluation minus the median later one (XLA's compilation
   of that program, or a cache load);
@@ -64,9 +64,9 @@ def worker(args) -> dict:
     if jax_cache is not None:
         jax_cache.enable()
 
-    from pdgp.data import load_dataset
-    from pdgp.evaluation import evaluate
-    from pdgp.model import GPInverseDynamics
+    from pdgp.data.dataset import load_dataset
+    from pdgp.experiments.evaluation import evaluate
+    from pdgp.models.gp_estimator import GPInverseDynamics
 
     data = load_dataset(Path(args.data) / "train.npz")
     opts = {} if args.steps is None else {"n_steps": args.steps}

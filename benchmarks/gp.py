@@ -179,12 +179,12 @@ def _median_time(fn, repeats: int) -> tuple[float, list[float]]:
 
 
 def _load_train(data_dir: Path):
-    from pdgp.data import load_dataset
+    from pdgp.data.dataset import load_dataset
 
     path = data_dir / "train.npz"
     if not path.exists():
-        from pdgp.robot import load_robot
-        from pdgp.trajectories import simulate_datasets
+        from pdgp.physics.robot import load_robot
+        from pdgp.physics.trajectories import simulate_datasets
 
         print(f"simulating the default Panda data into {data_dir}", file=sys.stderr)
         simulate_datasets(load_robot("panda"), data_dir, progress=False)
@@ -206,7 +206,8 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
 
     import pdgp
-    from pdgp import _xla, gp, operators
+    from pdgp import _xla
+    from pdgp.gp import exact as gp, operators
     from pdgp.kernels import ChainLIPKernel, LIPKernel
 
     baseline_mb = _maxrss_mb()
@@ -282,7 +283,7 @@ def main(argv=None) -> int:
         idx = idx_even
         res["subset_s"] = None
     else:
-        from pdgp.subset import select_informative
+        from pdgp.gp.subset import select_informative
 
         t = time.perf_counter()
         idx = select_informative(train, 250)

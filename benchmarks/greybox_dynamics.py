@@ -8,9 +8,9 @@ prior, the default RBF residual on 250 samples) is timed at one state (median of
 round) and at 1000 states, ``--repeats`` rounds, medians, three ways in the same run:
 
 * ``dynamics()``: the public call (Pinocchio's CRBA, generalised gravity and non-linear effects;
-  the residual GP of every joint as one matrix product, :class:`pdgp.greybox.ResidualRBF`);
+  the residual GP of every joint as one matrix product, :class:`pdgp.models.greybox.residual.ResidualRBF`);
 * the previous route, written out here: the inputs checked as before, two RNEA calls and a CRBA
-  per state, the residual from its defining formula (:func:`pdgp.greybox.residual_predict`, a
+  per state, the residual from its defining formula (:func:`pdgp.models.greybox.residual.residual_predict`, a
   difference tensor per joint, evaluated at (q, 0));
 * Pinocchio alone (CRBA + RNEA of the same model per state): the physics floor.
 
@@ -37,7 +37,8 @@ def previous_route(model, q, qd):
     the residual at (q, 0) by the defining formula; the inputs checked by the full validator."""
     import pinocchio as pin
 
-    from pdgp.greybox import _as_states, residual_predict
+    from pdgp.models.greybox.readouts import _as_states
+    from pdgp.models.greybox.residual import residual_predict
 
     q, single = _as_states("q", q, model.n_joints)
     qd, _ = _as_states("qd", qd, model.n_joints)
@@ -73,12 +74,12 @@ def _agree(a, b, rel=1e-10) -> bool:
 
 def _model_and_states(args):
     import pdgp
-    from pdgp.data import load_dataset
-    from pdgp.greybox import GreyBoxInverseDynamics
+    from pdgp.data.dataset import load_dataset
+    from pdgp.models.greybox.estimator import GreyBoxInverseDynamics
 
     data_dir = Path(args.data or f"benchmarks/results/data-{args.robot}")
     if not (data_dir / "train.npz").exists():
-        from pdgp.trajectories import simulate_datasets
+        from pdgp.physics.trajectories import simulate_datasets
 
         print(f"simulating the default {args.robot} data into {data_dir}", file=sys.stderr)
         simulate_datasets(pdgp.load_robot(args.robot), data_dir, progress=False)

@@ -3,7 +3,7 @@
     python benchmarks/two_cores.py [--data DIR] [--m 250] [--json OUT] [--repeats 5]
 
 What one L-BFGS evaluation of a default fit compiles and runs is the Gram K(θ) on the m training
-samples (its tiles on and above the diagonal) and the pullback ⟨W, dK/dθ⟩ (pdgp.objective).
+samples (its tiles on and above the diagonal) and the pullback ⟨W, dK/dθ⟩ (pdgp.gp.objective).
 Split the samples at r ≈ m (1 − 1/√2), X = [X₁; X₂], so that the two pieces hold about as many
 pairs:
 
@@ -12,7 +12,7 @@ pairs:
 
 The two pieces are independent programs. This script times, in one process and one run:
 
-* ``one program``: today's symmetric Gram + pullback (pdgp.objective's programs);
+* ``one program``: today's symmetric Gram + pullback (pdgp.gp.objective's programs);
 * ``split, in turn``: the two pieces one after the other (the cost of splitting);
 * ``split, 2 devices``: the pieces on two XLA CPU devices (``--xla_force_host_platform_device_count=2``,
   set here before JAX starts), dispatched together, so XLA may run them on two cores at once;
@@ -63,7 +63,8 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
 
     jax.config.update("jax_enable_x64", True)
-    from pdgp import _xla, objective, operators
+    from pdgp import _xla
+    from pdgp.gp import objective, operators
     from pdgp.kernels.base import make_kernel
 
     from gp import _load_train

@@ -7,24 +7,27 @@ still makes the module depend on the other one). Only ``if TYPE_CHECKING:`` bloc
 itself imports only :mod:`pdgp.errors` (its public names are loaded on first use).
 
 The layers, bottom to top (a module may import its own layer and any layer below it, never one
-above; within a layer the cycle check alone applies):
+above; within a layer the cycle check alone applies). A module's layer is its folder's
+(:data:`FOLDERS`); the top-level modules and the one exception are named in :data:`MODULES`:
 
-0. **base**: ``pdgp`` (the package), ``errors``, ``names``, ``kernels.registry``, ``_xla``, ``jax_cache``
-1. **physics and data**: ``data``, ``urdf``, ``friction``, ``robot``, ``rigid_body``, ``sim``,
-   ``sensor_log``, ``trajectories``
-2. **GP machinery and kernels**: ``gp``, ``objective``, ``posterior``, ``operators``, ``kernels.*``,
-   ``subset``, ``sparse``
-3. **constraints**: ``constraints.*``
-4. **models**: ``model_io`` (the file format), ``model`` (the GP estimator), ``greybox_cones``,
-   ``greybox_lip``, ``greybox``, ``delan_net``, ``delan``, ``loader`` (``pdgp.load_model``)
-5. **pipeline**: ``evaluation``, ``control``, ``report``, ``experiments``
-6. **cli**: ``cli``
+0. **base**: ``pdgp`` (the package), ``errors``, ``names``, ``_xla``, ``jax_cache``, and
+   ``kernels.registry`` (the kernel names, read without importing JAX)
+1. **physics and data**: ``physics/`` (robot, urdf, rigid_body, friction, sim, trajectories,
+   sensor_log), ``data/`` (dataset, log_import)
+2. **GP machinery and kernels**: ``gp/`` (exact, objective, posterior, operators, subset, sparse),
+   ``kernels/``
+3. **constraints**: ``constraints/``
+4. **models**: ``models/`` (gp_estimator, gp_training, model_io, loader, ``greybox/``, ``delan/``)
+5. **pipeline**: ``experiments/`` (config, protocol, evaluation, control, report)
+6. **cli**: ``cli/``
 7. **docs**: ``docs`` (the generated pages: it renders the CLI's own parser into docs/cli.md, so it
    sits above the CLI)
 
-Nothing but ``pdgp.docs`` imports ``pdgp.cli``, and nothing below the pipeline imports
-``pdgp.experiments``: both follow from the layers and are checked on their own too. A new module must be given a layer here (the test fails on one it does
-not know), which is the point: its place in the architecture is decided once, in one table.
+Nothing outside ``pdgp.cli`` but ``pdgp.docs`` imports the CLI, and nothing below the CLI imports
+``pdgp.experiments.protocol``: both follow from the layers and are checked on their own too. A new
+top-level module must be given a layer in MODULES, a new folder one in FOLDERS (the test fails on a
+module it does not know), which is the point: its place in the architecture is decided once, in
+one table.
 """
 
 from __future__ import annotations
@@ -34,18 +37,20 @@ from pathlib import Path
 
 SRC = Path(__file__).resolve().parents[1] / "src" / "pdgp"
 
-LAYERS = {
-    0: ("pdgp", "pdgp.errors", "pdgp.names", "pdgp.kernels.registry", "pdgp._xla", "pdgp.jax_cache"),
-    1: ("pdgp.data", "pdgp.urdf", "pdgp.friction", "pdgp.robot", "pdgp.rigid_body", "pdgp.sim",
-        "pdgp.sensor_log", "pdgp.trajectories"),
-    2: ("pdgp.gp", "pdgp.objective", "pdgp.posterior", "pdgp.operators", "pdgp.kernels", "pdgp.kernels.*",
-        "pdgp.subset", "pdgp.sparse", "pdgp.trig_readout"),
-    3: ("pdgp.constraints", "pdgp.constraints.*"),
-    4: ("pdgp.model_io", "pdgp.model", "pdgp.greybox_cones", "pdgp.greybox_lip", "pdgp.greybox",
-        "pdgp.delan_net", "pdgp.delan", "pdgp.loader"),
-    5: ("pdgp.evaluation", "pdgp.control", "pdgp.report", "pdgp.experiments"),
-    6: ("pdgp.cli",),
-    7: ("pdgp.docs",),
+#: a subpackage's layer: every module in ``src/pdgp/<folder>/`` has it (the layer is read off the tree)
+FOLDERS = {
+    "physics": 1, "data": 1,
+    "gp": 2, "kernels": 2,
+    "constraints": 3,
+    "models": 4,
+    "experiments": 5,
+    "cli": 6,
+}
+#: the top-level modules (base, and the docs above the CLI) and the one exception to its folder's layer
+MODULES = {
+    "pdgp": 0, "pdgp.errors": 0, "pdgp.names": 0, "pdgp._xla": 0, "pdgp.jax_cache": 0,
+    "pdgp.kernels.registry": 0,  # the kernel names, read by names.py and the CLI without importing JAX
+    "pdgp.docs": 7,
 }
 LAYER_NAMES = ("base", "physics and data", "GP machinery and kernels", "constraints", "models", "pipeline",
                "cli", "docs")
@@ -107,7 +112,7 @@ def import_graph() -> dict[str, dict[str, int]]:
                     module = ".".join(base + ([node.module] if node.module else []))
                 else:
                     module = node.module or ""
-                # `from pdgp import gp` imports the module pdgp.gp; `from pdgp.x import f`, pdgp.x
+                # `from pdgp.gp import exact` imports the module pdgp.gp.exact; `from pdgp.x import f`, pdgp.x
                 targets = [f"{module}.{a.name}" if f"{module}.{a.name}" in mods else module for a in node.names]
             for target in targets:
                 if target == "pdgp" or target.startswith("pdgp."):
@@ -119,11 +124,11 @@ def import_graph() -> dict[str, dict[str, int]]:
 
 
 def layer_of(module: str) -> int | None:
-    for level, members in LAYERS.items():
-        for m in members:
-            if module == m or (m.endswith(".*") and module.startswith(m[:-1])):
-                return level
-    return None
+    """The layer of a module: its own entry in MODULES, else its folder's in FOLDERS, else None."""
+    if module in MODULES:
+        return MODULES[module]
+    parts = module.split(".")
+    return FOLDERS.get(parts[1]) if len(parts) > 1 and parts[0] == "pdgp" else None
 
 
 def find_cycle(graph: dict[str, dict[str, int]]) -> list[str] | None:
@@ -157,11 +162,11 @@ GRAPH = import_graph()
 
 
 def test_the_graph_sees_the_imports_it_must():
-    """The parser finds known edges: module level, inside a function, relative and `from pdgp import m`."""
-    assert "pdgp.errors" in GRAPH["pdgp.gp"]  # module level
-    assert "pdgp.model" in GRAPH["pdgp.cli"]  # inside a function (cli imports its commands lazily)
+    """The parser finds known edges: module level, inside a function, relative and `from pdgp.x import m`."""
+    assert "pdgp.errors" in GRAPH["pdgp.gp.exact"]  # module level
+    assert "pdgp.models.gp_estimator" in GRAPH["pdgp.cli.fit_commands"]  # inside a function (commands import lazily)
     assert "pdgp.constraints.api" in GRAPH["pdgp.constraints"]  # relative, from a package's __init__
-    assert "pdgp.operators" in GRAPH["pdgp.kernels.base"]  # `from pdgp import operators`
+    assert "pdgp.gp.operators" in GRAPH["pdgp.kernels.base"]  # `from pdgp.gp import operators`
     assert len(GRAPH) == len(modules()) > 40
 
 
@@ -173,7 +178,7 @@ def test_no_import_cycle():
 
 def test_every_module_has_a_layer():
     unknown = sorted(m for m in GRAPH if layer_of(m) is None)
-    assert not unknown, f"modules without a layer in tests/test_architecture.py LAYERS: {unknown}"
+    assert not unknown, f"modules without a layer in tests/test_architecture.py (FOLDERS or MODULES): {unknown}"
 
 
 def test_no_upward_import():
@@ -188,13 +193,17 @@ def test_no_upward_import():
 
 
 def test_only_the_docs_import_the_cli():
-    importers = sorted(m for m, deps in GRAPH.items() if "pdgp.cli" in deps)
-    assert importers == ["pdgp.docs"], f"pdgp.cli is imported by {importers}"
+    def in_cli(m):
+        return m == "pdgp.cli" or m.startswith("pdgp.cli.")
+
+    importers = sorted(m for m, deps in GRAPH.items() if not in_cli(m) and any(in_cli(d) for d in deps))
+    assert importers == ["pdgp.docs"], f"the CLI is imported by {importers}"
 
 
 def test_nothing_below_the_pipeline_imports_experiments():
-    importers = sorted(m for m, deps in GRAPH.items() if "pdgp.experiments" in deps)
-    assert set(importers) <= {"pdgp.cli", "pdgp.docs"}, f"pdgp.experiments is imported by {importers}"
+    importers = sorted(m for m, deps in GRAPH.items() if "pdgp.experiments.protocol" in deps)
+    assert all(m == "pdgp.docs" or m == "pdgp.cli" or m.startswith("pdgp.cli.") for m in importers), (
+        f"pdgp.experiments.protocol is imported by {importers}")
 
 
 def test_the_checks_catch_a_cycle_and_an_upward_import():

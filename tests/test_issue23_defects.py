@@ -21,8 +21,8 @@ def train():
 
 
 def test_defect2_lip_chain_subset_kernel_fits_and_bad_names_are_refused(train):
+    from pdgp.gp.subset import select_informative
     from pdgp.kernels import ChainLIPKernel
-    from pdgp.subset import select_informative
 
     model = GPInverseDynamics("lip", subset_kernel="lip-chain", n_steps=0, progress=False).fit(train, subset=12)
     # the subset is the chain kernel's, at its documented θ₀ = 0
@@ -74,11 +74,15 @@ def test_defect4_importing_the_cli_and_parsing_load_neither_jax_nor_pybullet():
 
 def test_defect4_every_name_has_one_source():
     import pdgp.cli as cli
-    from pdgp import constraints, experiments, model, names, robot
+    from pdgp import constraints, names
+    from pdgp.cli import args
+    from pdgp.experiments import config, protocol
     from pdgp.kernels import registry
+    from pdgp.models import gp_estimator as model
+    from pdgp.physics import robot
 
-    assert cli.ROBOT_NAMES is names.ROBOTS is robot.ROBOTS
-    assert experiments.OPTIMIZERS is names.OPTIMIZERS and experiments.ENERGY_KERNELS is registry.ENERGY_KERNELS
+    assert args.ROBOT_NAMES is names.ROBOTS is robot.ROBOTS
+    assert config.OPTIMIZERS is names.OPTIMIZERS and protocol.ENERGY_KERNELS is registry.ENERGY_KERNELS
     assert constraints.SOLVERS is names.SOLVERS
     # the estimator's module keeps no second copy of the registry's names (issue 38 retired them)
     assert not {"KERNELS", "LIP_KERNELS", "OPTIMIZERS"} & set(vars(model))

@@ -5,11 +5,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 from hypothesis.extra import numpy as hnp
 
-from pdgp.data import validate_arrays
+from pdgp.data.dataset import validate_arrays
 from pdgp.errors import PdgpError
+from pdgp.gp.operators import torque_gram
 from pdgp.kernels.lip import LIPKernel
-from pdgp.model import GPInverseDynamics
-from pdgp.operators import torque_gram
+from pdgp.models.gp_estimator import GPInverseDynamics
 
 from twolink import make_dataset
 

@@ -20,20 +20,20 @@ from pdgp.errors import PdgpError  # noqa: E402
 
 #: public name → the module that defines it (imported on first access)
 _LAZY = {
-    "Robot": "pdgp.robot",
-    "load_robot": "pdgp.robot",
-    "Dataset": "pdgp.data",
-    "load_dataset": "pdgp.data",
-    "save_dataset": "pdgp.data",
-    "validate_arrays": "pdgp.data",
-    "import_csv": "pdgp.data",
-    "import_log": "pdgp.data",
-    "ExcitationConfig": "pdgp.trajectories",
-    "sample_excitation": "pdgp.trajectories",
-    "simulate_datasets": "pdgp.trajectories",
-    "GPInverseDynamics": "pdgp.model",
-    "load_model": "pdgp.loader",
-    "DeLaN": "pdgp.delan",
+    "Robot": "pdgp.physics.robot",
+    "load_robot": "pdgp.physics.robot",
+    "Dataset": "pdgp.data.dataset",
+    "load_dataset": "pdgp.data.dataset",
+    "save_dataset": "pdgp.data.dataset",
+    "validate_arrays": "pdgp.data.dataset",
+    "import_csv": "pdgp.data.log_import",
+    "import_log": "pdgp.data.log_import",
+    "ExcitationConfig": "pdgp.physics.excitation",
+    "sample_excitation": "pdgp.physics.excitation",
+    "simulate_datasets": "pdgp.physics.trajectories",
+    "GPInverseDynamics": "pdgp.models.gp_estimator",
+    "load_model": "pdgp.models.loader",
+    "DeLaN": "pdgp.models.delan.estimator",
 }
 
 __all__ = ["PdgpError", *_LAZY, "__version__"]

@@ -5,9 +5,9 @@ Each page is a pure function of something the code already holds, so it cannot d
 - `results_markdown(run_dir, name)`: the `report.md` that `pdgp reproduce` wrote in `run_dir`,
   headed by one line naming the configuration (read from its `results.json`) and the figures;
   `write_results` also copies the figures to ``docs/figures/<name>/``.
-- `schema_markdown()`: the table of every key of `pdgp.experiments.RESULTS_SCHEMA`, with the
+- `schema_markdown()`: the table of every key of `pdgp.experiments.config.RESULTS_SCHEMA`, with the
   meaning of each from `RESULTS_NOTES`.
-- `cli_markdown()`: every subcommand and option of `pdgp.cli.build_parser()`.
+- `cli_markdown()`: every subcommand and option of `pdgp.cli.parser.build_parser()`.
 
 Regenerate with ``python -m pdgp.docs`` (schema and CLI pages; ``make docs``) and
 ``python -m pdgp.docs results DIR [DIR ...] [--name NAME ...]`` (one results page per run).
@@ -30,15 +30,15 @@ SCHEMA_PAGE = "results-schema.md"
 CLI_PAGE = "cli.md"
 
 #: the meaning of each key of RESULTS_SCHEMA, by dotted path ("*" for "any name"); the schema
-#: itself (pdgp.experiments.RESULTS_SCHEMA) is the source of the keys and their types
+#: itself (pdgp.experiments.config.RESULTS_SCHEMA) is the source of the keys and their types
 RESULTS_NOTES = {
-    "config": "the `pdgp.experiments.ReproduceConfig` used; `margin` is the value used (the robot's own "
+    "config": "the `pdgp.experiments.config.ReproduceConfig` used; `margin` is the value used (the robot's own "
               "unless one was given)",
     "config.sparse": "the LIP-family models were fitted sparse (`GPInverseDynamics(sparse=True)`, `pdgp reproduce "
                      "--sparse`): inducing set = the informative subset, every training sample in the likelihood",
     "config.friction_term": "the friction term of the LIP-family models (unconstrained and constrained): "
                             "`auto` (`viscous-coulomb` exactly when `robot_friction`), `none` or `viscous-coulomb`",
-    "control_config": "the controller's settings, `pdgp.control.ControlConfig`: gains `kp` = ω² and `kd` = 2ω "
+    "control_config": "the controller's settings, `pdgp.experiments.control.ControlConfig`: gains `kp` = ω² and `kd` = 2ω "
                       "per joint, `control_rate` (Hz), `physics_dt` (s), `error_bound` (rad), `limit_tolerance` (rad)",
     "versions": "package → version",
     "timings": "stage → seconds, and `total`",
@@ -62,7 +62,7 @@ RESULTS_NOTES = {
     "models.*.energy_balance.max": "the largest relative residual",
     "models.*.energy_balance.median": "the median relative residual",
     "models.*.inertia_accuracy": "when the true M is known (always in reproduce): the eigenvalues of M⁻¹M̂ on every "
-                                 "test state (`pdgp.evaluation.inertia_accuracy`; M̂'s symmetric part; 1 means M̂ = M)",
+                                 "test state (`pdgp.experiments.evaluation.inertia_accuracy`; M̂'s symmetric part; 1 means M̂ = M)",
     "models.*.inertia_accuracy.range": "[smallest, largest] eigenvalue of M⁻¹M̂ over the test states",
     "models.*.inertia_accuracy.fraction_inside": "share of the test states whose eigenvalues all lie inside the band",
     "models.*.inertia_accuracy.band": "the band (low, high), (0.1, 10)",
@@ -95,11 +95,11 @@ RESULTS_NOTES = {
     "constraints.*.solver": "`sdp`, `ipopt-minors` or `ipopt-eig`",
     "constraints.*.message": "the solver's account of the outcome",
     "greybox": "present only with `physics` `rigid-body` (`--physics rigid-body`): the grey-box model "
-               "(`pdgp.greybox.GreyBoxInverseDynamics`, fitted on the LIP subset, friction features exactly with "
+               "(`pdgp.models.greybox.estimator.GreyBoxInverseDynamics`, fitted on the LIP subset, friction features exactly with "
                "`robot_friction`), whose evaluation is `models.greybox` and whose tracking is `control.greybox`",
     "greybox.prior_urdf": "the prior's URDF: `prior.urdf` (in the output folder: the robot's URDF perturbed with "
                           "the run's seed) or the `prior_urdf` given",
-    "greybox.prior": "`source` and, for `perturbed`, `pdgp.rigid_body.perturb_urdf`'s record: `seed`, "
+    "greybox.prior": "`source` and, for `perturbed`, `pdgp.physics.rigid_body.perturb_urdf`'s record: `seed`, "
                      "`mass_factor` {link: factor}, `com_shift` {link: [m, m, m]}, `removed_links`",
     "greybox.prior.source": "`perturbed` or `given`",
     "greybox.friction_features": "whether the model has the viscous + Coulomb friction features",
@@ -118,7 +118,7 @@ RESULTS_NOTES = {
     "greybox.fit.solver_status": "Clarabel's status of the physically consistent estimate",
     "greybox.fit.prior_width": "the relative prior width w of the inertial parameters",
     "greybox.fit.log_evidence": "the log marginal likelihood of the parametric part",
-    "delan": "present only with `delan` (the default; `pdgp.delan.DeLaN`, trained on every training sample, the "
+    "delan": "present only with `delan` (the default; `pdgp.models.delan.estimator.DeLaN`, trained on every training sample, the "
              "LIP models' friction term): its evaluation is `models.delan`, its tracking `control.delan` and its "
              "training time `timings.fit_delan`",
     "delan.fit": "the model's `fit_info_` without its timings; also `batch_size`, `batches_per_epoch`, "
@@ -165,8 +165,8 @@ def config_fields() -> dict:
     written from: {"config": ReproduceConfig's fields, "control_config": ControlConfig's}."""
     from dataclasses import fields
 
-    from pdgp.control import ControlConfig
-    from pdgp.experiments import ReproduceConfig
+    from pdgp.experiments.config import ReproduceConfig
+    from pdgp.experiments.control import ControlConfig
 
     return {"config": [f.name for f in fields(ReproduceConfig)],
             "control_config": [f.name for f in fields(ControlConfig)]}
@@ -178,7 +178,7 @@ def schema_markdown(schema: dict | None = None, notes: dict | None = None, field
     paths in `fields` (default `config_fields()`) by the field names they hold. A note for a path
     the schema does not have raises PdgpError, so a removed key cannot stay documented."""
     if schema is None:
-        from pdgp.experiments import RESULTS_SCHEMA as schema
+        from pdgp.experiments.config import RESULTS_SCHEMA as schema
     notes = RESULTS_NOTES if notes is None else notes
     fields = config_fields() if fields is None else fields
     rows = schema_paths(schema)
@@ -188,11 +188,11 @@ def schema_markdown(schema: dict | None = None, notes: dict | None = None, field
     lines = [
         "# `results.json`",
         "",
-        "<!-- Generated by `python -m pdgp.docs` from pdgp.experiments.RESULTS_SCHEMA and "
+        "<!-- Generated by `python -m pdgp.docs` from pdgp.experiments.config.RESULTS_SCHEMA and "
         "pdgp.docs.RESULTS_NOTES; do not edit. -->",
         "",
         "`pdgp reproduce` writes `results.json` next to `report.md`. "
-        "`pdgp.experiments.validate_results` checks a file against the schema below, and the test suite "
+        "`pdgp.experiments.config.validate_results` checks a file against the schema below, and the test suite "
         "validates every file it writes. `<name>` stands for any key (a model's name, for instance); "
         "per-joint lists are ordered joint 1 … n.",
         "",
@@ -248,9 +248,9 @@ def _options_table(parser: argparse.ArgumentParser) -> list[str]:
 
 def cli_markdown(parser: argparse.ArgumentParser | None = None) -> str:
     """docs/cli.md: the global options and, per subcommand, its one-line help and every option
-    with its argument, default and help, read from `parser` (default pdgp.cli.build_parser())."""
+    with its argument, default and help, read from `parser` (default pdgp.cli.parser.build_parser())."""
     if parser is None:
-        from pdgp.cli import build_parser
+        from pdgp.cli.parser import build_parser
 
         parser = build_parser()
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
@@ -258,7 +258,7 @@ def cli_markdown(parser: argparse.ArgumentParser | None = None) -> str:
     lines = [
         "# Command-line reference",
         "",
-        "<!-- Generated by `python -m pdgp.docs` from pdgp.cli.build_parser(); do not edit. -->",
+        "<!-- Generated by `python -m pdgp.docs` from pdgp.cli.parser.build_parser(); do not edit. -->",
         "",
         f"`{parser.prog} [--debug] COMMAND [options]`. {parser.description} A bad input exits 2 with one "
         "line on stderr; `--debug` shows the traceback instead.",
@@ -284,7 +284,7 @@ def config_line(config: dict) -> str:
     """One sentence naming a results.json `config`: the protocol (full or quick), robot, kernel,
     margin (recorded as the value used: the robot's own unless one was given) and seed, and every
     other setting that differs from that protocol's default."""
-    from pdgp.experiments import ReproduceConfig
+    from pdgp.experiments.config import ReproduceConfig
 
     quick = bool(config.get("quick"))
     base = (ReproduceConfig.quick_mode() if quick else ReproduceConfig.full()).to_dict()
@@ -328,7 +328,7 @@ def _read_run(run_dir: Path) -> tuple[dict, str]:
 def results_markdown(run_dir, name: str, figures: str = "../figures") -> str:
     """docs/results/<name>.md from a `pdgp reproduce` output directory: a title, the configuration
     line, the figures the run drew (linked under `figures`/<name>/) and its report.md."""
-    from pdgp.report import FIGURES
+    from pdgp.experiments.report import FIGURES
 
     run_dir = Path(run_dir)
     results, report = _read_run(run_dir)
@@ -344,7 +344,7 @@ def results_markdown(run_dir, name: str, figures: str = "../figures") -> str:
 def write_results(run_dir, name: str | None = None, docs_dir=DOCS_DIR) -> Path:
     """Write docs_dir/results/<name>.md (name: the run directory's name by default) and copy the
     run's figures to docs_dir/figures/<name>/. Returns the page's path."""
-    from pdgp.report import FIGURES
+    from pdgp.experiments.report import FIGURES
 
     run_dir, docs_dir = Path(run_dir), Path(docs_dir)
     name = name or run_dir.resolve().name

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pdgp.kernels.registry import ENERGY_KERNELS, KERNELS  # noqa: F401  (re-exported)
 
-#: hyper-parameter optimisers of :class:`pdgp.model.GPInverseDynamics` (pdgp.gp.train's methods)
+#: hyper-parameter optimisers of :class:`pdgp.models.gp_estimator.GPInverseDynamics` (pdgp.gp.exact.train's methods)
 OPTIMIZERS = ("lbfgs", "adam")
 #: the default optimiser, and its default step count per optimiser (L-BFGS iterations, Adam epochs)
 DEFAULT_OPTIMIZER = "lbfgs"
@@ -26,7 +26,7 @@ DEFAULT_SUBSET = 250
 #: "panda-pybullet": pybullet_data's own panda.urdf, placeholder inertias (diag 0.1 kg·m²), whose
 #: inertia is ten times the real Panda's at the wrist; for comparing with the paper's setup.
 #: "ur5": the Universal Robots UR5 (6 joints) of example-robot-data (ros-industrial's ur_description).
-#: Every command that takes a robot also takes a URDF file's path instead (pdgp.robot.load_robot).
+#: Every command that takes a robot also takes a URDF file's path instead (pdgp.physics.robot.load_robot).
 ROBOTS = ("panda", "panda-nohand", "panda-pybullet", "ur5")
 DEFAULT_ROBOT = "panda"
 #: how the CLI names a robot argument: a shipped robot's name or a URDF file
@@ -50,15 +50,15 @@ REPRODUCE_FRICTION_TERMS = ("auto",) + FRICTION_TERMS
 #: the registered torque term behind each friction choice but "none" (pdgp.kernels.registry)
 FRICTION_TERM_NAMES = {"viscous-coulomb": "friction"}
 
-#: the residual GP of the grey-box model (pdgp.greybox.GreyBoxInverseDynamics(residual=...), `pdgp fit
+#: the residual GP of the grey-box model (pdgp.models.greybox.estimator.GreyBoxInverseDynamics(residual=...), `pdgp fit
 #: --physics rigid-body --residual`): "rbf" (per-joint GP on [q, q̇], no kinetic part: M̂ = M(q; π̂)),
-#: "lip" (pdgp's LIP GP, with a kinetic part: M̂ = M(q; π̂) + M̂_LIP(q; α), pdgp.greybox_lip), "none"
+#: "lip" (pdgp's LIP GP, with a kinetic part: M̂ = M(q; π̂) + M̂_LIP(q; α), pdgp.models.greybox.lip_residual), "none"
 GREYBOX_RESIDUALS = ("rbf", "lip", "none")
 DEFAULT_GREYBOX_RESIDUAL = "rbf"
 
-#: the neural model kind beside the GP kernels (pdgp.delan.DeLaN, `pdgp fit --model delan`)
+#: the neural model kind beside the GP kernels (pdgp.models.delan.estimator.DeLaN, `pdgp fit --model delan`)
 DELAN_MODEL = "delan"
-#: DeLaN's defaults (pdgp.delan.DeLaN; the reference implementation's values but the epoch
+#: DeLaN's defaults (pdgp.models.delan.estimator.DeLaN; the reference implementation's values but the epoch
 #: budget, the diagonal shift and the loss weighting, see its docstring and docs/delan.md)
 DELAN_HIDDEN = (64, 64)
 DELAN_ACTIVATION = "softplus"
@@ -93,7 +93,7 @@ NOISE_FLOOR_RATIO = 1e-4
 #: VFE-bound L-BFGS steps of a sparse fit (0 keeps the exact fit's hyper-parameters; why 10:
 #: docs/sparse.md, "Steps on the bound")
 DEFAULT_SPARSE_STEPS = 10
-#: ω in rad/s of the controller's default gains K_P = ω², K_D = 2ω (pdgp.control)
+#: ω in rad/s of the controller's default gains K_P = ω², K_D = 2ω (pdgp.experiments.control)
 DEFAULT_BANDWIDTH = 10.0
 
 #: the constraint-point specs (`--constraints`, pdgp.constraints.constrain(points=...), the grey
