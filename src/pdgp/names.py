@@ -54,6 +54,10 @@ FRICTION_TERM_NAMES = {"viscous-coulomb": "friction"}
 #: --physics rigid-body --residual`): "rbf" (per-joint GP on [q, q̇], no kinetic part: M̂ = M(q; π̂)),
 #: "lip" (pdgp's LIP GP, with a kinetic part: M̂ = M(q; π̂) + M̂_LIP(q; α), pdgp.models.greybox.lip_residual), "none"
 GREYBOX_RESIDUALS = ("rbf", "lip", "none")
+#: each residual in words (the protocol's log, the report's grey-box line)
+GREYBOX_RESIDUAL_WORDS = {"rbf": "a residual GP on (q, q̇) without kinetic part",
+                          "lip": "an LIP residual GP, whose M̂ has a kinetic part",
+                          "none": "no residual GP"}
 DEFAULT_GREYBOX_RESIDUAL = "rbf"
 
 #: the neural model kind beside the GP kernels (pdgp.models.delan.estimator.DeLaN, `pdgp fit --model delan`)

@@ -35,6 +35,7 @@ from pdgp.experiments.config import (
 from pdgp.names import (
     DEFAULT_GREYBOX_RESIDUAL,
     ENERGY_KERNELS,  # the LIP family's energy kernels
+    GREYBOX_RESIDUAL_WORDS,
     GREYBOX_RESIDUALS,  # hyper-parameter optimisers
 )
 
@@ -295,8 +296,7 @@ def _fit_greybox(config: ReproduceConfig, robot, prior_rb, train, subset_index, 
         recorded = PRIOR_URDF_NAME  # relative to the output folder: runs in two folders record the same
     else:
         prior, recorded = {"source": "given"}, str(config.prior_urdf)
-    residual = {"rbf": "a residual GP without kinetic part", "lip": "an LIP residual GP (its M̂ has a kinetic part)",
-                "none": "no residual"}[config.greybox_residual]
+    residual = GREYBOX_RESIDUAL_WORDS[config.greybox_residual]
     log(f"fitting {GREYBOX_NAME}: rigid body from {recorded}" + (" + joint friction" if config.robot_friction else "")
         + f" (physically consistent parameters) + {residual}")
     opts = {"noise_std": config.noise} if config.known_noise else {}

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pdgp.names import CONSTRAINT_BOX_REGIONS
+from pdgp.names import CONSTRAINT_BOX_REGIONS, GREYBOX_RESIDUAL_WORDS
 
 #: the figures `write_report` draws (file name → caption), as in the paper's figures 1–3
 FIGURES = {
@@ -97,12 +97,9 @@ def _fmt(x, digits=3) -> str:
 
 
 #: the grey box's residual (results.json's greybox.residual) in the report's words
-_RESIDUAL_WORDS = {
-    "rbf": "a residual GP on (q, q̇) without kinetic part.",
-    "lip": "an LIP residual GP, whose M̂ has a kinetic part (`greybox-c-adaptive`: θ and α re-estimated jointly "
-           "with M̂ ⪰ εI at adaptive points, pdgp.models.greybox.lip_residual.constrain_greybox).",
-    "none": "no residual GP.",
-}
+_RESIDUAL_WORDS = {k: v + "." for k, v in GREYBOX_RESIDUAL_WORDS.items()}
+_RESIDUAL_WORDS["lip"] = (GREYBOX_RESIDUAL_WORDS["lip"] + " (`greybox-c-adaptive`: θ and α re-estimated jointly "
+                          "with M̂ ⪰ εI at adaptive points, pdgp.models.greybox.lip_residual.constrain_greybox).")
 
 
 def _greybox_paragraph(gb: dict) -> str:
