@@ -57,16 +57,18 @@ GP on what it misses that has no kinetic part (issue 26, items 2-3).
 
 Read-outs (the GPInverseDynamics surface, so pdgp.experiments.control and pdgp.experiments.evaluation work unchanged):
 
-    M̂(q) = M(q; π̂)
+    M̂(q) = M(q; π̂)                                      (Pinocchio's CRBA with π̂)
     ĝ(q) = g(q; π̂) + r(q, 0)
-    ĉ(q, q̇) = c(q, q̇; π̂) + r(q, q̇) − r(q, 0)           (Pinocchio's RNEA with π̂)
+    ĉ(q, q̇) = c(q, q̇; π̂)                                (conservative: q̇ᵀ(dM̂/dt − 2Ĉ)q̇ = 0)
+    r̂_v(q, q̇) = r(q, q̇) − r(q, 0)                       (`residual_torque`)
     f̂(q̇) = Φ(q̇) φ̂                                      (`friction`, zeros without friction features)
     (residual "lip": M̂ += M̂_LIP(q), ĝ = g(q; π̂) + ĝ_LIP(q), ĉ = c(q, q̇; π̂) + ĉ_LIP(q, q̇) instead)
-    τ̂ = M̂ q̈ + ĉ + ĝ + f̂                                 (`predict`, exactly)
+    τ̂ = M̂ q̈ + ĉ + ĝ + f̂ + r̂_v                          (`predict`, exactly)
 
-so the controller's τ = M̂ a + ĉ + ĝ + f̂ is `predict(q, q̇, a)`. ĉ's residual part is not
-energy-conserving (it carries what the parametric model misses, mostly friction-like); the purely
-rigid-body read-outs are `rigid_body_dynamics(q, q̇)`.
+so the controller's τ = M̂ a + ĉ + ĝ + f̂ + r̂_v is `predict(q, q̇, a)`; it feeds r̂_v forward as it
+does f̂ (`pdgp.experiments.control.model_residual`). r̂_v is not energy-conserving (it carries what
+the parametric model misses, mostly friction-like); the purely rigid-body read-outs are
+`rigid_body_dynamics(q, q̇)`.
 
 File format (`save` / :func:`load_greybox`): one NPZ, no pickle; a uint8 array ``header`` holding
 UTF-8 JSON with ``format`` = :data:`FORMAT_NAME`, ``format_version``, ``n_joints``,
