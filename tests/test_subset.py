@@ -36,6 +36,7 @@ def test_matches_brute_force_greedy_lip(chunk, monkeypatch):
     """Also with the candidate columns in chunks of 7 samples (25 = 3·7 + 4: a padded tail chunk)."""
     if chunk is not None:
         monkeypatch.setattr(lip_module, "SUBSET_CROSS_CHUNK", chunk)
+        jax.clear_caches()  # the chunk is read when the blocks' program is traced
     n, N, m = 2, 25, 6
     data = make_dataset(N, seed=4)
     X = data.inputs()
@@ -45,6 +46,27 @@ def test_matches_brute_force_greedy_lip(chunk, monkeypatch):
     noise = 1e-2 * float(np.mean(np.diag(K)))
     got = informative_subset(X, m, k, theta, noise_var=noise)
     np.testing.assert_array_equal(got, brute_force_greedy(K, n, m, noise))
+
+
+@pytest.mark.parametrize("kind", ["lip", "rbf"])
+def test_blocks_take_theta_as_an_argument(kind):
+    """The subset's compiled blocks equal the kernel's own torque_blocks with θ built in (the
+    previous code path), and one program serves two θ (θ an argument, not a constant)."""
+    from pdgp import subset as subset_module
+
+    data = make_dataset(30, seed=7)
+    X = jnp.asarray(data.inputs())
+    k = LIPKernel(2) if kind == "lip" else RBFKernel(2)
+    thetas = [np.zeros(k.n_params), np.linspace(-0.3, 0.2, k.n_params)] if kind == "lip" else \
+        [k.initial_theta(data.inputs(), data.tau), k.initial_theta(data.inputs(), data.tau) + 0.1]
+    sizes = []
+    for theta in thetas:
+        diag, cross = subset_module._block_fns(k, theta)
+        ref_diag, ref_cross = (jax.jit(f) for f in k.torque_blocks(jnp.asarray(theta)))
+        np.testing.assert_allclose(np.asarray(diag(X)), np.asarray(ref_diag(X)), rtol=1e-13, atol=0)
+        np.testing.assert_allclose(np.asarray(cross(X, X[3])), np.asarray(ref_cross(X, X[3])), rtol=1e-13, atol=0)
+        sizes.append(subset_module._cross_blocks._top._cache_size())
+    assert sizes[1] == sizes[0]  # the second θ compiled nothing new
 
 
 def test_deterministic_and_no_repeats():

@@ -15,6 +15,8 @@ result is deterministic; chosen samples have their gain set to −∞, so none r
 
 from __future__ import annotations
 
+import functools
+
 import jax.numpy as jnp
 import numpy as np
 
@@ -22,11 +24,31 @@ from pdgp import _xla, names
 from pdgp.errors import PdgpError
 
 
+# θ is an argument of the compiled programs, not a constant baked into them: one program per
+# kernel and shape serves every θ (the RBF kernel's data-driven θ, each test's subset), and JAX's
+# persistent cache can find it again in a later process.
+@functools.partial(_xla.jit, static_argnums=0)
+def _diag_blocks(kernel, theta, X):
+    return kernel.torque_blocks(theta)[0](X)
+
+
+@functools.partial(_xla.jit, static_argnums=0)
+def _cross_blocks(kernel, theta, X, x):
+    return kernel.torque_blocks(theta)[1](X, x)
+
+
 def _block_fns(kernel, theta):
     """(diag(X) -> (N, n, n), cross(X, x) -> (N, n, n)) torque-covariance blocks, compiled: the
-    kernel's own :meth:`~pdgp.kernels.base.Kernel.torque_blocks`."""
-    diag, cross = kernel.torque_blocks(theta)
-    return _xla.jit(diag), _xla.jit(cross)
+    kernel's own :meth:`~pdgp.kernels.base.Kernel.torque_blocks`, θ an argument of the programs
+    (one program per kernel and shape); a kernel that cannot be a static argument (not hashable)
+    gets programs with its θ built in."""
+    try:
+        hash(kernel)
+    except TypeError:
+        diag, cross = kernel.torque_blocks(theta)
+        return _xla.jit(diag), _xla.jit(cross)
+    th = jnp.asarray(theta, dtype=jnp.float64)
+    return (functools.partial(_diag_blocks, kernel, th), functools.partial(_cross_blocks, kernel, th))
 
 
 def informative_subset(X, m: int, kernel, theta, *, noise_var: float | None = None, relative_noise: float = 1e-4):
