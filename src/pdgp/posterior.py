@@ -120,6 +120,37 @@ def _extra(kern, theta, X, alpha, Xs, names):
     return kern.extra_torque(theta, X, alpha, Xs, names)
 
 
+#: rows per compiled call of :meth:`Posterior.inertia` and of :meth:`Posterior.inertia_maps` over
+#: many states: a batch of Q ≥ the chunk runs chunk by chunk, a smaller one in one call padded to
+#: the next power of two, the padding rows copies of a real state and dropped from the result. So
+#: the constraint placement's many batch sizes (its points: 80, 200, 400, 50 + 40 per round; its
+#: probe: 4096 + 1808; its refinement: n + 1; the test trajectories: 1000) share a few programs
+#: instead of compiling one per size (the quick protocol compiled 9 of them, 1–2.4 s each).
+INERTIA_ROW_CHUNK = 1024
+#: the same for the maps (Q, n, n, P): 64 rows are 14 MB at P = 560
+MAPS_ROW_CHUNK = 64
+
+
+def _in_row_chunks(fn, chunk: int, q):
+    """fn(q) (rows independent) for q (Q, n) through calls of ``chunk`` rows, or of the next power
+    of two below it (see :data:`INERTIA_ROW_CHUNK`); numpy (Q, …)."""
+    Q = q.shape[0]
+    size = chunk if Q >= chunk else 1 << max(Q - 1, 0).bit_length()
+    if Q == size:
+        return np.asarray(fn(jnp.asarray(q)))
+    out = None
+    for start in range(0, Q, size):
+        part = q[start:start + size]
+        k = part.shape[0]
+        if k < size:
+            part = np.concatenate([part, np.broadcast_to(part[:1], (size - k, q.shape[1]))])
+        res = np.asarray(fn(jnp.asarray(part)))
+        if out is None:
+            out = np.empty((Q,) + res.shape[1:], dtype=res.dtype)
+        out[start:start + k] = res[:k]
+    return out
+
+
 # --------------------------------------------------------------------------- the posterior
 class Posterior:
     """An immutable fitted GP: ``kernel`` (a :class:`pdgp.kernels.Kernel`), ``theta`` (its
@@ -215,7 +246,8 @@ class Posterior:
     def inertia(self, q) -> np.ndarray:
         """M̂(q) (Q, n, n) (or (n, n))."""
         q, single = as_states("q", q, self.n_joints)
-        return _out(_inertia(self.kernel, self._j[0], self._pre, jnp.asarray(q)), single)
+        return _out(_in_row_chunks(lambda x: _inertia(self.kernel, self._j[0], self._pre, x), INERTIA_ROW_CHUNK, q),
+                    single)
 
     def dynamics(self, q, qd):
         """(M̂ (Q, n, n), ĉ (Q, n), ĝ (Q, n)) in one compiled call; a single state (n,) gives
@@ -296,4 +328,4 @@ class Posterior:
     def inertia_maps(self, q) -> np.ndarray:
         """A (Q, n, n, P) with M̂(q_r)[i, j] = A[r, i, j] @ α."""
         q, _ = as_states("q", q, self.n_joints)
-        return np.asarray(_inertia_maps(*self._args(), jnp.asarray(q)))
+        return _in_row_chunks(lambda x: _inertia_maps(*self._args(), x), MAPS_ROW_CHUNK, q)
