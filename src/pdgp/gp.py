@@ -36,15 +36,14 @@ NLL_BLAS_THREADS = 1
 def cholesky(K, noise, *, max_tries: int = 10, start: float = 1e-12):
     """Lower Cholesky factor of K + diag(noise), escalating jitter ×10 from 0 then ``start``·mean
     diagonal until it factors. Returns (L, jitter_added). Raises PdgpError if it never factors."""
-    K = jnp.asarray(K)
-    A = K + jnp.diag(jnp.broadcast_to(jnp.asarray(noise), (K.shape[0],)))
-    if not bool(jnp.all(jnp.isfinite(A))):
+    A, finite, scale = _noisy_gram(jnp.asarray(K), jnp.asarray(noise))
+    if not bool(finite):
         raise PdgpError("Gram matrix contains NaN or inf; check the inputs and hyper-parameters")
-    scale = float(jnp.mean(jnp.diag(A)))
+    scale = float(scale)
     jitter = 0.0
     for attempt in range(max_tries + 1):
-        L = jnp.linalg.cholesky(A + jitter * jnp.eye(A.shape[0]))
-        if bool(jnp.all(jnp.isfinite(L))):
+        L, ok = _jittered_cholesky(A, jitter)
+        if bool(ok):
             return L, jitter
         jitter = start * scale * (10.0**attempt)
     raise PdgpError(
@@ -52,6 +51,20 @@ def cholesky(K, noise, *, max_tries: int = 10, start: float = 1e-12):
         f"{jitter / 10:.3g} (relative {start * 10 ** (max_tries - 1):.1g}); the kernel matrix is "
         "not positive definite — check for duplicated inputs or an extreme hyper-parameter"
     )
+
+
+# Two compiled programs per shape instead of a dozen single operations, each a program of its own
+# (compiled in every process: too quick for the persistent cache to keep); the same operations.
+@jax.jit
+def _noisy_gram(K, noise):
+    A = K + jnp.diag(jnp.broadcast_to(noise, (K.shape[0],)))
+    return A, jnp.all(jnp.isfinite(A)), jnp.mean(jnp.diag(A))
+
+
+@jax.jit
+def _jittered_cholesky(A, jitter):
+    L = jnp.linalg.cholesky(A + jitter * jnp.eye(A.shape[0]))
+    return L, jnp.all(jnp.isfinite(L))
 
 
 def cho_solve(L, b):

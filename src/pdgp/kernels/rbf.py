@@ -18,6 +18,7 @@ Two uses:
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import jax
@@ -31,6 +32,11 @@ def rbf(x1, x2, log_ls, log_var):
     """ARD squared-exponential on one pair of points (scalar)."""
     d = (x1 - x2) * jnp.exp(-log_ls)
     return jnp.exp(log_var - jnp.sum(d * d))
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _training_gram(kern, theta, X):
+    return kern.gram(theta, X)
 
 
 @dataclass(frozen=True)
@@ -103,7 +109,10 @@ class RBFKernel(Kernel):
         return jax.scipy.linalg.block_diag(*[Ks[j] for j in range(self.n_joints)])
 
     def training_gram(self, theta, X):
-        return self.gram(theta, X)
+        """K(X, X) in one compiled program per kernel and shape (XLA's default options, as the
+        RBF predictors), not op by op: each of the Gram's ~25 operations was a program of its
+        own, compiled in every process (too quick to be kept by the persistent cache)."""
+        return _training_gram(self, theta, X)
 
     def prior_diag(self, theta, Xs):
         log_var = self.unpack(theta)[1]
