@@ -94,3 +94,23 @@ def test_cache_dir_follows_the_environment(monkeypatch, tmp_path):
         assert jax_cache.cache_dir() is None and jax_cache.enable() is None
     monkeypatch.setenv(jax_cache.ENV_VAR, str(tmp_path / "mine"))
     assert jax_cache.cache_dir() == Path(tmp_path / "mine")
+
+
+def test_gram_nll_is_the_textbook_nll_and_the_lip_init_grid_shares_the_fit_gram(monkeypatch):
+    """objective.gram_nll equals the dense NLL; the LIP initial-scale grid through it (the fit's
+    compiled Gram) picks the same θ₀ as through its former program of its own (_scale_nll)."""
+    from pdgp.kernels import lip_init
+
+    kern = make_kernel("lip", N_JOINTS)
+    X, Y = _data(4)
+    rng = np.random.default_rng(5)
+    full = jnp.asarray(np.concatenate([rng.normal(size=kern.n_theta) * 0.3 - 1.0, [-1.0, -0.5]]))
+    noise = jnp.repeat(jnp.exp(2.0 * full[-N_JOINTS:]), M)
+    got = objective.gram_nll(kern, full[:-N_JOINTS], X, Y.T.reshape(-1), noise)
+    assert got == pytest.approx(float(_dense_nll(kern, full, X, Y)), rel=1e-10)
+    before = objective._gram._top._cache_size()
+    shared = lip_init.lip_init_params(kern, np.asarray(X), np.asarray(Y))
+    assert objective._gram._top._cache_size() <= before + 1  # the grid's ~30 NLLs: one Gram program
+    monkeypatch.setattr(objective, "hashable", lambda k: False)  # the former route
+    np.testing.assert_array_equal(shared, lip_init.lip_init_params(kern, np.asarray(X), np.asarray(Y)))
+

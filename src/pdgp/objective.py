@@ -147,12 +147,35 @@ def value_and_grad(kernel, kind: str, has_floor: bool, p, X, Y, floor, fixed_log
 
 
 def value(kernel, kind: str, has_floor: bool, p, X, Y, floor, fixed_log_noise) -> float:
-    """The NLL alone (the revival's restart grid), as :func:`value_and_grad`'s value."""
+    """The NLL alone (the revival's restart grid), as :func:`value_and_grad`'s value. Its LAPACK
+    step runs on :data:`pdgp.gp.NLL_BLAS_THREADS` BLAS threads, as L-BFGS's evaluations do
+    (:func:`pdgp.gp.train`): the revival calls it outside the optimiser's thread limit, and on the
+    shared 2-core machine a second spinning BLAS thread made the quick protocol's 31 restart-grid
+    NLLs (560 × 560 Gram) 0.55 s each instead of 0.11 s (docs/fit_speed.md)."""
+    from threadpoolctl import threadpool_limits
+
+    from pdgp.gp import NLL_BLAS_THREADS
+
     n = kernel.n_joints
     full = _expand(kind, has_floor, n, p, floor, fixed_log_noise)
     var = np.exp(2.0 * np.asarray(full[-n:]))
     K = _gram(kernel, full[:-n], X)
-    return _host_nll(np.asarray(K), np.asarray(Y).T.reshape(-1), np.repeat(var, X.shape[0]), grad=False)[0]
+    with threadpool_limits(limits=NLL_BLAS_THREADS, user_api="blas"):
+        return _host_nll(np.asarray(K), np.asarray(Y).T.reshape(-1), np.repeat(var, X.shape[0]), grad=False)[0]
+
+
+def gram_nll(kernel, theta, X, y, noise) -> float:
+    """NLL of a stacked target y (P,) under K(X, X) at θ plus diag(noise) (P,), by the objective's
+    compiled Gram (the program the fit of the same kernel and shape runs) and the host LAPACK step
+    on :data:`pdgp.gp.NLL_BLAS_THREADS` threads; nan when it does not factor. The LIP initial-scale
+    grid (:func:`pdgp.kernels.lip_init.lip_init_params`) uses it, so it compiles nothing of its own."""
+    from threadpoolctl import threadpool_limits
+
+    from pdgp.gp import NLL_BLAS_THREADS
+
+    K = _gram(kernel, theta, X)
+    with threadpool_limits(limits=NLL_BLAS_THREADS, user_api="blas"):
+        return _host_nll(np.asarray(K), np.asarray(y), np.asarray(noise), grad=False)[0]
 
 
 def gram(kernel, theta, X):

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pdgp import _xla, gp, operators
+from pdgp import _xla, gp, objective, operators
 
 #: initial noise variance of joint j as a fraction of the training torque variance var(τ_j)
 LIP_NOISE_INIT_FRACTION = 1e-2
@@ -53,8 +53,13 @@ def lip_init_params(kern, X, Y, log_noise=None) -> np.ndarray:
     def theta(s_t, s_v):
         return _scaled_theta(kern, s_t, s_v, np)
 
-    def value(s_t, s_v):  # one compiled program per kernel and shape, the data its arguments
-        v = float(_scale_nll(kern, jnp.float64(s_t), jnp.float64(s_v), X, y, noise))
+    shared = objective.hashable(kern)
+
+    def value(s_t, s_v):  # the fit's own compiled Gram (same kernel and shape), the data its arguments
+        if shared:
+            v = objective.gram_nll(kern, jnp.asarray(theta(s_t, s_v)), X, y, noise)
+        else:
+            v = float(_scale_nll(kern, jnp.float64(s_t), jnp.float64(s_v), X, y, noise))
         return v if np.isfinite(v) else np.inf
 
     grid = [(value(s, s), s) for s in np.arange(-24.0, 8.1, 2.0)]
