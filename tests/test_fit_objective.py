@@ -114,3 +114,30 @@ def test_gram_nll_is_the_textbook_nll_and_the_lip_init_grid_shares_the_fit_gram(
     monkeypatch.setattr(objective, "hashable", lambda k: False)  # the former route
     np.testing.assert_array_equal(shared, lip_init.lip_init_params(kern, np.asarray(X), np.asarray(Y)))
 
+
+def test_adam_with_the_data_as_arguments_equals_the_closure_and_compiles_once():
+    """Adam's mini-batch step through objective.batch_value_and_grad (the data and the batch its
+    arguments) follows the same path as the former closure over the data, and a second data set
+    of the same shapes compiles nothing new."""
+    from pdgp import gp
+
+    kern = make_kernel("lip", N_JOINTS)
+    floor, fixed = jnp.asarray(0.0), jnp.zeros(N_JOINTS)
+    p0 = np.concatenate([np.full(kern.n_theta, -0.5), np.full(N_JOINTS, -1.0)])
+    sizes = []
+    for seed in (6, 7):
+        X, Y = _data(seed)
+
+        def loss(p, sel, X=X, Y=Y):
+            return objective.nll(kern, "learned", False, p, X[sel], Y[sel], floor, fixed)
+
+        def batch_vg(p, sel, X=X, Y=Y):
+            return objective.batch_value_and_grad(kern, "learned", False, p, X, Y, sel, floor, fixed)
+
+        opts = dict(method="adam", max_steps=4, batch_size=3, seed=seed, progress=False)
+        closure = gp.train(loss, p0, M, **opts)
+        args = gp.train(loss, p0, M, value_and_grad=batch_vg, **opts)
+        np.testing.assert_allclose(args.params, closure.params, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(args.trace, closure.trace, rtol=1e-12)
+        sizes.append(objective.batch_value_and_grad._top._cache_size())
+    assert sizes[1] == sizes[0]

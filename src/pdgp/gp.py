@@ -167,6 +167,14 @@ class TrainResult:
     eval_seconds: list = field(default_factory=list)
 
 
+@_xla.jit
+def _adam_apply(p, g, state, lr):
+    """One Adam update (optax, default moments) with the learning rate an argument: one program
+    per parameter shape for every fit, not one per call of :func:`train`."""
+    upd, state = optax.adam(lr).update(g, state, p)
+    return optax.apply_updates(p, upd), state
+
+
 def _check_finite(value, grad, step, method):
     if not (np.isfinite(value) and np.all(np.isfinite(grad))):
         raise PdgpError(
@@ -202,7 +210,9 @@ def train(  # noqa: C901  (issue 38: split pending)
     (the authors' recipe: Adam, lr 0.01, mini-batches of 100 treated as exact GPs);
     ``max_steps`` counts optimiser steps for L-BFGS and epochs for Adam.
     ``value_and_grad``: for L-BFGS, an already compiled ``params -> (NLL, gradient)`` of the full
-    index; a caller that trains the same loss several times passes one, so it compiles once.
+    index; a caller that trains the same loss several times passes one, so it compiles once. For
+    Adam, a compiled ``(params, idx) -> (NLL, gradient)`` of a mini-batch (the same role: e.g.
+    :func:`pdgp.objective.batch_value_and_grad` with the data as arguments).
     """
     from tqdm.auto import tqdm
 
@@ -275,14 +285,12 @@ def train(  # noqa: C901  (issue 38: split pending)
 
     if method != "adam":
         raise PdgpError(f"optimizer must be 'lbfgs' or 'adam', got {method!r}")
-    opt = optax.adam(learning_rate)
-    state = opt.init(params)
-    grad_fn = _xla.jit(jax.value_and_grad(loss))
+    state = optax.adam(learning_rate).init(params)
+    grad_fn = value_and_grad if value_and_grad is not None else _xla.jit(jax.value_and_grad(loss))
+    lr = jnp.asarray(learning_rate, dtype=jnp.float64)
 
-    @_xla.jit
     def apply(p, g, state):
-        upd, state = opt.update(g, state, p)
-        return optax.apply_updates(p, upd), state
+        return _adam_apply(p, g, state, lr)
 
     rng = np.random.default_rng(seed)
     bs = max(1, min(batch_size, n_data))

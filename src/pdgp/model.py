@@ -384,7 +384,7 @@ class GPInverseDynamics:
         revived, phases = [], {}
         if steps <= 0:
             return np.asarray(params0), [float(obj.value(jnp.asarray(params0)))], 0, revived, phases
-        vg = obj.vg if self.optimizer == "lbfgs" else None
+        vg = obj.vg if self.optimizer == "lbfgs" else obj.batch_vg
         t1 = time.perf_counter()
         res = gp.train(obj.loss, params0, m, method=self.optimizer, max_steps=steps,
                        learning_rate=self.learning_rate, batch_size=self.batch_size, seed=seed,
@@ -764,6 +764,10 @@ class _Objective:
             vg = _xla.jit(jax.value_and_grad(lambda p: loss(p, jnp.arange(m))))
             value = _xla.jit(lambda p: loss(p, jnp.arange(m)))
         self.vg, self.value = vg, value
+        # Adam's mini-batches: one compiled program, the data and the batch its arguments
+        self.batch_vg = (lambda p, sel: objective.batch_value_and_grad(kern, kind, has_floor, p, *data_args[:2], sel,
+                                                                       *data_args[2:])) \
+            if objective.hashable(kern) else None
 
 
 def load_gp_model(path) -> GPInverseDynamics:

@@ -56,6 +56,15 @@ def nll(kernel, kind: str, has_floor: bool, p, X, Y, floor, fixed_log_noise):
     return kernel.nll(full[:-n], full[-n:], X, Y)
 
 
+@functools.partial(_xla.jit, static_argnums=(0, 1, 2))
+def batch_value_and_grad(kernel, kind: str, has_floor: bool, p, X, Y, sel, floor, fixed_log_noise):
+    """(NLL, ∂NLL/∂p) of the mini-batch ``sel`` (an int array) of X (m, 3n), Y (m, n): Adam's step
+    (:func:`pdgp.gp.train`), the data and the batch ARGUMENTS of one program per kernel, noise
+    setting and shapes, so every fit of the same shapes reuses it (a closure over the data compiled
+    a program of its own per fit, its data as constants, never found again by the persistent cache)."""
+    return jax.value_and_grad(lambda q: nll(kernel, kind, has_floor, q, X[sel], Y[sel], floor, fixed_log_noise))(p)
+
+
 # ----------------------------------------------------------------------------- L-BFGS's objective
 # value_and_grad(p) = three compiled programs and a LAPACK step on the host:
 #   K = gram(θ, X)                                        (compiled; the data an argument)
