@@ -1,6 +1,7 @@
 """The benchmarks' verdicts: a wrong answer fails the run, a missed speed goal is reported."""
 
 import importlib.util
+import json
 from pathlib import Path
 
 import pytest
@@ -76,3 +77,20 @@ def test_delan_time_to_target_is_the_first_epoch_at_or_below_it():
     delan = _load("delan")
     assert delan.time_to_target([1.0, 2.0, 3.0, 4.0], [0.5, 0.2, 0.05, 0.01], 0.05) == (3.0, 3)
     assert delan.time_to_target([1.0, 2.0], [0.5, 0.2], 0.05) == (None, None)
+
+
+def test_pipeline_compare_ignores_timings_and_finds_the_largest_difference(tmp_path):
+    pipeline = _load("pipeline")
+    a = {"timings": {"total": 1.0}, "models": {"lip": {"nmse_percent": [1.0, 2.0], "fit_seconds": 3.0}},
+         "config": {"robot": "panda"}}
+    b = {"timings": {"total": 9.0}, "models": {"lip": {"nmse_percent": [1.0, 2.0 * (1 + 1e-9)], "fit_seconds": 7.0}},
+         "config": {"robot": "ur5"}}
+    (tmp_path / "a.json").write_text(json.dumps(a))
+    (tmp_path / "b.json").write_text(json.dumps(b))
+    out = pipeline.compare(tmp_path / "a.json", tmp_path / "b.json")
+    assert out["at"] == "/models/lip/nmse_percent[1]"
+    assert out["max_relative_difference"] == pytest.approx(1e-9, rel=1e-6)
+    assert out["non_numeric_differences"] == ["/config/robot"]
+    runs = {"cold": {"wall": 2.0, "cpu": 3.0, "stages": {"fit": {"wall": 2.0, "cpu": 3.0, "compile": 1.0, "lower": 0.1,
+                                                                  "trace": 0.1, "programs": 4, "top": {}}}}}
+    assert "| fit | 2.0 | 3.0 | 1.2 (4) |" in pipeline.table(runs)
