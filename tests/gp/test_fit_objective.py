@@ -95,3 +95,50 @@ def test_cache_dir_follows_the_environment(monkeypatch, tmp_path):
         assert jax_cache.cache_dir() is None and jax_cache.enable() is None
     monkeypatch.setenv(jax_cache.ENV_VAR, str(tmp_path / "mine"))
     assert jax_cache.cache_dir() == Path(tmp_path / "mine")
+
+
+def test_gram_nll_is_the_textbook_nll_and_the_lip_init_grid_shares_the_fit_gram(monkeypatch):
+    """objective.gram_nll equals the dense NLL; the LIP initial-scale grid through it (the fit's
+    compiled Gram) picks the same θ₀ as through its former program of its own (_scale_nll)."""
+    from pdgp.kernels import lip_init
+
+    kern = make_kernel("lip", N_JOINTS)
+    X, Y = _data(4)
+    rng = np.random.default_rng(5)
+    full = jnp.asarray(np.concatenate([rng.normal(size=kern.n_theta) * 0.3 - 1.0, [-1.0, -0.5]]))
+    noise = jnp.repeat(jnp.exp(2.0 * full[-N_JOINTS:]), M)
+    got = objective.gram_nll(kern, full[:-N_JOINTS], X, Y.T.reshape(-1), noise)
+    assert got == pytest.approx(float(_dense_nll(kern, full, X, Y)), rel=1e-10)
+    before = objective._gram._top._cache_size()
+    shared = lip_init.lip_init_params(kern, np.asarray(X), np.asarray(Y))
+    assert objective._gram._top._cache_size() <= before + 1  # the grid's ~30 NLLs: one Gram program
+    monkeypatch.setattr(objective, "hashable", lambda k: False)  # the former route
+    np.testing.assert_array_equal(shared, lip_init.lip_init_params(kern, np.asarray(X), np.asarray(Y)))
+
+
+def test_adam_with_the_data_as_arguments_equals_the_closure_and_compiles_once():
+    """Adam's mini-batch step through objective.batch_value_and_grad (the data and the batch its
+    arguments) follows the same path as the former closure over the data, and a second data set
+    of the same shapes compiles nothing new."""
+    from pdgp.gp import exact as gp
+
+    kern = make_kernel("lip", N_JOINTS)
+    floor, fixed = jnp.asarray(0.0), jnp.zeros(N_JOINTS)
+    p0 = np.concatenate([np.full(kern.n_theta, -0.5), np.full(N_JOINTS, -1.0)])
+    sizes = []
+    for seed in (6, 7):
+        X, Y = _data(seed)
+
+        def loss(p, sel, X=X, Y=Y):
+            return objective.nll(kern, "learned", False, p, X[sel], Y[sel], floor, fixed)
+
+        def batch_vg(p, sel, X=X, Y=Y):
+            return objective.batch_value_and_grad(kern, "learned", False, p, X, Y, sel, floor, fixed)
+
+        opts = dict(method="adam", max_steps=4, batch_size=3, seed=seed, progress=False)
+        closure = gp.train(loss, p0, M, **opts)
+        args = gp.train(loss, p0, M, value_and_grad=batch_vg, **opts)
+        np.testing.assert_allclose(args.params, closure.params, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(args.trace, closure.trace, rtol=1e-12)
+        sizes.append(objective.batch_value_and_grad._top._cache_size())
+    assert sizes[1] == sizes[0]

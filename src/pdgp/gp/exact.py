@@ -36,15 +36,14 @@ NLL_BLAS_THREADS = 1
 def cholesky(K, noise, *, max_tries: int = 10, start: float = 1e-12):
     """Lower Cholesky factor of K + diag(noise), escalating jitter ×10 from 0 then ``start``·mean
     diagonal until it factors. Returns (L, jitter_added). Raises PdgpError if it never factors."""
-    K = jnp.asarray(K)
-    A = K + jnp.diag(jnp.broadcast_to(jnp.asarray(noise), (K.shape[0],)))
-    if not bool(jnp.all(jnp.isfinite(A))):
+    A, finite, scale = _noisy_gram(jnp.asarray(K), jnp.asarray(noise))
+    if not bool(finite):
         raise PdgpError("Gram matrix contains NaN or inf; check the inputs and hyper-parameters")
-    scale = float(jnp.mean(jnp.diag(A)))
+    scale = float(scale)
     jitter = 0.0
     for attempt in range(max_tries + 1):
-        L = jnp.linalg.cholesky(A + jitter * jnp.eye(A.shape[0]))
-        if bool(jnp.all(jnp.isfinite(L))):
+        L, ok = _jittered_cholesky(A, jitter)
+        if bool(ok):
             return L, jitter
         jitter = start * scale * (10.0**attempt)
     raise PdgpError(
@@ -52,6 +51,20 @@ def cholesky(K, noise, *, max_tries: int = 10, start: float = 1e-12):
         f"{jitter / 10:.3g} (relative {start * 10 ** (max_tries - 1):.1g}); the kernel matrix is "
         "not positive definite — check for duplicated inputs or an extreme hyper-parameter"
     )
+
+
+# Two compiled programs per shape instead of a dozen single operations, each a program of its own
+# (compiled in every process: too quick for the persistent cache to keep); the same operations.
+@jax.jit
+def _noisy_gram(K, noise):
+    A = K + jnp.diag(jnp.broadcast_to(noise, (K.shape[0],)))
+    return A, jnp.all(jnp.isfinite(A)), jnp.mean(jnp.diag(A))
+
+
+@jax.jit
+def _jittered_cholesky(A, jitter):
+    L = jnp.linalg.cholesky(A + jitter * jnp.eye(A.shape[0]))
+    return L, jnp.all(jnp.isfinite(L))
 
 
 def cho_solve(L, b):
@@ -154,6 +167,14 @@ class TrainResult:
     eval_seconds: list = field(default_factory=list)
 
 
+@_xla.jit
+def _adam_apply(p, g, state, lr):
+    """One Adam update (optax, default moments) with the learning rate an argument: one program
+    per parameter shape for every fit, not one per call of :func:`train`."""
+    upd, state = optax.adam(lr).update(g, state, p)
+    return optax.apply_updates(p, upd), state
+
+
 def _check_finite(value, grad, step, method):
     if not (np.isfinite(value) and np.all(np.isfinite(grad))):
         raise PdgpError(
@@ -189,7 +210,9 @@ def train(  # noqa: C901  (issue 38: split pending)
     (the authors' recipe: Adam, lr 0.01, mini-batches of 100 treated as exact GPs);
     ``max_steps`` counts optimiser steps for L-BFGS and epochs for Adam.
     ``value_and_grad``: for L-BFGS, an already compiled ``params -> (NLL, gradient)`` of the full
-    index; a caller that trains the same loss several times passes one, so it compiles once.
+    index; a caller that trains the same loss several times passes one, so it compiles once. For
+    Adam, a compiled ``(params, idx) -> (NLL, gradient)`` of a mini-batch (the same role: e.g.
+    :func:`pdgp.gp.objective.batch_value_and_grad` with the data as arguments).
     """
     from tqdm.auto import tqdm
 
@@ -262,14 +285,12 @@ def train(  # noqa: C901  (issue 38: split pending)
 
     if method != "adam":
         raise PdgpError(f"optimizer must be 'lbfgs' or 'adam', got {method!r}")
-    opt = optax.adam(learning_rate)
-    state = opt.init(params)
-    grad_fn = _xla.jit(jax.value_and_grad(loss))
+    state = optax.adam(learning_rate).init(params)
+    grad_fn = value_and_grad if value_and_grad is not None else _xla.jit(jax.value_and_grad(loss))
+    lr = jnp.asarray(learning_rate, dtype=jnp.float64)
 
-    @_xla.jit
     def apply(p, g, state):
-        upd, state = opt.update(g, state, p)
-        return optax.apply_updates(p, upd), state
+        return _adam_apply(p, g, state, lr)
 
     rng = np.random.default_rng(seed)
     bs = max(1, min(batch_size, n_data))
