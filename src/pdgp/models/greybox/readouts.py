@@ -62,16 +62,23 @@ class GreyBoxReadOuts:
             return np.zeros_like(q)
         return self._rbf(q, qd)
 
-    def _rb_state(self, q, qd):
-        """(M, c, g) of the parametric part at ONE state (n,): Pinocchio's CRBA (symmetrised from
-        the upper triangle it fills), generalised gravity and non-linear effects (c = nle − g);
-        c is None for qd None. Fresh arrays (Pinocchio's are views into its workspace)."""
-        M = np.array(pin.crba(self._pin, self._pin_data, q))
+    def _crba(self, x):
+        """M(x; π̂) (n, n) at one state: Pinocchio's CRBA, symmetrised from the upper triangle it
+        fills (a fresh array: Pinocchio's is a view into its workspace)."""
+        M = np.array(pin.crba(self._pin, self._pin_data, x))
         lo, up = self._lower
         M[lo, up] = M[up, lo]
+        return M
+
+    def _rb_state(self, q, qd):
+        """(M, c, g) of the parametric part at ONE state (n,): CRBA, generalised gravity and
+        non-linear effects (c = nle − g)."""
         g = np.array(pin.computeGeneralizedGravity(self._pin, self._pin_data, q))
-        c = None if qd is None else pin.nonLinearEffects(self._pin, self._pin_data, q, qd) - g
-        return M, c, g
+        return self._crba(q), pin.nonLinearEffects(self._pin, self._pin_data, q, qd) - g, g
+
+    def _rb_inertia(self, q):
+        """M(q; π̂) (Q, n, n) per row of q."""
+        return self._crba(q[0])[None] if q.shape[0] == 1 else np.stack([self._crba(x) for x in q])
 
     def _rb_gravity(self, q):
         """g(q; π̂) (Q, n): Pinocchio's generalised gravity per row of q."""
@@ -79,14 +86,9 @@ class GreyBoxReadOuts:
             return np.array(pin.computeGeneralizedGravity(self._pin, self._pin_data, q[0]))[None]
         return np.stack([pin.computeGeneralizedGravity(self._pin, self._pin_data, x) for x in q])
 
-    def _rb_terms(self, q, qd=None):
-        """:meth:`_rb_state` over the rows of q (Q, n) (and qd): (M (Q, n, n), c (Q, n) or None, g (Q, n))."""
-        if q.shape[0] == 1:
-            M, c, g = self._rb_state(q[0], None if qd is None else qd[0])
-            return M[None], None if c is None else c[None], g[None]
-        terms = [self._rb_state(x, None if qd is None else qd[k]) for k, x in enumerate(q)]
-        M, c, g = (None if t[0] is None else np.stack(t) for t in zip(*terms))
-        return M, c, g
+    def _rb_nonlinear(self, q, qd):
+        """c(q, q̇; π̂) + g(q; π̂) (Q, n): Pinocchio's non-linear effects per row."""
+        return np.stack([pin.nonLinearEffects(self._pin, self._pin_data, x, v) for x, v in zip(q, qd)])
 
     def _friction(self, qd):
         if not np.any(self.phi_):
@@ -120,7 +122,7 @@ class GreyBoxReadOuts:
     def inertia(self, q) -> np.ndarray:
         """M̂(q) = M(q; π̂) by Pinocchio's CRBA (symmetric), (Q, n, n) or (n, n)."""
         (q,), single = self._states(q=q)
-        out = self._rb_terms(q)[0]
+        out = self._rb_inertia(q)
         if self._lip is not None:
             out = out + np.asarray(self._lip.inertia(q))
         return self._out(out, single)
@@ -159,7 +161,11 @@ class GreyBoxReadOuts:
         """(M̂, ĉ, ĝ) with ĉ conservative (see `coriolis`; the residual's velocity part is
         `residual_torque`); a single state (n,) gives unbatched shapes."""
         (q, qd), single = self._states(q=q, qd=qd)
-        M, c, g = self._rb_state(q[0], qd[0]) if single else self._rb_terms(q, qd)
+        if single:
+            M, c, g = self._rb_state(q[0], qd[0])
+        else:
+            M, g = self._rb_inertia(q), self._rb_gravity(q)
+            c = self._rb_nonlinear(q, qd) - g
         if self._rbf is not None:
             r = self._rbf(q)
             g += r[0] if single else r
