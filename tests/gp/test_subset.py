@@ -63,8 +63,11 @@ def test_blocks_take_theta_as_an_argument(kind):
     for theta in thetas:
         diag, cross = subset_module._block_fns(k, theta)
         ref_diag, ref_cross = (jax.jit(f) for f in k.torque_blocks(jnp.asarray(theta)))
-        np.testing.assert_allclose(np.asarray(diag(X)), np.asarray(ref_diag(X)), rtol=1e-13, atol=0)
-        np.testing.assert_allclose(np.asarray(cross(X, X[3])), np.asarray(ref_cross(X, X[3])), rtol=1e-13, atol=0)
+        # two programs (θ an argument / θ a constant XLA may fold): round-off apart, relative to the
+        # blocks' scale (an entry that cancels to ~0 has no relative precision of its own)
+        for got, want in ((diag(X), ref_diag(X)), (cross(X, X[3]), ref_cross(X, X[3]))):
+            want = np.asarray(want)
+            np.testing.assert_allclose(np.asarray(got), want, rtol=1e-12, atol=1e-12 * np.abs(want).max())
         sizes.append(subset_module._cross_blocks._top._cache_size())
     assert sizes[1] == sizes[0]  # the second θ compiled nothing new
 
